@@ -1,0 +1,437 @@
+//! Neighbour search: a dense cell grid filled by counting sort, and a half Verlet list in CSR
+//! form with the tangential contact history stored beside its entries.
+//!
+//! At every rebuild the particles are re-sorted into cell order (the slowest cell axis is the
+//! longest box axis, so a particle's partners sit within about one slab of it in storage), the
+//! list is built, and the history of every pair still listed is carried over by persistent
+//! particle id. A rebuild is due when any particle has moved more than half the skin since the
+//! last one.
+//!
+//! Periodic images are resolved once per rebuild: each entry stores, beside the partner index,
+//! the code of the periodic shift to add to the partner's position, so the force kernel needs no
+//! minimum-image arithmetic.
+
+use rayon::prelude::*;
+
+use crate::physics::dem::particles::{NO_CLUMP, ParticleSet};
+use crate::physics::math::{V3, ZERO, add, norm2, scale, sub};
+use crate::physics::params::Domain;
+
+/// Rows (particles) per work chunk. Fixed, never derived from the thread count: every parallel
+/// loop over particles uses these chunks, which is what makes results independent of the pool
+/// size.
+pub const CHUNK: usize = 1024;
+
+/// Bits of a list entry that hold the partner index; the rest hold the periodic shift code.
+pub(crate) const INDEX_BITS: u32 = 25;
+pub(crate) const INDEX_MASK: u32 = (1 << INDEX_BITS) - 1;
+/// Largest number of particles a world may hold (the list packs indices into 25 bits).
+pub const MAX_PARTICLES: usize = INDEX_MASK as usize;
+
+/// The cell grid of one rebuild.
+#[derive(Clone, Debug)]
+pub(crate) struct CellGrid {
+    lo: V3,
+    inv_cell: V3,
+    dims: [usize; 3],
+    periodic: [bool; 3],
+    /// Axes from slowest to fastest varying in the linear cell index.
+    order: [usize; 3],
+}
+
+impl CellGrid {
+    pub(crate) fn new(domain: &Domain, cutoff: f64) -> Self {
+        let len = domain.len();
+        let mut dims = [1usize; 3];
+        let mut inv_cell = [0.0; 3];
+        for a in 0..3 {
+            dims[a] = ((len[a] / cutoff).floor() as usize).clamp(1, 1 << 20);
+            inv_cell[a] = dims[a] as f64 / len[a];
+        }
+        let mut order = [0usize, 1, 2];
+        // Longest axis slowest: a particle's neighbours then lie within about one slab of it.
+        order.sort_by(|&a, &b| len[b].total_cmp(&len[a]).then(a.cmp(&b)));
+        CellGrid {
+            lo: domain.lo,
+            inv_cell,
+            dims,
+            periodic: domain.periodic,
+            order,
+        }
+    }
+
+    pub(crate) fn cell_count(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    #[inline]
+    fn coord(&self, p: V3) -> [usize; 3] {
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let f = ((p[a] - self.lo[a]) * self.inv_cell[a]).floor();
+            let n = self.dims[a] as i64;
+            let i = f as i64;
+            c[a] = if self.periodic[a] {
+                i.rem_euclid(n) as usize
+            } else {
+                i.clamp(0, n - 1) as usize
+            };
+        }
+        c
+    }
+
+    #[inline]
+    fn linear(&self, c: [usize; 3]) -> usize {
+        let [a, b, d] = self.order;
+        (c[a] * self.dims[b] + c[b]) * self.dims[d] + c[d]
+    }
+
+    #[inline]
+    pub(crate) fn cell_of(&self, p: V3) -> usize {
+        self.linear(self.coord(p))
+    }
+
+    /// The distinct cells of the 3×3×3 stencil around `c` (periodic wrap; out-of-range cells on
+    /// bounded axes dropped), sorted.
+    fn stencil(&self, c: [usize; 3], out: &mut Vec<usize>) {
+        out.clear();
+        for dx in -1i64..=1 {
+            for dy in -1i64..=1 {
+                for dz in -1i64..=1 {
+                    let off = [dx, dy, dz];
+                    let mut q = [0usize; 3];
+                    let mut ok = true;
+                    for a in 0..3 {
+                        let n = self.dims[a] as i64;
+                        let v = c[a] as i64 + off[a];
+                        if self.periodic[a] {
+                            q[a] = v.rem_euclid(n) as usize;
+                        } else if v < 0 || v >= n {
+                            ok = false;
+                        } else {
+                            q[a] = v as usize;
+                        }
+                    }
+                    if ok {
+                        out.push(self.linear(q));
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+    }
+}
+
+/// Touching pairs of one chunk at the last force evaluation, and the forces its rows owe to
+/// particles outside the chunk.
+///
+/// Two buffers alternate: `cur` holds the last evaluation's touching entries (ascending list
+/// entry indices, with their rows), the other receives the next evaluation's, and the entries in
+/// the old set but not in the new get their history cleared. The buffers keep their length so
+/// that no step re-initialises them; `count` says how much of each is valid.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ChunkContacts {
+    pub entry: [Vec<u32>; 2],
+    pub row: [Vec<u32>; 2],
+    pub count: [usize; 2],
+    pub cur: usize,
+    /// Loads on particles outside the chunk, applied after the parallel pass in chunk order.
+    pub spill: Vec<Spill>,
+}
+
+impl ChunkContacts {
+    fn reset(&mut self, entry: Vec<u32>, row: Vec<u32>) {
+        self.cur = 0;
+        self.count = [entry.len(), 0];
+        self.entry[0] = entry;
+        self.row[0] = row;
+    }
+}
+
+/// A load owed to particle `j` by a contact of another chunk.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Spill {
+    pub j: u32,
+    pub force: V3,
+    pub torque: V3,
+}
+
+/// The half Verlet list with its history.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct NeighborList {
+    /// CSR row starts, one row per particle plus the end.
+    pub row_start: Vec<u32>,
+    /// Partner index (low [`INDEX_BITS`] bits) and periodic shift code (high bits).
+    pub partner: Vec<u32>,
+    /// Tangential spring elongation ξ of each entry (m), zero when not touching.
+    pub hist: Vec<V3>,
+    /// Shift vectors by code (m).
+    pub shifts: Vec<V3>,
+    /// Positions at the last build (m), for the displacement criterion.
+    pub pos_at_build: Vec<V3>,
+    /// Per-chunk contact state.
+    pub chunks: Vec<ChunkContacts>,
+}
+
+fn shift_code(s: [i64; 3]) -> u32 {
+    ((s[0] + 2) * 25 + (s[1] + 2) * 5 + (s[2] + 2)) as u32
+}
+
+impl NeighborList {
+    /// Wraps free particles into the box on periodic axes, re-sorts every particle (and the
+    /// per-particle wall history, `wall_hist` with `nwalls` entries a particle) into cell order,
+    /// and rebuilds the list, keeping the history of every pair that is still listed.
+    pub(crate) fn rebuild(
+        &mut self,
+        ps: &mut ParticleSet,
+        wall_hist: &mut Vec<V3>,
+        nwalls: usize,
+        domain: &Domain,
+        skin: f64,
+        max_radius: f64,
+    ) {
+        let n = ps.len();
+        let len = domain.len();
+        self.shifts = (0..125)
+            .map(|c| {
+                let s = [c / 25 - 2, (c / 5) % 5 - 2, c % 5 - 2];
+                let mut v = ZERO;
+                for a in 0..3 {
+                    if domain.periodic[a] {
+                        v[a] = s[a] as f64 * len[a];
+                    }
+                }
+                v
+            })
+            .collect();
+
+        // Old history keyed by persistent id, so that it survives the permutation.
+        let old = self.history_by_id(ps);
+
+        // Wrap free particles (clump members are placed from their body's pose).
+        for a in 0..3 {
+            if domain.periodic[a] {
+                for (s, &c) in ps.shape.iter_mut().zip(&ps.clump) {
+                    if c == NO_CLUMP {
+                        s.pos[a] = domain.lo[a] + (s.pos[a] - domain.lo[a]).rem_euclid(len[a]);
+                    }
+                }
+            }
+        }
+
+        // Counting sort into cell order (stable: ties keep their current order).
+        let cutoff = 2.0 * max_radius + skin;
+        let grid = CellGrid::new(domain, cutoff);
+        let cells: Vec<u32> = ps.shape.par_iter().map(|s| grid.cell_of(s.pos) as u32).collect();
+        let mut start = vec![0u32; grid.cell_count() + 1];
+        for &c in &cells {
+            start[c as usize + 1] += 1;
+        }
+        for c in 0..grid.cell_count() {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0u32; n];
+        for (k, &c) in cells.iter().enumerate() {
+            order[fill[c as usize] as usize] = k as u32;
+            fill[c as usize] += 1;
+        }
+        ps.permute(&order);
+        if nwalls > 0 {
+            let mut wh = vec![ZERO; n * nwalls];
+            wh.par_chunks_mut(nwalls).zip(order.par_iter()).for_each(|(dst, &o)| {
+                let o = o as usize;
+                dst.copy_from_slice(&wall_hist[o * nwalls..(o + 1) * nwalls]);
+            });
+            *wall_hist = wh;
+        }
+
+        // Build the half list: each pair once, in the row of its lower storage index.
+        let shapes = &ps.shape;
+        let clump = &ps.clump;
+        let motion = &ps.motion;
+        let periodic = domain.periodic;
+        let built: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let lo = c * CHUNK;
+                let hi = (lo + CHUNK).min(n);
+                let mut counts = Vec::with_capacity(hi - lo);
+                let mut partners = Vec::with_capacity((hi - lo) * 8);
+                let mut stencil = Vec::with_capacity(27);
+                let mut last_cell = usize::MAX;
+                for i in lo..hi {
+                    let si = shapes[i];
+                    let ci = grid.coord(si.pos);
+                    let lin = grid.linear(ci);
+                    if lin != last_cell {
+                        grid.stencil(ci, &mut stencil);
+                        last_cell = lin;
+                    }
+                    let before = partners.len();
+                    let frozen_i = motion[i].inv_mass == 0.0;
+                    for &q in &stencil {
+                        let (a, b) = (start[q] as usize, start[q + 1] as usize);
+                        for j in a.max(i + 1)..b {
+                            let sj = shapes[j];
+                            if clump[i] != NO_CLUMP && clump[i] == clump[j] {
+                                continue;
+                            }
+                            if frozen_i && motion[j].inv_mass == 0.0 {
+                                continue;
+                            }
+                            let mut d = sub(sj.pos, si.pos);
+                            let mut s = [0i64; 3];
+                            for ax in 0..3 {
+                                if periodic[ax] {
+                                    s[ax] = (-(d[ax] / len[ax]).round() as i64).clamp(-2, 2);
+                                    d[ax] += s[ax] as f64 * len[ax];
+                                }
+                            }
+                            let r = si.radius + sj.radius + skin;
+                            if norm2(d) < r * r {
+                                partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
+                            }
+                        }
+                    }
+                    counts.push((partners.len() - before) as u32);
+                }
+                (counts, partners)
+            })
+            .collect();
+        self.row_start.clear();
+        self.row_start.reserve(n + 1);
+        self.row_start.push(0);
+        let mut total = 0u32;
+        for (counts, _) in &built {
+            for &k in counts {
+                total += k;
+                self.row_start.push(total);
+            }
+        }
+        self.partner.clear();
+        self.partner.reserve(total as usize);
+        for (_, p) in &built {
+            self.partner.extend_from_slice(p);
+        }
+
+        // Carry the history over, and record which entries hold some (they are the "touching"
+        // set the next evaluation compares with, so that history of pairs that separate is
+        // cleared).
+        let ids = &ps.id;
+        let row_start = &self.row_start;
+        let partner = &self.partner;
+        let per_chunk: Vec<(Vec<V3>, Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let lo = c * CHUNK;
+                let hi = (lo + CHUNK).min(n);
+                let mut hist = Vec::with_capacity((row_start[hi] - row_start[lo]) as usize);
+                let mut touching = Vec::new();
+                let mut rows = Vec::new();
+                for i in lo..hi {
+                    for k in row_start[i] as usize..row_start[i + 1] as usize {
+                        let j = (partner[k] & INDEX_MASK) as usize;
+                        let h = old.lookup(ids[i].0, ids[j].0);
+                        if h != ZERO {
+                            touching.push(k as u32);
+                            rows.push(i as u32);
+                        }
+                        hist.push(h);
+                    }
+                }
+                (hist, touching, rows)
+            })
+            .collect();
+        self.hist.clear();
+        self.hist.reserve(total as usize);
+        self.chunks.resize_with(per_chunk.len(), ChunkContacts::default);
+        self.chunks.truncate(per_chunk.len());
+        for (cc, (h, t, r)) in self.chunks.iter_mut().zip(per_chunk) {
+            self.hist.extend_from_slice(&h);
+            cc.reset(t, r);
+        }
+        self.pos_at_build = ps.shape.iter().map(|s| s.pos).collect();
+    }
+
+    /// The non-zero history of the current list, keyed by persistent id (lower id first, the
+    /// elongation oriented from the lower id's particle to the higher's).
+    fn history_by_id(&self, ps: &ParticleSet) -> HistoryById {
+        let n = ps.len();
+        let mut pairs: Vec<(u32, u32, V3)> = Vec::new();
+        if self.row_start.len() == n + 1 {
+            for i in 0..n {
+                for k in self.row_start[i] as usize..self.row_start[i + 1] as usize {
+                    let h = self.hist[k];
+                    if h == ZERO {
+                        continue;
+                    }
+                    let j = (self.partner[k] & INDEX_MASK) as usize;
+                    let (a, b) = (ps.id[i].0, ps.id[j].0);
+                    if a < b {
+                        pairs.push((a, b, h));
+                    } else {
+                        pairs.push((b, a, scale(h, -1.0)));
+                    }
+                }
+            }
+        }
+        let mut start = vec![0u32; n + 1];
+        for &(a, _, _) in &pairs {
+            start[a as usize + 1] += 1;
+        }
+        for k in 0..n {
+            start[k + 1] += start[k];
+        }
+        let mut fill = start.clone();
+        let mut entries = vec![(0u32, ZERO); pairs.len()];
+        for &(a, b, h) in &pairs {
+            entries[fill[a as usize] as usize] = (b, h);
+            fill[a as usize] += 1;
+        }
+        HistoryById { start, entries }
+    }
+
+    /// Largest squared displacement since the last build over particles `[lo, hi)` (m²); NaN
+    /// positions give +∞ so that they are caught.
+    /// Number of listed pairs.
+    pub(crate) fn entries(&self) -> usize {
+        self.partner.len()
+    }
+
+    /// Partner storage index and shift vector of entry `k`.
+    #[inline(always)]
+    pub(crate) fn partner_of(&self, k: usize) -> (usize, V3) {
+        let p = self.partner[k];
+        ((p & INDEX_MASK) as usize, self.shifts[(p >> INDEX_BITS) as usize])
+    }
+
+    /// Vector from particle `i` to its partner in entry `k` (m).
+    #[inline(always)]
+    pub(crate) fn separation(&self, ps: &ParticleSet, i: usize, k: usize) -> (usize, V3) {
+        let (j, s) = self.partner_of(k);
+        (j, sub(add(ps.shape[j].pos, s), ps.shape[i].pos))
+    }
+}
+
+struct HistoryById {
+    start: Vec<u32>,
+    entries: Vec<(u32, V3)>,
+}
+
+impl HistoryById {
+    fn lookup(&self, a: u32, b: u32) -> V3 {
+        let (lo, hi, sign) = if a < b { (a, b, 1.0) } else { (b, a, -1.0) };
+        if lo as usize + 1 >= self.start.len() {
+            return ZERO;
+        }
+        let row = &self.entries[self.start[lo as usize] as usize..self.start[lo as usize + 1] as usize];
+        for &(other, h) in row {
+            if other == hi {
+                return scale(h, sign);
+            }
+        }
+        ZERO
+    }
+}

@@ -1,0 +1,19 @@
+//! The physics core: synchronous, deterministic, free of I/O. SI units at model scale.
+//!
+//! * [`world::World`] is a DEM world built by [`world::WorldBuilder`] from
+//!   [`params::DemParams`], a [`params::ContactTable`], spheres, [`dem::walls::Wall`]s and
+//!   clumps ([`clump::Clump`]); [`world::World::step`] advances it by one velocity-Verlet step.
+//! * [`dem`] holds the pieces of a step: particle storage ([`dem::particles`]), contact laws
+//!   ([`dem::contact`]), the neighbour grid and list ([`dem::neighbor_grid`]), walls.
+//! * [`clump`] is the rigid body made of member spheres (the hydraulic structure).
+//! * [`counters::Counters`] times each stage for benchmarks.
+
+pub mod clump;
+pub mod counters;
+pub mod dem;
+pub mod error;
+pub mod math;
+pub mod params;
+pub mod world;
+
+pub use error::PhysicsError;

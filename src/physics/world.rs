@@ -1,0 +1,800 @@
+//! The DEM world: particles, walls, clumps and the step that advances them.
+//!
+//! One [`World::step`] is velocity Verlet in the order LIGGGHTS uses (its `initial_integrate`,
+//! neighbour check, force clear, pair forces, fix forces, `final_integrate`):
+//!
+//! 1. half kick and drift of every free particle (`v += ½dt F/m`, `x += dt v`), same for each
+//!    clump, whose members are then placed from the pose;
+//! 2. neighbour rebuild when a particle has moved more than half the skin;
+//! 3. particle–particle forces ([`crate::physics::dem::pairs`]);
+//! 4. per particle: wall contacts, gravity, local damping, and the second half kick; members'
+//!    loads are reduced to their clumps, which get their half kick.
+//!
+//! Every parallel loop runs over the fixed chunks of
+//! [`crate::physics::dem::neighbor_grid::CHUNK`] particles and every float reduction adds
+//! per-chunk partial sums in chunk order, so a world steps bitwise identically on any number of
+//! threads. Run it inside the rayon pool that should do the work (`pool.install(|| world.step())`).
+//! Non-finite state is caught at two points per step: the displacement check after the drift
+//! and the force pass before the kick.
+
+use std::time::Instant;
+
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
+use crate::physics::counters::{Counters, lap};
+use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
+use crate::physics::dem::neighbor_grid::{CHUNK, MAX_PARTICLES, NeighborList};
+use crate::physics::dem::pairs::pair_forces;
+use crate::physics::dem::particles::{
+    Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
+};
+use crate::physics::dem::walls::{Wall, wall_forces};
+use crate::physics::error::PhysicsError;
+use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na};
+use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
+
+/// A sphere to add to a world.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SphereSpec {
+    /// Centre (m).
+    pub pos: V3,
+    /// Radius (m).
+    pub radius: f64,
+    /// Density (kg/m³).
+    pub density: f64,
+    /// Material.
+    pub material: MaterialId,
+    /// Initial velocity (m/s).
+    pub vel: V3,
+    /// Initial angular velocity (rad/s).
+    pub angvel: V3,
+    /// Frozen in place (a fixed bed): never moves, still touches others.
+    pub frozen: bool,
+    /// May translate but not rotate.
+    pub rotation_locked: bool,
+}
+
+impl SphereSpec {
+    /// A free sphere of material 0 at rest.
+    pub fn new(pos: V3, radius: f64, density: f64) -> Self {
+        SphereSpec {
+            pos,
+            radius,
+            density,
+            material: MaterialId(0),
+            vel: ZERO,
+            angvel: ZERO,
+            frozen: false,
+            rotation_locked: false,
+        }
+    }
+}
+
+/// A clump to add to a world.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClumpSpec {
+    /// Member spheres, world frame.
+    pub spheres: Vec<MemberSphere>,
+    /// Density of the member spheres (kg/m³).
+    pub density: f64,
+    /// Material of the members.
+    pub material: MaterialId,
+    /// Initial velocity of the centre (m/s).
+    pub vel: V3,
+    /// Initial angular velocity (rad/s, world frame).
+    pub angvel: V3,
+}
+
+/// Collects the parts of a world and checks them.
+#[derive(Clone, Debug)]
+pub struct WorldBuilder {
+    params: DemParams,
+    contacts: ContactTable,
+    spheres: Vec<SphereSpec>,
+    walls: Vec<Wall>,
+    clumps: Vec<ClumpSpec>,
+}
+
+impl WorldBuilder {
+    /// A builder with the global parameters and the contact table.
+    pub fn new(params: DemParams, contacts: ContactTable) -> Self {
+        WorldBuilder {
+            params,
+            contacts,
+            spheres: Vec::new(),
+            walls: Vec::new(),
+            clumps: Vec::new(),
+        }
+    }
+
+    /// Adds a sphere; its id is the number of spheres added before it.
+    pub fn add_sphere(&mut self, s: SphereSpec) -> ParticleId {
+        self.spheres.push(s);
+        ParticleId(self.spheres.len() as u32 - 1)
+    }
+
+    /// Adds a wall.
+    pub fn add_wall(&mut self, w: Wall) -> usize {
+        self.walls.push(w);
+        self.walls.len() - 1
+    }
+
+    /// Adds a clump. Its members' particle ids follow all the free spheres.
+    pub fn add_clump(&mut self, c: ClumpSpec) -> ClumpId {
+        self.clumps.push(c);
+        ClumpId(self.clumps.len() as u32 - 1)
+    }
+
+    /// Checks everything, chooses the time step and the skin, builds the first neighbour list
+    /// and evaluates the initial forces.
+    pub fn build(self) -> Result<World, PhysicsError> {
+        let bad = |m: String| Err(PhysicsError::InvalidParameter(m));
+        let p = &self.params;
+        let nmat = self.contacts.materials();
+        for (k, props) in self.contacts.all().iter().enumerate() {
+            props
+                .validate(&format!("contact of materials {} and {}", k / nmat, k % nmat))
+                .map_err(PhysicsError::InvalidParameter)?;
+        }
+        let hertz = matches!(self.contacts.all()[0].law, NormalLaw::HertzMindlin { .. });
+        if self
+            .contacts
+            .all()
+            .iter()
+            .any(|c| matches!(c.law, NormalLaw::HertzMindlin { .. }) != hertz)
+        {
+            return bad("every material pair must use the same normal law (linear or Hertz–Mindlin)".into());
+        }
+        if !p.gravity.iter().all(|g| g.is_finite()) {
+            return bad(format!("gravity must be finite, got {:?}", p.gravity));
+        }
+        if !(0.0..1.0).contains(&p.local_damping) {
+            return bad(format!("local damping must be in [0, 1), got {}", p.local_damping));
+        }
+        let len = p.domain.len();
+        if !len.iter().all(|l| l.is_finite() && *l > 0.0) {
+            return bad(format!("domain must have hi > lo on every axis, got {:?} to {:?}", p.domain.lo, p.domain.hi));
+        }
+        let total = self.spheres.len() + self.clumps.iter().map(|c| c.spheres.len()).sum::<usize>();
+        if total == 0 {
+            return bad("a world needs at least one particle".into());
+        }
+        if total > MAX_PARTICLES {
+            return bad(format!("{total} particles exceed the maximum of {MAX_PARTICLES}"));
+        }
+        let check_mat = |m: MaterialId, what: &str| {
+            if (m.0 as usize) < nmat {
+                Ok(())
+            } else {
+                Err(PhysicsError::InvalidParameter(format!(
+                    "{what} uses material {} but the contact table has {nmat}",
+                    m.0
+                )))
+            }
+        };
+        for (k, s) in self.spheres.iter().enumerate() {
+            if !(s.radius.is_finite() && s.radius > 0.0 && s.density.is_finite() && s.density > 0.0) {
+                return bad(format!("sphere {k}: radius and density must be positive, got {} m and {} kg/m³", s.radius, s.density));
+            }
+            if !s.pos.iter().chain(&s.vel).chain(&s.angvel).all(|v| v.is_finite()) {
+                return bad(format!("sphere {k}: position and velocities must be finite"));
+            }
+            check_mat(s.material, &format!("sphere {k}"))?;
+        }
+        for (k, w) in self.walls.iter().enumerate() {
+            if !(w.normal.iter().all(|v| v.is_finite()) && (norm2(w.normal) - 1.0).abs() < 1e-9) {
+                return bad(format!("wall {k}: the normal must be a finite non-zero vector"));
+            }
+            check_mat(w.material, &format!("wall {k}"))?;
+        }
+
+        let mut ps = ParticleSet::default();
+        let mut min_mass = f64::INFINITY;
+        let mut mobile = 0usize;
+        for s in &self.spheres {
+            let m = s.density * 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            let inertia = 0.4 * m * s.radius * s.radius;
+            let (inv_m, inv_i, mass) = if s.frozen {
+                (0.0, 0.0, 0.0)
+            } else {
+                mobile += 1;
+                min_mass = min_mass.min(m);
+                (1.0 / m, if s.rotation_locked { 0.0 } else { 1.0 / inertia }, m)
+            };
+            ps.push(
+                Shape { pos: s.pos, radius: s.radius },
+                Motion {
+                    vel: if s.frozen { ZERO } else { s.vel },
+                    inv_mass: inv_m,
+                    angvel: if s.frozen || s.rotation_locked { ZERO } else { s.angvel },
+                    inv_inertia: inv_i,
+                },
+                mass,
+                s.material,
+                NO_CLUMP,
+            );
+        }
+        let mut clumps = Vec::with_capacity(self.clumps.len());
+        for (c, spec) in self.clumps.iter().enumerate() {
+            if spec.spheres.is_empty() || !(spec.density > 0.0) {
+                return bad(format!("clump {c}: needs at least one member and a positive density"));
+            }
+            check_mat(spec.material, &format!("clump {c}"))?;
+            let mut body = Clump::from_spheres(&spec.spheres, spec.density);
+            body.vel = to_na(spec.vel);
+            body.set_angular_velocity(to_na(spec.angvel));
+            min_mass = min_mass.min(body.mass);
+            mobile += 1;
+            let w = body.angular_velocity();
+            for (m, s) in body.members.iter_mut().zip(&spec.spheres) {
+                let r = s.pos - body.pos;
+                m.id = ps.push(
+                    Shape { pos: from_na(&s.pos), radius: s.radius },
+                    Motion {
+                        vel: from_na(&(body.vel + w.cross(&r))),
+                        inv_mass: 1.0 / body.mass,
+                        angvel: from_na(&w),
+                        inv_inertia: 0.0,
+                    },
+                    0.0,
+                    spec.material,
+                    c as u32,
+                );
+            }
+            clumps.push(body);
+        }
+        if mobile == 0 {
+            min_mass = 1.0; // nothing moves; any step is stable
+        }
+
+        let min_radius = ps.shape.iter().map(|s| s.radius).fold(f64::INFINITY, f64::min);
+        let max_radius = ps.shape.iter().map(|s| s.radius).fold(0.0, f64::max);
+        let skin = p.skin.unwrap_or(0.2 * min_radius);
+        if !(skin.is_finite() && skin > 0.0) {
+            return bad(format!("neighbour skin must be positive, got {skin}"));
+        }
+        let cutoff = 2.0 * max_radius + skin;
+        for a in 0..3 {
+            if p.domain.periodic[a] && len[a] <= 2.0 * cutoff {
+                return Err(PhysicsError::PeriodicBoxTooSmall {
+                    axis: ['x', 'y', 'z'][a],
+                    len: len[a],
+                    cutoff,
+                });
+            }
+        }
+
+        let pair = self.contacts.compile();
+        let (limit, detail) = stability_limit(&pair, hertz, min_mass, min_radius, mobile > 1);
+        let dt = match p.dt {
+            Some(dt) if !(dt.is_finite() && dt > 0.0) => {
+                return bad(format!("time step must be positive, got {dt}"));
+            }
+            Some(dt) if dt > limit => {
+                return Err(PhysicsError::TimeStepTooLarge { dt, limit, detail });
+            }
+            Some(dt) => dt,
+            None => AUTO_DT_SAFETY * limit,
+        };
+        let ratio = pair.iter().any(|q| q.uses_ratio());
+        let roll = pair.iter().any(|q| q.mu_roll > 0.0);
+        let nwalls = self.walls.len();
+        let n = ps.len();
+        let mut world = World {
+            params: self.params,
+            dt,
+            skin,
+            max_radius,
+            stability_limit: limit,
+            law: (hertz, ratio, roll),
+            particles: ps,
+            contacts: self.contacts,
+            pair,
+            walls: self.walls,
+            wall_reaction: vec![ZERO; nwalls],
+            clumps,
+            list: NeighborList::default(),
+            wall_hist: vec![ZERO; n * nwalls],
+            touching: 0,
+            counters: Counters::default(),
+            time: 0.0,
+            steps: 0,
+        };
+        world.rebuild();
+        world.evaluate_and_kick(0.0)?;
+        world.counters.reset();
+        Ok(world)
+    }
+}
+
+/// The stability limit of the lightest contact (s) and a sentence saying which it is.
+///
+/// Central-difference (leapfrog) integration of a damped linear oscillator is stable for
+/// `dt < (2/ω₀)(√(1+ζ²) − ζ)` with `ω₀ = √(k/m*)` (Belytschko et al., *Nonlinear Finite Elements*,
+/// §6.2). The lightest pair has `m* = m_min / 2`. For Hertz–Mindlin the stiffness grows with the
+/// overlap; it is taken at an overlap of 1 % of the smallest radius, larger than this engine's
+/// scenes reach at their g-levels.
+pub fn stability_limit(
+    pair: &[PairParams],
+    hertz: bool,
+    min_mass: f64,
+    min_radius: f64,
+    pairs_of_mobile: bool,
+) -> (f64, String) {
+    let m_eff = if pairs_of_mobile { 0.5 * min_mass } else { min_mass };
+    let r_eff = if pairs_of_mobile { 0.5 * min_radius } else { min_radius };
+    let mut best = (f64::INFINITY, String::new());
+    for q in pair {
+        let k = if hertz {
+            q.kn * (r_eff * 0.01 * min_radius).sqrt()
+        } else {
+            q.kn
+        };
+        let c = q.cn_abs + q.cn_ratio * (m_eff * k).sqrt();
+        let zeta = c / (2.0 * (m_eff * k).sqrt());
+        let limit = 2.0 * (m_eff / k).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
+        if limit < best.0 {
+            best = (
+                limit,
+                format!(
+                    "2·√(m*/k)·(√(1+ζ²)−ζ) with m* = {m_eff:.4e} kg for the lightest pair, \
+                     k = {k:.4e} N/m, ζ = {zeta:.4}"
+                ),
+            );
+        }
+    }
+    best
+}
+
+/// A DEM world.
+#[derive(Clone, Debug)]
+pub struct World {
+    params: DemParams,
+    dt: f64,
+    skin: f64,
+    max_radius: f64,
+    stability_limit: f64,
+    /// (Hertz, ratio damping, rolling resistance): picks the kernel.
+    law: (bool, bool, bool),
+    /// The spheres (free particles, frozen ones, clump members).
+    pub particles: ParticleSet,
+    contacts: ContactTable,
+    pair: Vec<PairParams>,
+    walls: Vec<Wall>,
+    wall_reaction: Vec<V3>,
+    /// The rigid clumps.
+    pub clumps: Vec<Clump>,
+    list: NeighborList,
+    wall_hist: Vec<V3>,
+    touching: usize,
+    /// Per-stage timers and counts.
+    pub counters: Counters,
+    time: f64,
+    steps: u64,
+}
+
+macro_rules! dispatch {
+    ($law:expr, $f:ident ( $($arg:expr),* )) => {
+        match $law {
+            (false, false, false) => $f::<false, false, false>($($arg),*),
+            (false, false, true) => $f::<false, false, true>($($arg),*),
+            (false, true, false) => $f::<false, true, false>($($arg),*),
+            (false, true, true) => $f::<false, true, true>($($arg),*),
+            (true, false, false) => $f::<true, false, false>($($arg),*),
+            (true, false, true) => $f::<true, false, true>($($arg),*),
+            (true, true, false) => $f::<true, true, false>($($arg),*),
+            (true, true, true) => $f::<true, true, true>($($arg),*),
+        }
+    };
+}
+
+impl World {
+    /// Advances the world by one time step.
+    pub fn step(&mut self) -> Result<(), PhysicsError> {
+        let dt = self.dt;
+        let h = 0.5 * dt;
+        let t = Instant::now();
+
+        // 1. half kick + drift of free particles, with the displacement since the last build.
+        let ps = &mut self.particles;
+        let pos_at_build = &self.list.pos_at_build;
+        let mut max_d2 = ps
+            .shape
+            .par_chunks_mut(CHUNK)
+            .zip(ps.motion.par_chunks_mut(CHUNK))
+            .zip(ps.load.par_chunks_mut(CHUNK))
+            .zip(ps.clump.par_chunks(CHUNK))
+            .zip(pos_at_build.par_chunks(CHUNK))
+            .map(|((((shape, motion), load), clump), built)| {
+                let mut m = 0.0f64;
+                for k in 0..shape.len() {
+                    if clump[k] == NO_CLUMP && motion[k].inv_mass > 0.0 {
+                        let mo = &mut motion[k];
+                        let l = &load[k];
+                        mo.vel = axpy(mo.vel, l.force, h * mo.inv_mass);
+                        mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+                        shape[k].pos = axpy(shape[k].pos, mo.vel, dt);
+                        let d2 = norm2(sub(shape[k].pos, built[k]));
+                        // NaN compares false: turn it into +∞ so the check below sees it
+                        m = if d2 > m || d2.is_nan() { if d2.is_nan() { f64::INFINITY } else { d2 } } else { m };
+                    }
+                    load[k] = Load::default();
+                }
+                m
+            })
+            .reduce(|| 0.0, f64::max);
+        for c in &mut self.clumps {
+            c.kick(h);
+            c.drift(dt);
+        }
+        max_d2 = max_d2.max(self.place_members());
+        let t = lap(&mut self.counters.integrate_time, t);
+        if !(max_d2 < f64::INFINITY) {
+            return Err(PhysicsError::NonFinite {
+                step: self.steps,
+                time: self.time,
+            });
+        }
+
+        // 2. neighbours
+        if max_d2 > 0.25 * self.skin * self.skin {
+            self.rebuild();
+            lap(&mut self.counters.neighbor_time, t);
+        }
+
+        // 3-4. forces and the second half kick
+        self.evaluate_and_kick(h)?;
+        self.steps += 1;
+        self.counters.steps += 1;
+        self.time += dt;
+        Ok(())
+    }
+
+    /// Runs `n` steps.
+    pub fn run(&mut self, n: u64) -> Result<(), PhysicsError> {
+        for _ in 0..n {
+            self.step()?;
+        }
+        Ok(())
+    }
+
+    fn rebuild(&mut self) {
+        self.list.rebuild(
+            &mut self.particles,
+            &mut self.wall_hist,
+            self.walls.len(),
+            &self.params.domain,
+            self.skin,
+            self.max_radius,
+        );
+        self.counters.neighbor_rebuilds += 1;
+    }
+
+    /// Places clump members from their bodies' poses; returns their largest squared displacement
+    /// since the last neighbour build.
+    fn place_members(&mut self) -> f64 {
+        let mut m = 0.0f64;
+        let ps = &mut self.particles;
+        for c in &self.clumps {
+            let w = c.angular_velocity();
+            for mem in &c.members {
+                let k = ps.index_of[mem.id.0 as usize] as usize;
+                let r = c.orientation.transform_vector(&mem.offset);
+                ps.shape[k].pos = from_na(&(c.pos + r));
+                ps.motion[k].vel = from_na(&(c.vel + w.cross(&r)));
+                ps.motion[k].angvel = from_na(&w);
+                if let Some(b) = self.list.pos_at_build.get(k) {
+                    let d2 = norm2(sub(ps.shape[k].pos, *b));
+                    m = if d2.is_nan() { f64::INFINITY } else { m.max(d2) };
+                }
+            }
+        }
+        m
+    }
+
+    /// Contact forces, wall forces, gravity and local damping into every load, reduction of
+    /// members' loads to their clumps, then the half kick `h` (0 to evaluate only).
+    fn evaluate_and_kick(&mut self, h: f64) -> Result<(), PhysicsError> {
+        let t = Instant::now();
+        let nmat = self.contacts.materials();
+        let law = self.law;
+        let dt = self.dt;
+        self.touching = dispatch!(
+            law,
+            pair_forces(&mut self.list, &mut self.particles, &self.pair, nmat, dt)
+        );
+        let t = lap(&mut self.counters.contact_time, t);
+        let ok = dispatch!(law, finish_and_kick(self, h));
+        self.reduce_clumps(h);
+        lap(&mut self.counters.integrate_time, t);
+        if ok {
+            Ok(())
+        } else {
+            Err(PhysicsError::NonFinite {
+                step: self.steps,
+                time: self.time,
+            })
+        }
+    }
+
+    fn reduce_clumps(&mut self, h: f64) {
+        let g = to_na(self.params.gravity);
+        let alpha = self.params.local_damping;
+        let ps = &self.particles;
+        for c in &mut self.clumps {
+            let mut f = Vector3::zeros();
+            let mut t = Vector3::zeros();
+            for mem in &c.members {
+                let k = ps.index_of[mem.id.0 as usize] as usize;
+                let l = &ps.load[k];
+                let r = to_na(ps.shape[k].pos) - c.pos;
+                let fm = to_na(l.force);
+                f += fm;
+                t += r.cross(&fm) + to_na(l.torque);
+            }
+            f += g * c.mass + c.ext_force;
+            t += c.ext_torque;
+            if alpha > 0.0 {
+                let w = c.angular_velocity();
+                for k in 0..3 {
+                    f[k] -= alpha * f[k].abs() * c.vel[k].signum() * (c.vel[k] != 0.0) as u8 as f64;
+                    t[k] -= alpha * t[k].abs() * w[k].signum() * (w[k] != 0.0) as u8 as f64;
+                }
+            }
+            c.force = f;
+            c.torque = t;
+            c.kick(h);
+        }
+        if h != 0.0 && !self.clumps.is_empty() {
+            // Members move with their body at the end of the step too (for outputs and energy).
+            let ps = &mut self.particles;
+            for c in &self.clumps {
+                let w = c.angular_velocity();
+                for mem in &c.members {
+                    let k = ps.index_of[mem.id.0 as usize] as usize;
+                    let r = to_na(ps.shape[k].pos) - c.pos;
+                    ps.motion[k].vel = from_na(&(c.vel + w.cross(&r)));
+                    ps.motion[k].angvel = from_na(&w);
+                }
+            }
+        }
+    }
+
+    // ---- inspection -------------------------------------------------------------------------
+
+    /// Time step (s).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// Stability limit the step was checked against (s).
+    pub fn stability_limit(&self) -> f64 {
+        self.stability_limit
+    }
+
+    /// Verlet skin (m).
+    pub fn skin(&self) -> f64 {
+        self.skin
+    }
+
+    /// Simulated time (s).
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Global parameters.
+    pub fn params(&self) -> &DemParams {
+        &self.params
+    }
+
+    /// Changes gravity (m/s²), e.g. to spin the centrifuge up to N g.
+    pub fn set_gravity(&mut self, g: V3) {
+        self.params.gravity = g;
+    }
+
+    /// Changes the local damping coefficient (preparation stages on, production off).
+    pub fn set_local_damping(&mut self, alpha: f64) {
+        self.params.local_damping = alpha.clamp(0.0, 0.99);
+    }
+
+    /// The walls.
+    pub fn walls(&self) -> &[Wall] {
+        &self.walls
+    }
+
+    /// Force the particles exerted on each wall at the last evaluation (N).
+    pub fn wall_reactions(&self) -> &[V3] {
+        &self.wall_reaction
+    }
+
+    /// Touching particle–particle pairs at the last evaluation.
+    pub fn touching_pairs(&self) -> usize {
+        self.touching
+    }
+
+    /// Listed neighbour pairs.
+    pub fn listed_pairs(&self) -> usize {
+        self.list.entries()
+    }
+
+    /// Kinetic energy of everything that moves, translation and rotation (J).
+    pub fn kinetic_energy(&self) -> f64 {
+        self.particles.kinetic_energy_translational()
+            + self.particles.kinetic_energy_rotational()
+            + self.clumps.iter().map(Clump::kinetic_energy).sum::<f64>()
+    }
+
+    /// Gravitational potential energy `−m g·x` of free particles and clumps (J).
+    pub fn potential_energy(&self) -> f64 {
+        let g = self.params.gravity;
+        let ps = &self.particles;
+        let mut e = 0.0;
+        for &k in &ps.index_of {
+            let k = k as usize;
+            e -= ps.mass[k] * dot(g, ps.shape[k].pos);
+        }
+        e - self.clumps.iter().map(|c| c.mass * dot(g, from_na(&c.pos))).sum::<f64>()
+    }
+
+    /// Elastic energy stored in all contacts, particle pairs and walls (J).
+    pub fn elastic_energy(&self) -> f64 {
+        let ps = &self.particles;
+        let nmat = self.contacts.materials();
+        let hertz = self.law.0;
+        let mut e = 0.0;
+        for i in 0..ps.len() {
+            for k in self.list.row_start[i] as usize..self.list.row_start[i + 1] as usize {
+                let (j, d) = self.list.separation(ps, i, k);
+                let (ri, rj) = (ps.shape[i].radius, ps.shape[j].radius);
+                let delta = ri + rj - norm2(d).sqrt();
+                if delta > 0.0 {
+                    let p = &self.pair[ps.material[i].0 as usize * nmat + ps.material[j].0 as usize];
+                    e += elastic_energy(p, hertz, delta, ri * rj / (ri + rj), self.list.hist[k]);
+                }
+            }
+            for (w, wall) in self.walls.iter().enumerate() {
+                let delta = ps.shape[i].radius - wall.distance(ps.shape[i].pos);
+                if delta > 0.0 && ps.motion[i].inv_mass > 0.0 {
+                    let p = &self.pair[ps.material[i].0 as usize * nmat + wall.material.0 as usize];
+                    let hist = self.wall_hist[i * self.walls.len() + w];
+                    e += elastic_energy(p, hertz, delta, ps.shape[i].radius, hist);
+                }
+            }
+        }
+        e
+    }
+
+    /// A hash of every particle's position and velocity (bit patterns, in persistent-id order)
+    /// and every clump's pose and momenta: equal hashes mean bitwise-equal states.
+    pub fn state_hash(&self) -> u64 {
+        let ps = &self.particles;
+        let mut h = xxhash_rust::xxh3::Xxh3::new();
+        for &k in &ps.index_of {
+            let k = k as usize;
+            for v in ps.shape[k].pos.iter().chain(&ps.motion[k].vel).chain(&ps.motion[k].angvel) {
+                h.update(&v.to_bits().to_le_bytes());
+            }
+        }
+        for c in &self.clumps {
+            let q = c.orientation.coords;
+            for v in c.pos.iter().chain(c.vel.iter()).chain(c.ang_mom_body.iter()).chain(q.iter()) {
+                h.update(&v.to_bits().to_le_bytes());
+            }
+        }
+        h.digest()
+    }
+
+    /// Mutable access to a clump (to set its external loads).
+    pub fn clump_mut(&mut self, id: ClumpId) -> &mut Clump {
+        &mut self.clumps[id.0 as usize]
+    }
+
+    /// The members of a clump.
+    pub fn clump_members(&self, id: ClumpId) -> &[Member] {
+        &self.clumps[id.0 as usize].members
+    }
+}
+
+/// Walls, gravity, local damping and the second half kick for every particle (step 4), in the
+/// fixed chunks; returns false when a load or velocity is not finite.
+fn finish_and_kick<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+    w: &mut World,
+    h: f64,
+) -> bool {
+    let nwalls = w.walls.len();
+    let nmat = w.contacts.materials();
+    let walls = &w.walls[..];
+    let table = &w.pair[..];
+    let g = w.params.gravity;
+    let alpha = w.params.local_damping;
+    let dt = w.dt;
+    let ps = &mut w.particles;
+    let hist_chunk = (CHUNK * nwalls).max(1);
+    let mut wall_hist_dummy = Vec::new();
+    let wall_hist: &mut Vec<V3> = if nwalls > 0 {
+        &mut w.wall_hist
+    } else {
+        wall_hist_dummy.resize(ps.len().div_ceil(CHUNK), ZERO);
+        &mut wall_hist_dummy
+    };
+    let partial: Vec<(Vec<V3>, bool)> = ps
+        .shape
+        .par_chunks(CHUNK)
+        .zip(ps.motion.par_chunks_mut(CHUNK))
+        .zip(ps.load.par_chunks_mut(CHUNK))
+        .zip(ps.clump.par_chunks(CHUNK))
+        .zip(ps.material.par_chunks(CHUNK))
+        .zip(ps.mass.par_chunks(CHUNK))
+        .zip(wall_hist.par_chunks_mut(hist_chunk))
+        .map(|((((((shape, motion), load), clump), material), mass), hist)| {
+            let mut reaction = vec![ZERO; nwalls];
+            let mut finite = true;
+            for k in 0..shape.len() {
+                let mut f = load[k].force;
+                let mut t = load[k].torque;
+                if nwalls > 0 {
+                    wall_forces::<HERTZ, RATIO, ROLL>(
+                        walls,
+                        table,
+                        nmat,
+                        material[k],
+                        &shape[k],
+                        &motion[k],
+                        &mut hist[k * nwalls..(k + 1) * nwalls],
+                        dt,
+                        &mut f,
+                        &mut t,
+                        &mut reaction,
+                    );
+                }
+                let mo = &mut motion[k];
+                if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
+                    f = axpy(f, g, mass[k]);
+                    if alpha > 0.0 {
+                        f = local_damping(f, mo.vel, alpha);
+                        t = local_damping(t, mo.angvel, alpha);
+                    }
+                    mo.vel = axpy(mo.vel, f, h * mo.inv_mass);
+                    mo.angvel = axpy(mo.angvel, t, h * mo.inv_inertia);
+                    finite &= (mo.vel[0] + mo.vel[1] + mo.vel[2] + mo.angvel[0] + mo.angvel[1] + mo.angvel[2]).is_finite();
+                }
+                load[k] = Load::new(f, t);
+            }
+            (reaction, finite)
+        })
+        .collect();
+    let mut ok = true;
+    let mut total = vec![ZERO; nwalls];
+    for (r, f) in &partial {
+        ok &= *f;
+        for (a, b) in total.iter_mut().zip(r) {
+            *a = add(*a, *b);
+        }
+    }
+    w.wall_reaction = total;
+    ok
+}
+
+/// PFC's local damping: each component reduced by `α |F_k|` against the velocity component.
+#[inline(always)]
+fn local_damping(f: V3, v: V3, alpha: f64) -> V3 {
+    let mut out = f;
+    for k in 0..3 {
+        let s = if v[k] > 0.0 {
+            1.0
+        } else if v[k] < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
+        out[k] = f[k] - alpha * f[k].abs() * s;
+    }
+    out
+}
