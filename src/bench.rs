@@ -136,7 +136,10 @@ pub fn parse_init_csv(text: &str) -> Result<SettleInit, InitError> {
         });
     }
     let dx = SETTLE_LENGTH / LATTICE_NX as f64;
-    let xmax = spheres.iter().map(|s| s.pos[0] + 0.5 * s.diameter).fold(0.0, f64::max);
+    let xmax = spheres
+        .iter()
+        .map(|s| s.pos[0] + 0.5 * s.diameter)
+        .fold(0.0, f64::max);
     let length = if xmax <= SETTLE_LENGTH {
         SETTLE_LENGTH
     } else {
@@ -152,7 +155,8 @@ pub fn generate_init(n: usize, seed: u64) -> SettleInit {
     let dy = SETTLE_DEPTH / LATTICE_NY as f64;
     let nx = n.div_ceil(LATTICE_NY * LAYERS).max(1);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-    let mut uniform = |a: f64, b: f64| a + (b - a) * ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64);
+    let mut uniform =
+        |a: f64, b: f64| a + (b - a) * ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64);
     let mut spheres = Vec::with_capacity(n);
     'fill: for k in 0.. {
         let z = Z0 + k as f64 * DZ;
@@ -164,7 +168,10 @@ pub fn generate_init(n: usize, seed: u64) -> SettleInit {
                 let x = (i as f64 + 0.5) * dx + uniform(-JITTER, JITTER);
                 let y = (j as f64 + 0.5) * dy + uniform(-JITTER, JITTER);
                 let d = uniform(0.004, 0.006);
-                spheres.push(InitSphere { pos: [x, y, z], diameter: d });
+                spheres.push(InitSphere {
+                    pos: [x, y, z],
+                    diameter: d,
+                });
             }
         }
     }

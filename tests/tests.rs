@@ -1,1 +1,7 @@
+//! The one integration-test binary (one link step on a 2-core machine).
 
+mod cli;
+mod clump;
+mod common;
+mod dem;
+mod layers;

@@ -58,7 +58,8 @@ fn dem(a: DemArgs) -> Result<()> {
     }
     let init = match &a.init {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             parse_init_csv(&text).with_context(|| format!("parsing {}", p.display()))?
         }
         None => {
@@ -108,15 +109,30 @@ fn dem(a: DemArgs) -> Result<()> {
     if a.json {
         println!("{out}");
     } else {
-        println!("DEM settle benchmark: {n} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s", a.steps, a.threads, a.gravity, world.dt());
+        println!(
+            "DEM settle benchmark: {n} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s",
+            a.steps,
+            a.threads,
+            a.gravity,
+            world.dt()
+        );
         println!("  particle-steps/s      {pps:.4e}   ({wall_s:.3} s)");
-        println!("  neighbour / contact / integrate   {:.3} / {:.3} / {:.3} s", c.neighbor_time.as_secs_f64(), c.contact_time.as_secs_f64(), c.integrate_time.as_secs_f64());
+        println!(
+            "  neighbour / contact / integrate   {:.3} / {:.3} / {:.3} s",
+            c.neighbor_time.as_secs_f64(),
+            c.contact_time.as_secs_f64(),
+            c.integrate_time.as_secs_f64()
+        );
         println!("  kinetic energy        {ke:.4e} J (rotational {ke_rot:.4e} J)");
         println!("  contacts per particle {cpp:.4}");
         println!("  neighbour rebuilds    {}", c.neighbor_rebuilds);
         println!("  state hash            {:016x}", world.state_hash());
         if let Some(r) = rss {
-            println!("  peak memory           {:.1} MB ({:.0} B/particle)", r as f64 / 1e6, r as f64 / n as f64);
+            println!(
+                "  peak memory           {:.1} MB ({:.0} B/particle)",
+                r as f64 / 1e6,
+                r as f64 / n as f64
+            );
         }
     }
     Ok(())

@@ -65,7 +65,10 @@ pub struct ContactTable {
 impl ContactTable {
     /// One material (id 0) used by every particle and wall.
     pub fn single(p: ContactProps) -> Self {
-        ContactTable { n: 1, props: vec![p] }
+        ContactTable {
+            n: 1,
+            props: vec![p],
+        }
     }
 
     /// `n` materials, every pair initially with `p`.

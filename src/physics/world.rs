@@ -6,7 +6,7 @@
 //! 1. half kick and drift of every free particle (`v += ½dt F/m`, `x += dt v`), same for each
 //!    clump, whose members are then placed from the pose;
 //! 2. neighbour rebuild when a particle has moved more than half the skin;
-//! 3. particle–particle forces ([`crate::physics::dem::pairs`]);
+//! 3. particle–particle forces (the chunked two-pass kernel of `dem::pairs`);
 //! 4. per particle: wall contacts, gravity, local damping, and the second half kick; members'
 //!    loads are reduced to their clumps, which get their half kick.
 //!
@@ -135,7 +135,11 @@ impl WorldBuilder {
         let nmat = self.contacts.materials();
         for (k, props) in self.contacts.all().iter().enumerate() {
             props
-                .validate(&format!("contact of materials {} and {}", k / nmat, k % nmat))
+                .validate(&format!(
+                    "contact of materials {} and {}",
+                    k / nmat,
+                    k % nmat
+                ))
                 .map_err(PhysicsError::InvalidParameter)?;
         }
         let hertz = matches!(self.contacts.all()[0].law, NormalLaw::HertzMindlin { .. });
@@ -145,24 +149,34 @@ impl WorldBuilder {
             .iter()
             .any(|c| matches!(c.law, NormalLaw::HertzMindlin { .. }) != hertz)
         {
-            return bad("every material pair must use the same normal law (linear or Hertz–Mindlin)".into());
+            return bad(
+                "every material pair must use the same normal law (linear or Hertz–Mindlin)".into(),
+            );
         }
         if !p.gravity.iter().all(|g| g.is_finite()) {
             return bad(format!("gravity must be finite, got {:?}", p.gravity));
         }
         if !(0.0..1.0).contains(&p.local_damping) {
-            return bad(format!("local damping must be in [0, 1), got {}", p.local_damping));
+            return bad(format!(
+                "local damping must be in [0, 1), got {}",
+                p.local_damping
+            ));
         }
         let len = p.domain.len();
         if !len.iter().all(|l| l.is_finite() && *l > 0.0) {
-            return bad(format!("domain must have hi > lo on every axis, got {:?} to {:?}", p.domain.lo, p.domain.hi));
+            return bad(format!(
+                "domain must have hi > lo on every axis, got {:?} to {:?}",
+                p.domain.lo, p.domain.hi
+            ));
         }
         let total = self.spheres.len() + self.clumps.iter().map(|c| c.spheres.len()).sum::<usize>();
         if total == 0 {
             return bad("a world needs at least one particle".into());
         }
         if total > MAX_PARTICLES {
-            return bad(format!("{total} particles exceed the maximum of {MAX_PARTICLES}"));
+            return bad(format!(
+                "{total} particles exceed the maximum of {MAX_PARTICLES}"
+            ));
         }
         let check_mat = |m: MaterialId, what: &str| {
             if (m.0 as usize) < nmat {
@@ -175,17 +189,31 @@ impl WorldBuilder {
             }
         };
         for (k, s) in self.spheres.iter().enumerate() {
-            if !(s.radius.is_finite() && s.radius > 0.0 && s.density.is_finite() && s.density > 0.0) {
-                return bad(format!("sphere {k}: radius and density must be positive, got {} m and {} kg/m³", s.radius, s.density));
+            if !(s.radius.is_finite() && s.radius > 0.0 && s.density.is_finite() && s.density > 0.0)
+            {
+                return bad(format!(
+                    "sphere {k}: radius and density must be positive, got {} m and {} kg/m³",
+                    s.radius, s.density
+                ));
             }
-            if !s.pos.iter().chain(&s.vel).chain(&s.angvel).all(|v| v.is_finite()) {
-                return bad(format!("sphere {k}: position and velocities must be finite"));
+            if !s
+                .pos
+                .iter()
+                .chain(&s.vel)
+                .chain(&s.angvel)
+                .all(|v| v.is_finite())
+            {
+                return bad(format!(
+                    "sphere {k}: position and velocities must be finite"
+                ));
             }
             check_mat(s.material, &format!("sphere {k}"))?;
         }
         for (k, w) in self.walls.iter().enumerate() {
             if !(w.normal.iter().all(|v| v.is_finite()) && (norm2(w.normal) - 1.0).abs() < 1e-9) {
-                return bad(format!("wall {k}: the normal must be a finite non-zero vector"));
+                return bad(format!(
+                    "wall {k}: the normal must be a finite non-zero vector"
+                ));
             }
             check_mat(w.material, &format!("wall {k}"))?;
         }
@@ -201,14 +229,29 @@ impl WorldBuilder {
             } else {
                 mobile += 1;
                 min_mass = min_mass.min(m);
-                (1.0 / m, if s.rotation_locked { 0.0 } else { 1.0 / inertia }, m)
+                (
+                    1.0 / m,
+                    if s.rotation_locked {
+                        0.0
+                    } else {
+                        1.0 / inertia
+                    },
+                    m,
+                )
             };
             ps.push(
-                Shape { pos: s.pos, radius: s.radius },
+                Shape {
+                    pos: s.pos,
+                    radius: s.radius,
+                },
                 Motion {
                     vel: if s.frozen { ZERO } else { s.vel },
                     inv_mass: inv_m,
-                    angvel: if s.frozen || s.rotation_locked { ZERO } else { s.angvel },
+                    angvel: if s.frozen || s.rotation_locked {
+                        ZERO
+                    } else {
+                        s.angvel
+                    },
                     inv_inertia: inv_i,
                 },
                 mass,
@@ -218,8 +261,10 @@ impl WorldBuilder {
         }
         let mut clumps = Vec::with_capacity(self.clumps.len());
         for (c, spec) in self.clumps.iter().enumerate() {
-            if spec.spheres.is_empty() || !(spec.density > 0.0) {
-                return bad(format!("clump {c}: needs at least one member and a positive density"));
+            if spec.spheres.is_empty() || spec.density.is_nan() || spec.density <= 0.0 {
+                return bad(format!(
+                    "clump {c}: needs at least one member and a positive density"
+                ));
             }
             check_mat(spec.material, &format!("clump {c}"))?;
             let mut body = Clump::from_spheres(&spec.spheres, spec.density);
@@ -231,7 +276,10 @@ impl WorldBuilder {
             for (m, s) in body.members.iter_mut().zip(&spec.spheres) {
                 let r = s.pos - body.pos;
                 m.id = ps.push(
-                    Shape { pos: from_na(&s.pos), radius: s.radius },
+                    Shape {
+                        pos: from_na(&s.pos),
+                        radius: s.radius,
+                    },
                     Motion {
                         vel: from_na(&(body.vel + w.cross(&r))),
                         inv_mass: 1.0 / body.mass,
@@ -249,7 +297,11 @@ impl WorldBuilder {
             min_mass = 1.0; // nothing moves; any step is stable
         }
 
-        let min_radius = ps.shape.iter().map(|s| s.radius).fold(f64::INFINITY, f64::min);
+        let min_radius = ps
+            .shape
+            .iter()
+            .map(|s| s.radius)
+            .fold(f64::INFINITY, f64::min);
         let max_radius = ps.shape.iter().map(|s| s.radius).fold(0.0, f64::max);
         let skin = p.skin.unwrap_or(0.2 * min_radius);
         if !(skin.is_finite() && skin > 0.0) {
@@ -323,8 +375,16 @@ pub fn stability_limit(
     min_radius: f64,
     pairs_of_mobile: bool,
 ) -> (f64, String) {
-    let m_eff = if pairs_of_mobile { 0.5 * min_mass } else { min_mass };
-    let r_eff = if pairs_of_mobile { 0.5 * min_radius } else { min_radius };
+    let m_eff = if pairs_of_mobile {
+        0.5 * min_mass
+    } else {
+        min_mass
+    };
+    let r_eff = if pairs_of_mobile {
+        0.5 * min_radius
+    } else {
+        min_radius
+    };
     let mut best = (f64::INFINITY, String::new());
     for q in pair {
         let k = if hertz {
@@ -418,7 +478,11 @@ impl World {
                         shape[k].pos = axpy(shape[k].pos, mo.vel, dt);
                         let d2 = norm2(sub(shape[k].pos, built[k]));
                         // NaN compares false: turn it into +∞ so the check below sees it
-                        m = if d2 > m || d2.is_nan() { if d2.is_nan() { f64::INFINITY } else { d2 } } else { m };
+                        m = if d2 > m || d2.is_nan() {
+                            if d2.is_nan() { f64::INFINITY } else { d2 }
+                        } else {
+                            m
+                        };
                     }
                     load[k] = Load::default();
                 }
@@ -431,7 +495,7 @@ impl World {
         }
         max_d2 = max_d2.max(self.place_members());
         let t = lap(&mut self.counters.integrate_time, t);
-        if !(max_d2 < f64::INFINITY) {
+        if max_d2.is_nan() || max_d2 == f64::INFINITY {
             return Err(PhysicsError::NonFinite {
                 step: self.steps,
                 time: self.time,
@@ -487,7 +551,11 @@ impl World {
                 ps.motion[k].angvel = from_na(&w);
                 if let Some(b) = self.list.pos_at_build.get(k) {
                     let d2 = norm2(sub(ps.shape[k].pos, *b));
-                    m = if d2.is_nan() { f64::INFINITY } else { m.max(d2) };
+                    m = if d2.is_nan() {
+                        f64::INFINITY
+                    } else {
+                        m.max(d2)
+                    };
                 }
             }
         }
@@ -640,7 +708,11 @@ impl World {
             let k = k as usize;
             e -= ps.mass[k] * dot(g, ps.shape[k].pos);
         }
-        e - self.clumps.iter().map(|c| c.mass * dot(g, from_na(&c.pos))).sum::<f64>()
+        e - self
+            .clumps
+            .iter()
+            .map(|c| c.mass * dot(g, from_na(&c.pos)))
+            .sum::<f64>()
     }
 
     /// Elastic energy stored in all contacts, particle pairs and walls (J).
@@ -655,7 +727,8 @@ impl World {
                 let (ri, rj) = (ps.shape[i].radius, ps.shape[j].radius);
                 let delta = ri + rj - norm2(d).sqrt();
                 if delta > 0.0 {
-                    let p = &self.pair[ps.material[i].0 as usize * nmat + ps.material[j].0 as usize];
+                    let p =
+                        &self.pair[ps.material[i].0 as usize * nmat + ps.material[j].0 as usize];
                     e += elastic_energy(p, hertz, delta, ri * rj / (ri + rj), self.list.hist[k]);
                 }
             }
@@ -678,13 +751,24 @@ impl World {
         let mut h = xxhash_rust::xxh3::Xxh3::new();
         for &k in &ps.index_of {
             let k = k as usize;
-            for v in ps.shape[k].pos.iter().chain(&ps.motion[k].vel).chain(&ps.motion[k].angvel) {
+            for v in ps.shape[k]
+                .pos
+                .iter()
+                .chain(&ps.motion[k].vel)
+                .chain(&ps.motion[k].angvel)
+            {
                 h.update(&v.to_bits().to_le_bytes());
             }
         }
         for c in &self.clumps {
             let q = c.orientation.coords;
-            for v in c.pos.iter().chain(c.vel.iter()).chain(c.ang_mom_body.iter()).chain(q.iter()) {
+            for v in c
+                .pos
+                .iter()
+                .chain(c.vel.iter())
+                .chain(c.ang_mom_body.iter())
+                .chain(q.iter())
+            {
                 h.update(&v.to_bits().to_le_bytes());
             }
         }
@@ -733,42 +817,50 @@ fn finish_and_kick<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
         .zip(ps.material.par_chunks(CHUNK))
         .zip(ps.mass.par_chunks(CHUNK))
         .zip(wall_hist.par_chunks_mut(hist_chunk))
-        .map(|((((((shape, motion), load), clump), material), mass), hist)| {
-            let mut reaction = vec![ZERO; nwalls];
-            let mut finite = true;
-            for k in 0..shape.len() {
-                let mut f = load[k].force;
-                let mut t = load[k].torque;
-                if nwalls > 0 {
-                    wall_forces::<HERTZ, RATIO, ROLL>(
-                        walls,
-                        table,
-                        nmat,
-                        material[k],
-                        &shape[k],
-                        &motion[k],
-                        &mut hist[k * nwalls..(k + 1) * nwalls],
-                        dt,
-                        &mut f,
-                        &mut t,
-                        &mut reaction,
-                    );
-                }
-                let mo = &mut motion[k];
-                if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
-                    f = axpy(f, g, mass[k]);
-                    if alpha > 0.0 {
-                        f = local_damping(f, mo.vel, alpha);
-                        t = local_damping(t, mo.angvel, alpha);
+        .map(
+            |((((((shape, motion), load), clump), material), mass), hist)| {
+                let mut reaction = vec![ZERO; nwalls];
+                let mut finite = true;
+                for k in 0..shape.len() {
+                    let mut f = load[k].force;
+                    let mut t = load[k].torque;
+                    if nwalls > 0 {
+                        wall_forces::<HERTZ, RATIO, ROLL>(
+                            walls,
+                            table,
+                            nmat,
+                            material[k],
+                            &shape[k],
+                            &motion[k],
+                            &mut hist[k * nwalls..(k + 1) * nwalls],
+                            dt,
+                            &mut f,
+                            &mut t,
+                            &mut reaction,
+                        );
                     }
-                    mo.vel = axpy(mo.vel, f, h * mo.inv_mass);
-                    mo.angvel = axpy(mo.angvel, t, h * mo.inv_inertia);
-                    finite &= (mo.vel[0] + mo.vel[1] + mo.vel[2] + mo.angvel[0] + mo.angvel[1] + mo.angvel[2]).is_finite();
+                    let mo = &mut motion[k];
+                    if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
+                        f = axpy(f, g, mass[k]);
+                        if alpha > 0.0 {
+                            f = local_damping(f, mo.vel, alpha);
+                            t = local_damping(t, mo.angvel, alpha);
+                        }
+                        mo.vel = axpy(mo.vel, f, h * mo.inv_mass);
+                        mo.angvel = axpy(mo.angvel, t, h * mo.inv_inertia);
+                        finite &= (mo.vel[0]
+                            + mo.vel[1]
+                            + mo.vel[2]
+                            + mo.angvel[0]
+                            + mo.angvel[1]
+                            + mo.angvel[2])
+                            .is_finite();
+                    }
+                    load[k] = Load::new(f, t);
                 }
-                load[k] = Load::new(f, t);
-            }
-            (reaction, finite)
-        })
+                (reaction, finite)
+            },
+        )
         .collect();
     let mut ok = true;
     let mut total = vec![ZERO; nwalls];

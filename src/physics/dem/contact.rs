@@ -46,7 +46,10 @@ impl NormalLaw {
         let young_eff = 1.0 / ((1.0 - nu1 * nu1) / e1 + (1.0 - nu2 * nu2) / e2);
         let shear_eff =
             1.0 / (2.0 * (2.0 - nu1) * (1.0 + nu1) / e1 + 2.0 * (2.0 - nu2) * (1.0 + nu2) / e2);
-        NormalLaw::HertzMindlin { young_eff, shear_eff }
+        NormalLaw::HertzMindlin {
+            young_eff,
+            shear_eff,
+        }
     }
 
     fn is_hertz(&self) -> bool {
@@ -119,14 +122,18 @@ impl ContactProps {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(format!("{what}: {name} must be positive and finite, got {v}"))
+                Err(format!(
+                    "{what}: {name} must be positive and finite, got {v}"
+                ))
             }
         };
         let nonneg = |v: f64, name: &str| {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(format!("{what}: {name} must be non-negative and finite, got {v}"))
+                Err(format!(
+                    "{what}: {name} must be non-negative and finite, got {v}"
+                ))
             }
         };
         match self.law {
@@ -134,7 +141,10 @@ impl ContactProps {
                 pos(kn, "normal stiffness kn")?;
                 nonneg(kt, "tangential stiffness kt")?;
             }
-            NormalLaw::HertzMindlin { young_eff, shear_eff } => {
+            NormalLaw::HertzMindlin {
+                young_eff,
+                shear_eff,
+            } => {
                 pos(young_eff, "effective Young's modulus")?;
                 pos(shear_eff, "effective shear modulus")?;
             }
@@ -148,7 +158,10 @@ impl ContactProps {
                 }
             }
             Damping::Ratio { normal, tangential } => {
-                for (v, name) in [(normal, "normal damping ratio"), (tangential, "tangential damping ratio")] {
+                for (v, name) in [
+                    (normal, "normal damping ratio"),
+                    (tangential, "tangential damping ratio"),
+                ] {
                     if !(0.0..1.0).contains(&v) {
                         return Err(format!("{what}: {name} must be in [0, 1), got {v}"));
                     }
@@ -223,7 +236,10 @@ impl PairParams {
     pub fn from_props(p: &ContactProps) -> Self {
         let (kn, kt) = match p.law {
             NormalLaw::Linear { kn, kt } => (kn, kt),
-            NormalLaw::HertzMindlin { young_eff, shear_eff } => (2.0 * young_eff, 8.0 * shear_eff),
+            NormalLaw::HertzMindlin {
+                young_eff,
+                shear_eff,
+            } => (2.0 * young_eff, 8.0 * shear_eff),
         };
         let (cn_abs, ct_abs, cn_ratio, ct_ratio) = match p.damping {
             Damping::Absolute { normal, tangential } => (normal, tangential, 0.0, 0.0),
@@ -299,7 +315,10 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
         (p.kn, p.kt, p.kn * delta)
     };
     let (cn, ct) = if RATIO {
-        (p.cn_abs + p.cn_ratio * (m_eff * kn).sqrt(), p.ct_abs + p.ct_ratio * (m_eff * kt).sqrt())
+        (
+            p.cn_abs + p.cn_ratio * (m_eff * kn).sqrt(),
+            p.ct_abs + p.ct_ratio * (m_eff * kt).sqrt(),
+        )
     } else {
         (p.cn_abs, p.ct_abs)
     };
@@ -329,7 +348,11 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
         let wt = axpy(w_rel, n, -dot(w_rel, n));
         let w2 = norm2(wt);
         let m = p.mu_roll * r_eff * fn_mag;
-        if w2 > 0.0 { scale(wt, -m / w2.sqrt()) } else { ZERO }
+        if w2 > 0.0 {
+            scale(wt, -m / w2.sqrt())
+        } else {
+            ZERO
+        }
     } else {
         ZERO
     };

@@ -13,7 +13,7 @@
 
 use rayon::prelude::*;
 
-use crate::physics::dem::particles::{NO_CLUMP, ParticleSet};
+use crate::physics::dem::particles::{NO_CLUMP, ParticleSet, Shape};
 use crate::physics::math::{V3, ZERO, add, norm2, scale, sub};
 use crate::physics::params::Domain;
 
@@ -40,19 +40,44 @@ pub(crate) struct CellGrid {
 }
 
 impl CellGrid {
-    pub(crate) fn new(domain: &Domain, cutoff: f64) -> Self {
-        let len = domain.len();
+    /// A grid of cells at least `cutoff` wide over the domain's periodic axes and over the
+    /// particles' bounding box on the others (so that a few particles in a large box do not pay
+    /// for empty cells), with at most about 4 cells per particle.
+    pub(crate) fn new(domain: &Domain, cutoff: f64, shapes: &[Shape]) -> Self {
+        let mut lo = domain.lo;
+        let mut len = domain.len();
+        for a in 0..3 {
+            if !domain.periodic[a] {
+                let (mn, mx) = shapes
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(mn, mx), s| {
+                        (mn.min(s.pos[a]), mx.max(s.pos[a]))
+                    });
+                lo[a] = mn;
+                len[a] = (mx - mn).max(cutoff);
+            }
+        }
+        let mut cell = cutoff;
+        let max_cells = (4 * shapes.len()).max(64) as f64;
+        let count = |c: f64| {
+            (0..3)
+                .map(|a| (len[a] / c).floor().max(1.0))
+                .product::<f64>()
+        };
+        while count(cell) > max_cells {
+            cell *= 1.25;
+        }
         let mut dims = [1usize; 3];
         let mut inv_cell = [0.0; 3];
         for a in 0..3 {
-            dims[a] = ((len[a] / cutoff).floor() as usize).clamp(1, 1 << 20);
+            dims[a] = ((len[a] / cell).floor() as usize).max(1);
             inv_cell[a] = dims[a] as f64 / len[a];
         }
         let mut order = [0usize, 1, 2];
         // Longest axis slowest: a particle's neighbours then lie within about one slab of it.
         order.sort_by(|&a, &b| len[b].total_cmp(&len[a]).then(a.cmp(&b)));
         CellGrid {
-            lo: domain.lo,
+            lo,
             inv_cell,
             dims,
             periodic: domain.periodic,
@@ -222,8 +247,12 @@ impl NeighborList {
 
         // Counting sort into cell order (stable: ties keep their current order).
         let cutoff = 2.0 * max_radius + skin;
-        let grid = CellGrid::new(domain, cutoff);
-        let cells: Vec<u32> = ps.shape.par_iter().map(|s| grid.cell_of(s.pos) as u32).collect();
+        let grid = CellGrid::new(domain, cutoff, &ps.shape);
+        let cells: Vec<u32> = ps
+            .shape
+            .par_iter()
+            .map(|s| grid.cell_of(s.pos) as u32)
+            .collect();
         let mut start = vec![0u32; grid.cell_count() + 1];
         for &c in &cells {
             start[c as usize + 1] += 1;
@@ -240,10 +269,12 @@ impl NeighborList {
         ps.permute(&order);
         if nwalls > 0 {
             let mut wh = vec![ZERO; n * nwalls];
-            wh.par_chunks_mut(nwalls).zip(order.par_iter()).for_each(|(dst, &o)| {
-                let o = o as usize;
-                dst.copy_from_slice(&wall_hist[o * nwalls..(o + 1) * nwalls]);
-            });
+            wh.par_chunks_mut(nwalls)
+                .zip(order.par_iter())
+                .for_each(|(dst, &o)| {
+                    let o = o as usize;
+                    dst.copy_from_slice(&wall_hist[o * nwalls..(o + 1) * nwalls]);
+                });
             *wall_hist = wh;
         }
 
@@ -346,7 +377,8 @@ impl NeighborList {
             .collect();
         self.hist.clear();
         self.hist.reserve(total as usize);
-        self.chunks.resize_with(per_chunk.len(), ChunkContacts::default);
+        self.chunks
+            .resize_with(per_chunk.len(), ChunkContacts::default);
         self.chunks.truncate(per_chunk.len());
         for (cc, (h, t, r)) in self.chunks.iter_mut().zip(per_chunk) {
             self.hist.extend_from_slice(&h);
@@ -404,7 +436,10 @@ impl NeighborList {
     #[inline(always)]
     pub(crate) fn partner_of(&self, k: usize) -> (usize, V3) {
         let p = self.partner[k];
-        ((p & INDEX_MASK) as usize, self.shifts[(p >> INDEX_BITS) as usize])
+        (
+            (p & INDEX_MASK) as usize,
+            self.shifts[(p >> INDEX_BITS) as usize],
+        )
     }
 
     /// Vector from particle `i` to its partner in entry `k` (m).
@@ -426,7 +461,8 @@ impl HistoryById {
         if lo as usize + 1 >= self.start.len() {
             return ZERO;
         }
-        let row = &self.entries[self.start[lo as usize] as usize..self.start[lo as usize + 1] as usize];
+        let row =
+            &self.entries[self.start[lo as usize] as usize..self.start[lo as usize + 1] as usize];
         for &(other, h) in row {
             if other == hi {
                 return scale(h, sign);

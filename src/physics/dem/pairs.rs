@@ -18,7 +18,9 @@
 use rayon::prelude::*;
 
 use crate::physics::dem::contact::{PairParams, contact_force, relative_velocity};
-use crate::physics::dem::neighbor_grid::{CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill};
+use crate::physics::dem::neighbor_grid::{
+    CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill,
+};
 use crate::physics::dem::particles::{Load, ParticleSet};
 use crate::physics::math::{V3, ZERO, add, axpy, norm2, scale, sub};
 
@@ -77,7 +79,11 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
             } = cc;
             let [e0, e1] = entry;
             let [r0, r1] = row;
-            let (old_e, new_e, new_r) = if nxt == 1 { (&*e0, e1, r1) } else { (&*e1, e0, r0) };
+            let (old_e, new_e, new_r) = if nxt == 1 {
+                (&*e0, e1, r1)
+            } else {
+                (&*e1, e0, r0)
+            };
             let old_e = &old_e[..count[*cur]];
             if new_e.len() < ne {
                 new_e.resize(ne, 0);
@@ -126,15 +132,24 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                 let delta = si.radius + sj.radius - dist;
                 let mi = motion[i];
                 let mj = motion[j];
-                let v_rel =
-                    relative_velocity(mi.vel, mi.angvel, si.radius, mj.vel, mj.angvel, sj.radius, nrm);
+                let v_rel = relative_velocity(
+                    mi.vel, mi.angvel, si.radius, mj.vel, mj.angvel, sj.radius, nrm,
+                );
                 let r_eff = if HERTZ || ROLL {
                     si.radius * sj.radius / (si.radius + sj.radius)
                 } else {
                     0.0
                 };
-                let m_eff = if RATIO { 1.0 / (mi.inv_mass + mj.inv_mass) } else { 0.0 };
-                let w_rel = if ROLL { sub(mi.angvel, mj.angvel) } else { ZERO };
+                let m_eff = if RATIO {
+                    1.0 / (mi.inv_mass + mj.inv_mass)
+                } else {
+                    0.0
+                };
+                let w_rel = if ROLL {
+                    sub(mi.angvel, mj.angvel)
+                } else {
+                    ZERO
+                };
                 let pp = &table[material[i].0 as usize * nmat + material[j].0 as usize];
                 let out = contact_force::<HERTZ, RATIO, ROLL>(
                     pp,

@@ -66,7 +66,10 @@ pub(crate) fn wall_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         }
         // From the particle towards the wall.
         let n = scale(wall.normal, -1.0);
-        let v_rel = sub(sub(wall.velocity, m.vel), cross(scale(m.angvel, s.radius), n));
+        let v_rel = sub(
+            sub(wall.velocity, m.vel),
+            cross(scale(m.angvel, s.radius), n),
+        );
         let pp = &table[material.0 as usize * nmat + wall.material.0 as usize];
         let out = contact_force::<HERTZ, RATIO, ROLL>(
             pp,

@@ -1,0 +1,96 @@
+//! The command line contract of DESIGN §3.1 (`levee bench dem`).
+
+use std::process::Command;
+
+fn levee(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(args)
+        .output()
+        .expect("runs levee")
+}
+
+/// `levee bench dem --json` prints one JSON line with the documented fields, and its state hash
+/// is the same at 1 and 2 threads.
+#[test]
+fn bench_dem_json_has_the_documented_fields() {
+    let run = |threads: &str| {
+        let out = levee(&[
+            "bench",
+            "dem",
+            "--particles",
+            "1500",
+            "--steps",
+            "60",
+            "--threads",
+            threads,
+            "--json",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert_eq!(text.lines().count(), 1, "one line: {text}");
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()
+    };
+    let v = run("1");
+    for key in [
+        "particles",
+        "steps",
+        "threads",
+        "wall_s",
+        "particle_steps_per_s",
+        "state_hash",
+        "kinetic_energy_j",
+        "contacts_per_particle",
+        "neighbor_rebuilds",
+        "neighbor_s",
+        "contact_s",
+        "integrate_s",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key} in {v}");
+    }
+    assert_eq!(v["particles"], 1500);
+    assert_eq!(v["steps"], 60);
+    assert!(v["particle_steps_per_s"].as_f64().unwrap() > 0.0);
+    // released at rest: after 60 steps of free fall at 9.81 m/s² every particle moves at
+    // g t = 0.02354 m/s (none has landed yet), so KE = ½ M (g t)²
+    let init = levee::bench::generate_init(1500, 20_240_611);
+    let m_total: f64 = init
+        .spheres
+        .iter()
+        .map(|s| 2650.0 * std::f64::consts::PI / 6.0 * s.diameter.powi(3))
+        .sum();
+    let expected = 0.5 * m_total * (9.81f64 * 60.0 * 2e-5).powi(2);
+    let ke = v["kinetic_energy_j"].as_f64().unwrap();
+    assert!(
+        (ke - expected).abs() < 1e-9 * expected,
+        "kinetic energy {ke}, free fall {expected}"
+    );
+    assert_eq!(v["state_hash"], run("2")["state_hash"]);
+}
+
+/// A malformed initial state is refused with the line and the reason.
+#[test]
+fn bench_dem_rejects_a_bad_init_file() {
+    let dir = std::env::temp_dir().join(format!("levee-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("bad.csv");
+    std::fs::write(
+        &f,
+        "id,x,y,z,d\n1,0.1,0.02,0.01,0.005\n2,0.2,zero,0.01,0.005\n",
+    )
+    .unwrap();
+    let out = levee(&[
+        "bench",
+        "dem",
+        "--init",
+        f.to_str().unwrap(),
+        "--steps",
+        "1",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 3") && err.contains("field y"), "{err}");
+}

@@ -1,0 +1,57 @@
+//! Helpers shared by the tests.
+
+use levee::physics::dem::contact::ContactProps;
+use levee::physics::params::{ContactTable, DemParams, Domain};
+use levee::physics::world::{SphereSpec, World, WorldBuilder};
+
+/// Density of quartz grains (kg/m³).
+pub const RHO: f64 = 2650.0;
+
+pub fn mass(r: f64) -> f64 {
+    RHO * 4.0 / 3.0 * std::f64::consts::PI * r.powi(3)
+}
+
+/// Parameters for an open box `[-l, l]³`, no periodic axes.
+pub fn params(dt: Option<f64>, gravity: [f64; 3], l: f64) -> DemParams {
+    DemParams {
+        dt,
+        gravity,
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [-l; 3],
+            hi: [l; 3],
+            periodic: [false; 3],
+        },
+    }
+}
+
+/// A world of the given spheres and walls with one contact material.
+pub fn world(
+    p: DemParams,
+    c: ContactProps,
+    spheres: &[SphereSpec],
+    walls: &[levee::physics::dem::walls::Wall],
+) -> World {
+    let mut b = WorldBuilder::new(p, ContactTable::single(c));
+    for s in spheres {
+        b.add_sphere(*s);
+    }
+    for w in walls {
+        b.add_wall(*w);
+    }
+    b.build().expect("valid world")
+}
+
+/// Runs `f` in a pool of `threads` threads.
+pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+pub fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs()
+}

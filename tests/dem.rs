@@ -1,0 +1,546 @@
+//! DEM engine verification (DESIGN §5). Each test names its reference and asserts numbers with a
+//! stated tolerance.
+
+use levee::bench::{generate_init, settle_world};
+use levee::physics::PhysicsError;
+use levee::physics::dem::contact::{
+    ContactProps, Damping, NormalLaw, damping_ratio_for_restitution, restitution_linear,
+};
+use levee::physics::dem::particles::{MaterialId, ParticleId};
+use levee::physics::dem::walls::Wall;
+use levee::physics::params::{ContactTable, DemParams, Domain};
+use levee::physics::world::{SphereSpec, World, WorldBuilder};
+use rand_core::{Rng, SeedableRng};
+
+use crate::common::{RHO, mass, params, rel, with_threads, world};
+
+const R: f64 = 2.5e-3;
+
+/// Head-on collision of two equal spheres at ±v0 with no gravity; returns the restitution
+/// measured from the separation velocity once the contact has ended.
+fn binary_collision(c: ContactProps, dt: Option<f64>) -> (f64, World) {
+    let v0 = 0.1;
+    let mut a = SphereSpec::new([-R - 1e-5, 0.0, 0.0], R, RHO);
+    a.vel = [v0, 0.0, 0.0];
+    let mut b = SphereSpec::new([R + 1e-5, 0.0, 0.0], R, RHO);
+    b.vel = [-v0, 0.0, 0.0];
+    let mut w = world(params(dt, [0.0; 3], 0.05), c, &[a, b], &[]);
+    // run until well after the contact ends
+    while w.time() < 1e-3 {
+        w.step().unwrap();
+    }
+    let va = w.particles.velocity(ParticleId(0))[0];
+    let vb = w.particles.velocity(ParticleId(1))[0];
+    ((vb - va) / (2.0 * v0), w)
+}
+
+/// Linear spring-dashpot with constant damping (the benchmark's 1.2689553 N·s/m for 5 mm
+/// spheres): the rebound must match the Schwager & Pöschel (2007) closed form for the damping
+/// ratio ζ = c / (2√(m* k)) with the no-tension cut-off, within 1 %.
+#[test]
+fn restitution_of_binary_collision_matches_analytic_value() {
+    let c = 1.268_955_3;
+    let props = ContactProps::linear(
+        1e5,
+        1e5,
+        0.0,
+        Damping::Absolute {
+            normal: c,
+            tangential: 0.0,
+        },
+    );
+    let m_eff = 0.5 * mass(R);
+    let zeta = c / (2.0 * (m_eff * 1e5).sqrt());
+    let expected = restitution_linear(zeta);
+    // without the cut-off the textbook value exp(−πζ/√(1−ζ²)) is 0.5 for these numbers
+    let textbook = (-std::f64::consts::PI * zeta / (1.0 - zeta * zeta).sqrt()).exp();
+    assert!(
+        (textbook - 0.5).abs() < 1e-3,
+        "textbook restitution {textbook}"
+    );
+    assert!(expected > textbook, "the cut-off makes the rebound larger");
+    let (e, _) = binary_collision(props, Some(2e-7));
+    assert!(
+        rel(e, expected) < 0.01,
+        "restitution {e}, analytic {expected}"
+    );
+
+    // Asking for e = 0.5 directly gives 0.5 (the damping ratio is inverted for the cut-off).
+    let props = ContactProps::linear(1e5, 1e5, 0.0, Damping::Restitution(0.5));
+    let (e, _) = binary_collision(props, Some(2e-7));
+    assert!(rel(e, 0.5) < 0.01, "restitution {e}, asked for 0.5");
+    assert!(rel(restitution_linear(damping_ratio_for_restitution(0.3)), 0.3) < 1e-10);
+}
+
+/// Elastic Hertz collision: contact duration `t_c = 2.868 (m*² / (R* E*² v))^{1/5}` (Johnson,
+/// *Contact Mechanics*, §11.4; v the approach speed) within 1 %, rebound speed within 0.1 %.
+#[test]
+fn hertz_collision_duration_matches_johnson() {
+    let law = NormalLaw::hertz_mindlin(5e7, 0.3, 5e7, 0.3);
+    let props = ContactProps {
+        law,
+        damping: Damping::Ratio {
+            normal: 0.0,
+            tangential: 0.0,
+        },
+        friction: 0.0,
+        rolling_friction: 0.0,
+    };
+    let v0 = 0.1;
+    let mut a = SphereSpec::new([-R, 0.0, 0.0], R, RHO);
+    a.vel = [v0, 0.0, 0.0];
+    let mut b = SphereSpec::new([R, 0.0, 0.0], R, RHO);
+    b.vel = [-v0, 0.0, 0.0];
+    let mut w = world(params(Some(5e-8), [0.0; 3], 0.05), props, &[a, b], &[]);
+    let (mut start, mut end) = (None, None);
+    while end.is_none() {
+        w.step().unwrap();
+        let t = w.touching_pairs();
+        if t == 1 && start.is_none() {
+            start = Some(w.time());
+        }
+        if t == 0 && start.is_some() {
+            end = Some(w.time());
+        }
+    }
+    let tc = end.unwrap() - start.unwrap();
+    let NormalLaw::HertzMindlin { young_eff, .. } = law else {
+        unreachable!()
+    };
+    let m_eff = 0.5 * mass(R);
+    let r_eff = 0.5 * R;
+    let expected = 2.868 * (m_eff * m_eff / (r_eff * young_eff * young_eff * 2.0 * v0)).powf(0.2);
+    assert!(
+        rel(tc, expected) < 0.01,
+        "contact time {tc:.4e} s, Johnson {expected:.4e} s"
+    );
+    let vb = w.particles.velocity(ParticleId(1))[0];
+    assert!(rel(vb, v0) < 1e-3, "rebound {vb} m/s");
+}
+
+/// A sphere against a wall with restitution 0.5 rebounds at half its speed (the wall is a
+/// partner of infinite mass: m* = m), within 1 %.
+#[test]
+fn wall_restitution() {
+    let props = ContactProps::linear(1e5, 1e5, 0.0, Damping::Restitution(0.5));
+    let mut s = SphereSpec::new([0.0, 0.0, R + 1e-5], R, RHO);
+    s.vel = [0.0, 0.0, -0.2];
+    let floor = Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0));
+    let mut w = world(params(Some(2e-7), [0.0; 3], 0.05), props, &[s], &[floor]);
+    while w.time() < 1e-3 {
+        w.step().unwrap();
+    }
+    let vz = w.particles.velocity(ParticleId(0))[2];
+    assert!(rel(vz, 0.1) < 0.01, "rebound {vz} m/s, expected 0.1");
+}
+
+/// A sphere resting on a floor under gravity tilted by θ (an incline). Returns the velocity
+/// along the slope at times t1 and t2 and the displacement along it at t2.
+fn incline(tan_theta: f64, rotation_locked: bool, mu: f64, mu_roll: f64) -> (f64, f64, f64, f64) {
+    let g = 9.81;
+    let th = tan_theta.atan();
+    let gravity = [g * th.sin(), 0.0, -g * th.cos()];
+    let kn = 1e5;
+    let mut props = ContactProps::linear(
+        kn,
+        kn,
+        mu,
+        Damping::Ratio {
+            normal: 0.3,
+            tangential: 0.3,
+        },
+    );
+    props.rolling_friction = mu_roll;
+    let m = mass(R);
+    // start at the static overlap so the normal force needs no settling
+    let z0 = R - m * g * th.cos() / kn;
+    let mut s = SphereSpec::new([0.0, 0.0, z0], R, RHO);
+    s.rotation_locked = rotation_locked;
+    let floor = Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0));
+    let mut w = world(params(None, gravity, 1.0), props, &[s], &[floor]);
+    let (t1, t2) = (0.05, 0.15);
+    while w.time() < t1 {
+        w.step().unwrap();
+    }
+    let t1 = w.time();
+    let v1 = w.particles.velocity(ParticleId(0))[0];
+    while w.time() < t2 {
+        w.step().unwrap();
+    }
+    let t2 = w.time();
+    let v2 = w.particles.velocity(ParticleId(0))[0];
+    let x2 = w.particles.position(ParticleId(0))[0];
+    ((v2 - v1) / (t2 - t1), v2, x2, g)
+}
+
+/// Coulomb friction on an incline (a rotation-locked sphere behaves as a block): below
+/// tan θ = μ it sticks (the tangential spring holds it after a creep of about m g sin θ / k_t);
+/// above, it slides with a = g (sin θ − μ cos θ), within 1 %.
+#[test]
+fn incline_sticks_below_and_slides_above_friction_angle() {
+    let mu = 0.5;
+    let (_, v, x, _) = incline(0.45, true, mu, 0.0);
+    assert!(v.abs() < 1e-5, "sticking sphere still moves at {v} m/s");
+    assert!(x.abs() < 1e-6, "sticking sphere crept {x} m");
+
+    let tan = 0.7;
+    let (a, _, _, g) = incline(tan, true, mu, 0.0);
+    let th = f64::atan(tan);
+    let expected = g * (th.sin() - mu * th.cos());
+    assert!(
+        rel(a, expected) < 0.01,
+        "sliding acceleration {a}, analytic {expected}"
+    );
+}
+
+/// A free sphere on an incline below tan θ = 7μ/2 rolls without slipping, a = (5/7) g sin θ
+/// (rigid-body mechanics of a uniform sphere), within 1 %.
+#[test]
+fn sphere_rolls_down_incline_at_five_sevenths_g_sin_theta() {
+    let tan = 0.4;
+    let (a, _, _, g) = incline(tan, false, 0.5, 0.0);
+    let expected = 5.0 / 7.0 * g * f64::atan(tan).sin();
+    assert!(
+        rel(a, expected) < 0.01,
+        "rolling acceleration {a}, analytic {expected}"
+    );
+}
+
+/// Rolling resistance (constant directional torque, μ_r R* F_n): a sphere rolling on a level
+/// floor decelerates at (5/7) μ_r g, within 1 %.
+#[test]
+fn rolling_resistance_decelerates_at_five_sevenths_mu_r_g() {
+    let mu_r = 0.05;
+    let g = 9.81;
+    let mut props = ContactProps::linear(
+        1e5,
+        1e5,
+        0.5,
+        Damping::Ratio {
+            normal: 0.3,
+            tangential: 0.3,
+        },
+    );
+    props.rolling_friction = mu_r;
+    let z0 = R - mass(R) * g / 1e5;
+    let v0 = 0.5;
+    let mut s = SphereSpec::new([0.0, 0.0, z0], R, RHO);
+    s.vel = [v0, 0.0, 0.0];
+    s.angvel = [0.0, v0 / R, 0.0];
+    let floor = Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0));
+    let mut w = world(params(None, [0.0, 0.0, -g], 1.0), props, &[s], &[floor]);
+    while w.time() < 0.02 {
+        w.step().unwrap();
+    }
+    let (t1, v1) = (w.time(), w.particles.velocity(ParticleId(0))[0]);
+    while w.time() < 0.12 {
+        w.step().unwrap();
+    }
+    let (t2, v2) = (w.time(), w.particles.velocity(ParticleId(0))[0]);
+    let a = (v2 - v1) / (t2 - t1);
+    let expected = -5.0 / 7.0 * mu_r * g;
+    assert!(
+        rel(a, expected) < 0.01,
+        "deceleration {a}, analytic {expected}"
+    );
+}
+
+/// A granular gas with no damping and no friction in a fully periodic box (so particles also
+/// collide across the periodic faces): total energy (kinetic + elastic) drifts less than 0.1 %
+/// over 10,000 steps. Velocity Verlet is symplectic for the smooth part; the error comes from
+/// contact onsets between steps, so the step is 1/20 of the stability limit here (stated).
+#[test]
+fn granular_gas_conserves_energy() {
+    let props = ContactProps::linear(
+        1e5,
+        1e5,
+        0.0,
+        Damping::Absolute {
+            normal: 0.0,
+            tangential: 0.0,
+        },
+    );
+    let l = 0.021;
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
+    let mut u = move || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut spheres = Vec::new();
+    let n = 6;
+    for i in 0..n {
+        for j in 0..n {
+            for k in 0..n {
+                let c = |q: usize| -l + (q as f64 + 0.5) * 2.0 * l / n as f64;
+                let mut s = SphereSpec::new([c(i), c(j), c(k)], R * (0.8 + 0.4 * u()), RHO);
+                s.vel = [2.0 * u() - 1.0, 2.0 * u() - 1.0, 2.0 * u() - 1.0];
+                spheres.push(s);
+            }
+        }
+    }
+    let mut p = params(None, [0.0; 3], l);
+    p.domain.periodic = [true; 3];
+    let limit = world(p.clone(), props, &spheres, &[]).stability_limit();
+    p.dt = Some(limit / 20.0);
+    let mut w = world(p, props, &spheres, &[]);
+    let e0 = w.kinetic_energy() + w.elastic_energy();
+    let mut worst = 0.0f64;
+    let mut collisions = 0usize;
+    for _ in 0..10_000 {
+        w.step().unwrap();
+        collisions += w.touching_pairs();
+        let e = w.kinetic_energy() + w.elastic_energy();
+        worst = worst.max(rel(e, e0));
+    }
+    assert!(
+        collisions > 10_000,
+        "the gas must actually collide ({collisions} contact-steps)"
+    );
+    assert!(w.counters.neighbor_rebuilds > 10);
+    assert!(worst < 1e-3, "energy drift {worst:.3e} (limit 1e-3)");
+}
+
+/// A column of grains settled on a floor in a laterally periodic box (no side walls, so no
+/// Janssen arching): the floor carries the column's weight, within 1 %.
+#[test]
+fn settled_column_floor_reaction_equals_weight() {
+    let props = ContactProps::linear(1e5, 1e5, 0.5, Damping::Restitution(0.3));
+    let g = 9.81;
+    let (lx, ly) = (0.03, 0.03);
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(11);
+    let mut u = move || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut spheres = Vec::new();
+    let mut weight = 0.0;
+    for k in 0..12 {
+        for j in 0..5 {
+            for i in 0..5 {
+                let r = 2.0e-3 + 0.8e-3 * u();
+                let jitter = 1e-3 * (u() - 0.5);
+                let pos = [
+                    (i as f64 + 0.5) * lx / 5.0 + jitter,
+                    (j as f64 + 0.5) * ly / 5.0 - jitter,
+                    0.004 + k as f64 * 0.0062,
+                ];
+                spheres.push(SphereSpec::new(pos, r, RHO));
+                weight += mass(r) * g;
+            }
+        }
+    }
+    let p = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -g],
+        skin: None,
+        local_damping: 0.3,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [lx, ly, 0.1],
+            periodic: [true, true, false],
+        },
+    };
+    let floor = Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0));
+    let mut w = world(p, props, &spheres, &[floor]);
+    while w.time() < 0.5 {
+        w.step().unwrap();
+    }
+    let ke = w.kinetic_energy();
+    assert!(ke < 1e-7, "column not at rest: kinetic energy {ke:.3e} J");
+    let reaction = -w.wall_reactions()[0][2];
+    assert!(
+        rel(reaction, weight) < 0.01,
+        "floor reaction {reaction} N, weight {weight} N"
+    );
+    let z = 2.0 * w.touching_pairs() as f64 / spheres.len() as f64;
+    assert!(
+        z > 3.0,
+        "a packed column has more than 3 contacts per grain, found {z}"
+    );
+}
+
+/// The contact history of a pair survives neighbour rebuilds (and the re-sort they do): a
+/// rotation-locked sphere held by friction on top of a frozen one under tilted gravity stays
+/// put while a fast third particle forces a rebuild every few steps. Without the history it
+/// would creep a little at every rebuild.
+#[test]
+fn contact_history_survives_rebuilds() {
+    let g = 9.81;
+    let tan: f64 = 0.3;
+    let th = tan.atan();
+    let props = ContactProps::linear(
+        1e5,
+        1e5,
+        0.5,
+        Damping::Ratio {
+            normal: 0.3,
+            tangential: 0.3,
+        },
+    );
+    let mut base = SphereSpec::new([0.0, 0.0, 0.0], R, RHO);
+    base.frozen = true;
+    let mut top = SphereSpec::new([0.0, 0.0, 2.0 * R - mass(R) * g * th.cos() / 1e5], R, RHO);
+    top.rotation_locked = true;
+    let mut runner = SphereSpec::new([0.0, 0.03, 0.0], R, RHO);
+    runner.vel = [0.0, 0.0, 1.0];
+    let mut p = params(None, [g * th.sin(), 0.0, -g * th.cos()], 1.0);
+    p.skin = Some(1e-4);
+    let mut w = world(p, props, &[base, top, runner], &[]);
+    w.set_gravity([g * th.sin(), 0.0, -g * th.cos()]);
+    let x0 = w.particles.position(ParticleId(1))[0];
+    while w.time() < 0.1 {
+        w.step().unwrap();
+    }
+    let dx = w.particles.position(ParticleId(1))[0] - x0;
+    assert!(
+        w.counters.neighbor_rebuilds > 100,
+        "only {} rebuilds",
+        w.counters.neighbor_rebuilds
+    );
+    // creep of the spring itself: m g sin θ / k_t ≈ 5e-8 m
+    assert!(dx.abs() < 2e-7, "the held sphere moved {dx:.3e} m");
+}
+
+/// DESIGN §2.1: a step above the stability limit is refused with a message naming the limit.
+/// The paper's table lists 4e-4 s as the DEM step; for 4 mm grains at k = 1e5 N/m the limit is
+/// about 3.1e-5 s.
+#[test]
+fn step_above_stability_limit_is_refused() {
+    let init = generate_init(500, 1);
+    match settle_world(&init, 9.81, 4e-4, 1e-3) {
+        Err(PhysicsError::TimeStepTooLarge { dt, limit, .. }) => {
+            assert_eq!(dt, 4e-4);
+            assert!(limit > 2.5e-5 && limit < 3.5e-5, "limit {limit}");
+            let msg = PhysicsError::TimeStepTooLarge {
+                dt,
+                limit,
+                detail: String::new(),
+            }
+            .to_string();
+            assert!(
+                msg.contains("stability limit") && msg.contains(&format!("{limit:.3e}")),
+                "{msg}"
+            );
+        }
+        other => panic!("expected a refusal, got {:?}", other.map(|w| w.dt())),
+    }
+    assert!(settle_world(&init, 9.81, 2e-5, 1e-3).is_ok());
+}
+
+/// Invalid inputs are refused with a message that names them.
+#[test]
+fn invalid_parameters_are_refused() {
+    let bad = ContactProps::linear(-1.0, 1e5, 0.5, Damping::Restitution(0.5));
+    let mut b = WorldBuilder::new(params(None, [0.0; 3], 1.0), ContactTable::single(bad));
+    b.add_sphere(SphereSpec::new([0.0; 3], R, RHO));
+    let err = b.build().unwrap_err().to_string();
+    assert!(
+        err.contains("normal stiffness kn") && err.contains("-1"),
+        "{err}"
+    );
+
+    let ok = ContactProps::linear(1e5, 1e5, 0.5, Damping::Restitution(0.5));
+    let mut p = params(None, [0.0; 3], 0.005);
+    p.domain.periodic = [true, false, false];
+    let mut b = WorldBuilder::new(p, ContactTable::single(ok));
+    b.add_sphere(SphereSpec::new([0.0; 3], R, RHO));
+    assert!(matches!(
+        b.build(),
+        Err(PhysicsError::PeriodicBoxTooSmall { axis: 'x', .. })
+    ));
+}
+
+/// The settle benchmark's physics at small size: one scene stepped on 1, 2 and 3 threads ends
+/// in bitwise identical states (positions, velocities, contact counts), with neighbour rebuilds
+/// and chunk-crossing contacts on the way.
+#[test]
+fn settle_scene_is_bitwise_identical_for_any_thread_count() {
+    let init = generate_init(4000, 3);
+    let run = |threads| {
+        with_threads(threads, || {
+            let mut w = settle_world(&init, 981.0, 2e-5, 1e-3).unwrap();
+            w.run(400).unwrap();
+            (
+                w.state_hash(),
+                w.touching_pairs(),
+                w.counters.neighbor_rebuilds,
+            )
+        })
+    };
+    let one = run(1);
+    assert!(
+        one.1 > 1000 && one.2 > 3,
+        "the scene must collide and rebuild: {one:?}"
+    );
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+}
+
+/// The other kernel paths (Hertz–Mindlin, ratio damping, rolling resistance, local damping,
+/// several materials, a clump) are thread-count independent too.
+#[test]
+fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
+    use levee::physics::clump::MemberSphere;
+    use levee::physics::world::ClumpSpec;
+    use nalgebra::Vector3;
+    let base = ContactProps {
+        law: NormalLaw::hertz_mindlin(1e8, 0.25, 1e8, 0.25),
+        damping: Damping::Restitution(0.4),
+        friction: 0.4,
+        rolling_friction: 0.1,
+    };
+    let mut table = ContactTable::uniform(2, base);
+    table.set_pair(
+        MaterialId(0),
+        MaterialId(1),
+        ContactProps {
+            friction: 0.7,
+            ..base
+        },
+    );
+    let init = generate_init(3000, 5);
+    let run = |threads| {
+        with_threads(threads, || {
+            let p = DemParams {
+                dt: None,
+                gravity: [0.0, 0.0, -98.1],
+                skin: Some(5e-4),
+                local_damping: 0.1,
+                domain: Domain {
+                    lo: [0.0; 3],
+                    hi: [init.length, 0.05, 0.3],
+                    periodic: [false, true, false],
+                },
+            };
+            let mut b = WorldBuilder::new(p, table.clone());
+            for (k, s) in init.spheres.iter().enumerate() {
+                let mut sp = SphereSpec::new(s.pos, 0.5 * s.diameter, RHO);
+                sp.material = MaterialId((k % 2) as u16);
+                let c = (k as f64 * 0.618_033_988_75).fract() - 0.5;
+                sp.vel = [2.0 * c, (3.0 * c).fract(), -1.0 + c];
+                b.add_sphere(sp);
+            }
+            b.add_clump(ClumpSpec {
+                spheres: (0..4)
+                    .map(|k| MemberSphere {
+                        pos: Vector3::new(0.05 + 0.004 * k as f64, 0.025, 0.27),
+                        radius: 3e-3,
+                    })
+                    .collect(),
+                density: 5000.0,
+                material: MaterialId(1),
+                vel: [0.0, 0.0, -1.0],
+                angvel: [0.0, 3.0, 0.0],
+            });
+            let m = MaterialId(0);
+            b.add_wall(Wall::new([0.0; 3], [1.0, 0.0, 0.0], m));
+            b.add_wall(Wall::new([init.length, 0.0, 0.0], [-1.0, 0.0, 0.0], m));
+            b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], m));
+            let mut w = b.build().unwrap();
+            w.run(600).unwrap();
+            (
+                w.state_hash(),
+                w.touching_pairs(),
+                w.counters.neighbor_rebuilds,
+            )
+        })
+    };
+    let one = run(1);
+    assert!(one.1 > 100, "the scene must collide: {one:?}");
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+}
