@@ -336,12 +336,22 @@ fn settled_column_floor_reaction_equals_weight() {
     };
     let floor = Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0));
     let mut w = world(p, props, &spheres, &[floor]);
-    while w.time() < 0.5 {
+    // settle until at rest: kinetic energy below 1e-9 J (about 1e-8 of the potential energy
+    // released), for at most 2 s
+    while w.time() < 2.0 && (w.time() < 0.3 || w.kinetic_energy() > 1e-9) {
         w.step().unwrap();
     }
     let ke = w.kinetic_energy();
-    assert!(ke < 1e-7, "column not at rest: kinetic energy {ke:.3e} J");
-    let reaction = -w.wall_reactions()[0][2];
+    assert!(ke < 1e-9, "column not at rest: kinetic energy {ke:.3e} J");
+    // the reaction, averaged over 0.02 s of the settled state
+    let (mut sum, mut n) = (0.0, 0);
+    let t_end = w.time() + 0.02;
+    while w.time() < t_end {
+        w.step().unwrap();
+        sum += -w.wall_reactions()[0][2];
+        n += 1;
+    }
+    let reaction = sum / n as f64;
     assert!(
         rel(reaction, weight) < 0.01,
         "floor reaction {reaction} N, weight {weight} N"

@@ -28,11 +28,11 @@ use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
 use crate::physics::dem::neighbor_grid::{CHUNK, MAX_PARTICLES, NeighborList};
 use crate::physics::dem::pairs::pair_forces;
 use crate::physics::dem::particles::{
-    Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
+    MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
 };
-use crate::physics::dem::walls::{Wall, wall_forces};
+use crate::physics::dem::walls::{Wall, WallList, wall_pass};
 use crate::physics::error::PhysicsError;
-use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na};
+use crate::physics::math::{V3, ZERO, axpy, dot, from_na, norm2, sub, to_na};
 use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
 
 /// A sphere to add to a world.
@@ -224,8 +224,8 @@ impl WorldBuilder {
         for s in &self.spheres {
             let m = s.density * 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
             let inertia = 0.4 * m * s.radius * s.radius;
-            let (inv_m, inv_i, mass) = if s.frozen {
-                (0.0, 0.0, 0.0)
+            let (inv_m, inv_i) = if s.frozen {
+                (0.0, 0.0)
             } else {
                 mobile += 1;
                 min_mass = min_mass.min(m);
@@ -236,7 +236,6 @@ impl WorldBuilder {
                     } else {
                         1.0 / inertia
                     },
-                    m,
                 )
             };
             ps.push(
@@ -254,7 +253,6 @@ impl WorldBuilder {
                     },
                     inv_inertia: inv_i,
                 },
-                mass,
                 s.material,
                 NO_CLUMP,
             );
@@ -286,7 +284,6 @@ impl WorldBuilder {
                         angvel: from_na(&w),
                         inv_inertia: 0.0,
                     },
-                    0.0,
                     spec.material,
                     c as u32,
                 );
@@ -333,7 +330,6 @@ impl WorldBuilder {
         let ratio = pair.iter().any(|q| q.uses_ratio());
         let roll = pair.iter().any(|q| q.mu_roll > 0.0);
         let nwalls = self.walls.len();
-        let n = ps.len();
         let mut world = World {
             params: self.params,
             dt,
@@ -348,7 +344,7 @@ impl WorldBuilder {
             wall_reaction: vec![ZERO; nwalls],
             clumps,
             list: NeighborList::default(),
-            wall_hist: vec![ZERO; n * nwalls],
+            wall_list: WallList::default(),
             touching: 0,
             counters: Counters::default(),
             time: 0.0,
@@ -427,7 +423,7 @@ pub struct World {
     /// The rigid clumps.
     pub clumps: Vec<Clump>,
     list: NeighborList,
-    wall_hist: Vec<V3>,
+    wall_list: WallList,
     touching: usize,
     /// Per-stage timers and counts.
     pub counters: Counters,
@@ -458,33 +454,35 @@ impl World {
         let t = Instant::now();
 
         // 1. half kick + drift of free particles, with the displacement since the last build.
+        let g = self.params.gravity;
         let ps = &mut self.particles;
         let pos_at_build = &self.list.pos_at_build;
         let mut max_d2 = ps
             .shape
             .par_chunks_mut(CHUNK)
             .zip(ps.motion.par_chunks_mut(CHUNK))
-            .zip(ps.load.par_chunks_mut(CHUNK))
+            .zip(ps.load.par_chunks(CHUNK))
             .zip(ps.clump.par_chunks(CHUNK))
             .zip(pos_at_build.par_chunks(CHUNK))
             .map(|((((shape, motion), load), clump), built)| {
                 let mut m = 0.0f64;
                 for k in 0..shape.len() {
-                    if clump[k] == NO_CLUMP && motion[k].inv_mass > 0.0 {
-                        let mo = &mut motion[k];
+                    let mo = &mut motion[k];
+                    if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
                         let l = &load[k];
-                        mo.vel = axpy(mo.vel, l.force, h * mo.inv_mass);
+                        mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
                         mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
                         shape[k].pos = axpy(shape[k].pos, mo.vel, dt);
+                        // NaN fails every comparison: `max` would drop it, so turn it into +∞
                         let d2 = norm2(sub(shape[k].pos, built[k]));
-                        // NaN compares false: turn it into +∞ so the check below sees it
-                        m = if d2 > m || d2.is_nan() {
-                            if d2.is_nan() { f64::INFINITY } else { d2 }
-                        } else {
+                        m = if d2 <= m {
                             m
+                        } else if d2.is_nan() {
+                            f64::INFINITY
+                        } else {
+                            d2
                         };
                     }
-                    load[k] = Load::default();
                 }
                 m
             })
@@ -525,13 +523,21 @@ impl World {
     }
 
     fn rebuild(&mut self) {
+        let old_walls = self.wall_list.history_by_id(&self.particles.id);
         self.list.rebuild(
             &mut self.particles,
-            &mut self.wall_hist,
-            self.walls.len(),
             &self.params.domain,
             self.skin,
             self.max_radius,
+        );
+        let ps = &self.particles;
+        self.wall_list.rebuild(
+            &ps.shape,
+            &ps.motion,
+            &ps.id,
+            &self.walls,
+            self.skin,
+            &old_walls,
         );
         self.counters.neighbor_rebuilds += 1;
     }
@@ -573,8 +579,24 @@ impl World {
             law,
             pair_forces(&mut self.list, &mut self.particles, &self.pair, nmat, dt)
         );
+        self.wall_reaction = dispatch!(
+            law,
+            wall_pass(
+                &mut self.wall_list,
+                &self.walls,
+                &self.pair,
+                nmat,
+                &mut self.particles,
+                dt
+            )
+        );
         let t = lap(&mut self.counters.contact_time, t);
-        let ok = dispatch!(law, finish_and_kick(self, h));
+        let ok = kick(
+            &mut self.particles,
+            self.params.gravity,
+            self.params.local_damping,
+            h,
+        );
         self.reduce_clumps(h);
         lap(&mut self.counters.integrate_time, t);
         if ok {
@@ -706,7 +728,10 @@ impl World {
         let mut e = 0.0;
         for &k in &ps.index_of {
             let k = k as usize;
-            e -= ps.mass[k] * dot(g, ps.shape[k].pos);
+            let im = ps.motion[k].inv_mass;
+            if ps.clump[k] == NO_CLUMP && im > 0.0 {
+                e -= dot(g, ps.shape[k].pos) / im;
+            }
         }
         e - self
             .clumps
@@ -732,13 +757,13 @@ impl World {
                     e += elastic_energy(p, hertz, delta, ri * rj / (ri + rj), self.list.hist[k]);
                 }
             }
-            for (w, wall) in self.walls.iter().enumerate() {
-                let delta = ps.shape[i].radius - wall.distance(ps.shape[i].pos);
-                if delta > 0.0 && ps.motion[i].inv_mass > 0.0 {
-                    let p = &self.pair[ps.material[i].0 as usize * nmat + wall.material.0 as usize];
-                    let hist = self.wall_hist[i * self.walls.len() + w];
-                    e += elastic_energy(p, hertz, delta, ps.shape[i].radius, hist);
-                }
+        }
+        for (&(i, w), &hist) in self.wall_list.entries.iter().zip(&self.wall_list.hist) {
+            let (i, wall) = (i as usize, &self.walls[w as usize]);
+            let delta = ps.shape[i].radius - wall.distance(ps.shape[i].pos);
+            if delta > 0.0 {
+                let p = &self.pair[ps.material[i].0 as usize * nmat + wall.material.0 as usize];
+                e += elastic_energy(p, hertz, delta, ps.shape[i].radius, hist);
             }
         }
         e
@@ -786,92 +811,44 @@ impl World {
     }
 }
 
-/// Walls, gravity, local damping and the second half kick for every particle (step 4), in the
-/// fixed chunks; returns false when a load or velocity is not finite.
-fn finish_and_kick<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
-    w: &mut World,
-    h: f64,
-) -> bool {
-    let nwalls = w.walls.len();
-    let nmat = w.contacts.materials();
-    let walls = &w.walls[..];
-    let table = &w.pair[..];
-    let g = w.params.gravity;
-    let alpha = w.params.local_damping;
-    let dt = w.dt;
-    let ps = &mut w.particles;
-    let hist_chunk = (CHUNK * nwalls).max(1);
-    let mut wall_hist_dummy = Vec::new();
-    let wall_hist: &mut Vec<V3> = if nwalls > 0 {
-        &mut w.wall_hist
-    } else {
-        wall_hist_dummy.resize(ps.len().div_ceil(CHUNK), ZERO);
-        &mut wall_hist_dummy
-    };
-    let partial: Vec<(Vec<V3>, bool)> = ps
-        .shape
-        .par_chunks(CHUNK)
-        .zip(ps.motion.par_chunks_mut(CHUNK))
+/// Gravity, local damping and the second half kick `h` of every free particle (step 4), in the
+/// fixed chunks; returns false when a velocity is not finite.
+///
+/// Gravity enters as an acceleration, `v += h (F/m + g)`, so the stored load holds the other
+/// forces only. With local damping the damped total `F + m g` is what moves the particle; the
+/// load then stores it minus `m g`, so that the next first half kick uses the same force.
+fn kick(ps: &mut ParticleSet, g: V3, alpha: f64, h: f64) -> bool {
+    ps.motion
+        .par_chunks_mut(CHUNK)
         .zip(ps.load.par_chunks_mut(CHUNK))
         .zip(ps.clump.par_chunks(CHUNK))
-        .zip(ps.material.par_chunks(CHUNK))
-        .zip(ps.mass.par_chunks(CHUNK))
-        .zip(wall_hist.par_chunks_mut(hist_chunk))
-        .map(
-            |((((((shape, motion), load), clump), material), mass), hist)| {
-                let mut reaction = vec![ZERO; nwalls];
-                let mut finite = true;
-                for k in 0..shape.len() {
-                    let mut f = load[k].force;
-                    let mut t = load[k].torque;
-                    if nwalls > 0 {
-                        wall_forces::<HERTZ, RATIO, ROLL>(
-                            walls,
-                            table,
-                            nmat,
-                            material[k],
-                            &shape[k],
-                            &motion[k],
-                            &mut hist[k * nwalls..(k + 1) * nwalls],
-                            dt,
-                            &mut f,
-                            &mut t,
-                            &mut reaction,
-                        );
-                    }
-                    let mo = &mut motion[k];
-                    if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
-                        f = axpy(f, g, mass[k]);
-                        if alpha > 0.0 {
-                            f = local_damping(f, mo.vel, alpha);
-                            t = local_damping(t, mo.angvel, alpha);
-                        }
-                        mo.vel = axpy(mo.vel, f, h * mo.inv_mass);
-                        mo.angvel = axpy(mo.angvel, t, h * mo.inv_inertia);
-                        finite &= (mo.vel[0]
-                            + mo.vel[1]
-                            + mo.vel[2]
-                            + mo.angvel[0]
-                            + mo.angvel[1]
-                            + mo.angvel[2])
-                            .is_finite();
-                    }
-                    load[k] = Load::new(f, t);
+        .map(|((motion, load), clump)| {
+            let mut finite = true;
+            for k in 0..motion.len() {
+                let mo = &mut motion[k];
+                if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
+                    continue;
                 }
-                (reaction, finite)
-            },
-        )
-        .collect();
-    let mut ok = true;
-    let mut total = vec![ZERO; nwalls];
-    for (r, f) in &partial {
-        ok &= *f;
-        for (a, b) in total.iter_mut().zip(r) {
-            *a = add(*a, *b);
-        }
-    }
-    w.wall_reaction = total;
-    ok
+                let l = &mut load[k];
+                if alpha > 0.0 {
+                    let m = 1.0 / mo.inv_mass;
+                    let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);
+                    l.force = axpy(f, g, -m);
+                    l.torque = local_damping(l.torque, mo.angvel, alpha);
+                }
+                mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
+                mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+                finite &= (mo.vel[0]
+                    + mo.vel[1]
+                    + mo.vel[2]
+                    + mo.angvel[0]
+                    + mo.angvel[1]
+                    + mo.angvel[2])
+                    .is_finite();
+            }
+            finite
+        })
+        .reduce(|| true, |a, b| a && b)
 }
 
 /// PFC's local damping: each component reduced by `α |F_k|` against the velocity component.

@@ -229,6 +229,8 @@ pub struct PairParams {
     pub mu: f64,
     /// Rolling-resistance coefficient μ_r.
     pub mu_roll: f64,
+    /// `1 / kt` (0 when `kt` is 0), for the sliding update of the spring.
+    pub inv_kt: f64,
 }
 
 impl PairParams {
@@ -265,6 +267,7 @@ impl PairParams {
             ct_ratio,
             mu: p.friction,
             mu_roll: p.rolling_friction,
+            inv_kt: if kt > 0.0 { 1.0 / kt } else { 0.0 },
         }
     }
 
@@ -275,7 +278,7 @@ impl PairParams {
 }
 
 /// What one contact does to particle *i*.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct ContactOut {
     /// Total force on *i* (N).
     pub force: V3,
@@ -283,13 +286,16 @@ pub(crate) struct ContactOut {
     pub n_cross_ft: V3,
     /// Rolling-resistance torque on *i* (N·m); *j* gets its negative.
     pub roll_torque: V3,
+    /// New tangential spring elongation ξ (m).
+    pub hist: V3,
 }
 
 /// One contact's force: the normal law, the tangential spring with history and Coulomb limit,
-/// and the optional rolling torque. Branch-free apart from what the const parameters remove.
+/// and the optional rolling torque.
 ///
 /// `r_eff` is R* (m), `m_eff` is m* (kg, used only when `RATIO`), `w_rel` is `ω_i − ω_j` (rad/s,
-/// used only when `ROLL`), `hist` the tangential spring elongation ξ (m), updated in place.
+/// used only when `ROLL`), `hist` the tangential spring elongation ξ (m); the returned
+/// [`ContactOut::hist`] is its new value.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
@@ -301,7 +307,7 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
     r_eff: f64,
     m_eff: f64,
     w_rel: V3,
-    hist: &mut V3,
+    hist: V3,
 ) -> ContactOut {
     let vn = dot(v_rel, n);
     let vt = axpy(v_rel, n, -vn);
@@ -326,20 +332,24 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
     let fn_mag = (f_el - cn * vn).max(0.0);
 
     // Tangential spring: keep it in the current tangent plane, then stretch by the slip.
-    let h = *hist;
-    let h = axpy(h, n, -dot(h, n));
+    let h = axpy(hist, n, -dot(hist, n));
     let h = axpy(h, vt, dt);
-    let ft_trial = axpy(scale(h, kt), vt, ct);
-    let ft2 = norm2(ft_trial);
+    let mut ft = axpy(scale(h, kt), vt, ct);
+    let ft2 = norm2(ft);
     let limit = p.mu * fn_mag;
-    let sliding = ft2 > limit * limit;
-    let ratio = limit / ft2.sqrt();
-    let s = if sliding { ratio } else { 1.0 };
-    let ft = scale(ft_trial, s);
-    // While sliding the spring holds exactly the Coulomb force (minus its dashpot part).
-    let inv_kt = if kt > 0.0 { 1.0 / kt } else { 0.0 };
-    let h_slide = scale(axpy(ft, vt, -ct), inv_kt);
-    *hist = if sliding { h_slide } else { h };
+    let mut hist = h;
+    // A branch, not a select: measured faster on the settle benchmark, where most contacts
+    // stick, than computing the square root and division for every contact.
+    if ft2 > limit * limit {
+        // Sliding: the spring holds exactly the Coulomb force, minus its dashpot part.
+        ft = scale(ft, limit / ft2.sqrt());
+        let inv_kt = if HERTZ {
+            if kt > 0.0 { 1.0 / kt } else { 0.0 }
+        } else {
+            p.inv_kt
+        };
+        hist = scale(axpy(ft, vt, -ct), inv_kt);
+    }
 
     let force = axpy(ft, n, -fn_mag);
     let n_cross_ft = cross(n, ft);
@@ -348,11 +358,12 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
         let wt = axpy(w_rel, n, -dot(w_rel, n));
         let w2 = norm2(wt);
         let m = p.mu_roll * r_eff * fn_mag;
-        if w2 > 0.0 {
-            scale(wt, -m / w2.sqrt())
+        let f = if w2 > 0.0 {
+            -m / w2.sqrt().max(1e-300)
         } else {
-            ZERO
-        }
+            0.0
+        };
+        scale(wt, f)
     } else {
         ZERO
     };
@@ -360,6 +371,7 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
         force,
         n_cross_ft,
         roll_torque,
+        hist,
     }
 }
 

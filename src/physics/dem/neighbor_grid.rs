@@ -64,13 +64,18 @@ impl CellGrid {
                 .map(|a| (len[a] / c).floor().max(1.0))
                 .product::<f64>()
         };
-        while count(cell) > max_cells {
+        // Coarsen until the grid is small enough (bounded: a non-finite extent, which the
+        // step's own check reports, just gets the coarsest grid).
+        for _ in 0..4096 {
+            if count(cell) <= max_cells {
+                break;
+            }
             cell *= 1.25;
         }
         let mut dims = [1usize; 3];
         let mut inv_cell = [0.0; 3];
         for a in 0..3 {
-            dims[a] = ((len[a] / cell).floor() as usize).max(1);
+            dims[a] = ((len[a] / cell).floor() as usize).clamp(1, 1 << 20);
             inv_cell[a] = dims[a] as f64 / len[a];
         }
         let mut order = [0usize, 1, 2];
@@ -93,9 +98,11 @@ impl CellGrid {
     fn coord(&self, p: V3) -> [usize; 3] {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let f = ((p[a] - self.lo[a]) * self.inv_cell[a]).floor();
+            // floor without a libm call (the portable x86-64 target has no rounding instruction)
+            let f = (p[a] - self.lo[a]) * self.inv_cell[a];
+            let t = f as i64;
+            let i = t - ((t as f64) > f) as i64;
             let n = self.dims[a] as i64;
-            let i = f as i64;
             c[a] = if self.periodic[a] {
                 i.rem_euclid(n) as usize
             } else {
@@ -116,21 +123,35 @@ impl CellGrid {
         self.linear(self.coord(p))
     }
 
-    /// The distinct cells of the 3×3×3 stencil around `c` (periodic wrap; out-of-range cells on
-    /// bounded axes dropped), sorted.
-    fn stencil(&self, c: [usize; 3], out: &mut Vec<usize>) {
+    /// The cells of the 3×3×3 stencil around `c`, each with the periodic image (in periods per
+    /// axis) under which its particles are neighbours of `c`'s: a cell reached by wrapping past
+    /// the upper end holds particles near the lower end, seen one period up, and the other way
+    /// round. Out-of-range cells on bounded axes are dropped. A periodic axis of one or two cells
+    /// yields the same cell under different images, each checked (the box is more than twice the
+    /// cut-off, so at most one image of a pair is in range).
+    fn stencil(&self, c: [usize; 3], out: &mut Vec<(usize, [i64; 3])>) {
         out.clear();
         for dx in -1i64..=1 {
             for dy in -1i64..=1 {
                 for dz in -1i64..=1 {
                     let off = [dx, dy, dz];
                     let mut q = [0usize; 3];
+                    let mut image = [0i64; 3];
                     let mut ok = true;
                     for a in 0..3 {
                         let n = self.dims[a] as i64;
                         let v = c[a] as i64 + off[a];
                         if self.periodic[a] {
-                            q[a] = v.rem_euclid(n) as usize;
+                            // one step past either end at most: no division needed
+                            let (w, im) = if v < 0 {
+                                (v + n, -1)
+                            } else if v >= n {
+                                (v - n, 1)
+                            } else {
+                                (v, 0)
+                            };
+                            q[a] = w as usize;
+                            image[a] = im;
                         } else if v < 0 || v >= n {
                             ok = false;
                         } else {
@@ -138,13 +159,11 @@ impl CellGrid {
                         }
                     }
                     if ok {
-                        out.push(self.linear(q));
+                        out.push((self.linear(q), image));
                     }
                 }
             }
         }
-        out.sort_unstable();
-        out.dedup();
     }
 }
 
@@ -199,19 +218,19 @@ pub(crate) struct NeighborList {
     pub chunks: Vec<ChunkContacts>,
 }
 
+/// Shift code of "no periodic shift" (the shift per axis is in −2..=2, coded base 5).
+const NO_SHIFT: u32 = 2 * 25 + 2 * 5 + 2;
+
 fn shift_code(s: [i64; 3]) -> u32 {
     ((s[0] + 2) * 25 + (s[1] + 2) * 5 + (s[2] + 2)) as u32
 }
 
 impl NeighborList {
-    /// Wraps free particles into the box on periodic axes, re-sorts every particle (and the
-    /// per-particle wall history, `wall_hist` with `nwalls` entries a particle) into cell order,
-    /// and rebuilds the list, keeping the history of every pair that is still listed.
+    /// Wraps free particles into the box on periodic axes, re-sorts every particle into cell
+    /// order, and rebuilds the list, keeping the history of every pair that is still listed.
     pub(crate) fn rebuild(
         &mut self,
         ps: &mut ParticleSet,
-        wall_hist: &mut Vec<V3>,
-        nwalls: usize,
         domain: &Domain,
         skin: f64,
         max_radius: f64,
@@ -234,12 +253,17 @@ impl NeighborList {
         // Old history keyed by persistent id, so that it survives the permutation.
         let old = self.history_by_id(ps);
 
-        // Wrap free particles (clump members are placed from their body's pose).
+        // Wrap free particles into the box. Clump members are placed from their body's pose
+        // and keep their position; `image` counts the periods that bring each into the box.
+        let mut image = vec![[0i8; 3]; n];
         for a in 0..3 {
             if domain.periodic[a] {
-                for (s, &c) in ps.shape.iter_mut().zip(&ps.clump) {
+                for ((s, &c), im) in ps.shape.iter_mut().zip(&ps.clump).zip(image.iter_mut()) {
+                    let w = domain.lo[a] + (s.pos[a] - domain.lo[a]).rem_euclid(len[a]);
                     if c == NO_CLUMP {
-                        s.pos[a] = domain.lo[a] + (s.pos[a] - domain.lo[a]).rem_euclid(len[a]);
+                        s.pos[a] = w;
+                    } else {
+                        im[a] = ((w - s.pos[a]) / len[a]).round() as i8;
                     }
                 }
             }
@@ -267,22 +291,25 @@ impl NeighborList {
             fill[c as usize] += 1;
         }
         ps.permute(&order);
-        if nwalls > 0 {
-            let mut wh = vec![ZERO; n * nwalls];
-            wh.par_chunks_mut(nwalls)
-                .zip(order.par_iter())
-                .for_each(|(dst, &o)| {
-                    let o = o as usize;
-                    dst.copy_from_slice(&wall_hist[o * nwalls..(o + 1) * nwalls]);
-                });
-            *wall_hist = wh;
-        }
-
+        let image: Vec<[i8; 3]> = order.iter().map(|&o| image[o as usize]).collect();
+        // Positions in the box (members shifted by their image), for the search.
+        let wrapped: Vec<Shape> = ps
+            .shape
+            .iter()
+            .zip(&image)
+            .map(|(s, im)| Shape {
+                pos: std::array::from_fn(|a| s.pos[a] + im[a] as f64 * len[a]),
+                radius: s.radius,
+            })
+            .collect();
         // Build the half list: each pair once, in the row of its lower storage index.
-        let shapes = &ps.shape;
+        let shapes = &wrapped;
+        let image = &image;
+        // Without clumps and frozen particles nothing is excluded from the list.
+        let simple =
+            ps.clump.iter().all(|&c| c == NO_CLUMP) && ps.motion.iter().all(|m| m.inv_mass > 0.0);
         let clump = &ps.clump;
         let motion = &ps.motion;
-        let periodic = domain.periodic;
         let built: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
             .into_par_iter()
             .map(|c| {
@@ -302,26 +329,39 @@ impl NeighborList {
                     }
                     let before = partners.len();
                     let frozen_i = motion[i].inv_mass == 0.0;
-                    for &q in &stencil {
+                    for &(q, im) in &stencil {
+                        let shift: V3 = std::array::from_fn(|a| im[a] as f64 * len[a]);
                         let (a, b) = (start[q] as usize, start[q + 1] as usize);
-                        for j in a.max(i + 1)..b {
+                        let a = a.max(i + 1);
+                        if simple && im == [0; 3] && a < b {
+                            // No exclusions and no image: write every candidate, keep the
+                            // ones in range (branch-free; the test is unpredictable).
+                            let base = partners.len();
+                            partners.resize(base + (b - a), 0);
+                            let mut cnt = base;
+                            for j in a..b {
+                                let sj = shapes[j];
+                                let d = sub(sj.pos, si.pos);
+                                let r = si.radius + sj.radius + skin;
+                                partners[cnt] = j as u32 | (NO_SHIFT << INDEX_BITS);
+                                cnt += (norm2(d) < r * r) as usize;
+                            }
+                            partners.truncate(cnt);
+                            continue;
+                        }
+                        for j in a..b {
                             let sj = shapes[j];
-                            if clump[i] != NO_CLUMP && clump[i] == clump[j] {
-                                continue;
-                            }
-                            if frozen_i && motion[j].inv_mass == 0.0 {
-                                continue;
-                            }
-                            let mut d = sub(sj.pos, si.pos);
-                            let mut s = [0i64; 3];
-                            for ax in 0..3 {
-                                if periodic[ax] {
-                                    s[ax] = (-(d[ax] / len[ax]).round() as i64).clamp(-2, 2);
-                                    d[ax] += s[ax] as f64 * len[ax];
-                                }
-                            }
+                            let d = sub(add(sj.pos, shift), si.pos);
                             let r = si.radius + sj.radius + skin;
-                            if norm2(d) < r * r {
+                            // exclusions tested only for the few candidates in range
+                            if norm2(d) < r * r
+                                && !(clump[i] != NO_CLUMP && clump[i] == clump[j])
+                                && !(frozen_i && motion[j].inv_mass == 0.0)
+                            {
+                                // the shift the kernel adds to the stored (unwrapped) positions
+                                let s: [i64; 3] = std::array::from_fn(|a| {
+                                    im[a] + image[j][a] as i64 - image[i][a] as i64
+                                });
                                 partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
                             }
                         }
@@ -351,6 +391,8 @@ impl NeighborList {
         // set the next evaluation compares with, so that history of pairs that separate is
         // cleared).
         let ids = &ps.id;
+        let shapes = &ps.shape;
+        let shift_table = &self.shifts;
         let row_start = &self.row_start;
         let partner = &self.partner;
         let per_chunk: Vec<(Vec<V3>, Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
@@ -362,9 +404,21 @@ impl NeighborList {
                 let mut touching = Vec::new();
                 let mut rows = Vec::new();
                 for i in lo..hi {
+                    let si = shapes[i];
                     for k in row_start[i] as usize..row_start[i + 1] as usize {
-                        let j = (partner[k] & INDEX_MASK) as usize;
-                        let h = old.lookup(ids[i].0, ids[j].0);
+                        let p = partner[k];
+                        let j = (p & INDEX_MASK) as usize;
+                        // The force evaluation that follows sees these same positions and
+                        // clears the history of every pair not touching: look up only the
+                        // touching ones.
+                        let sj = shapes[j];
+                        let d = sub(add(sj.pos, shift_table[(p >> INDEX_BITS) as usize]), si.pos);
+                        let r = si.radius + sj.radius;
+                        let h = if norm2(d) < r * r {
+                            old.lookup(ids[i].0, ids[j].0)
+                        } else {
+                            ZERO
+                        };
                         if h != ZERO {
                             touching.push(k as u32);
                             rows.push(i as u32);
@@ -392,20 +446,21 @@ impl NeighborList {
     fn history_by_id(&self, ps: &ParticleSet) -> HistoryById {
         let n = ps.len();
         let mut pairs: Vec<(u32, u32, V3)> = Vec::new();
-        if self.row_start.len() == n + 1 {
-            for i in 0..n {
-                for k in self.row_start[i] as usize..self.row_start[i + 1] as usize {
-                    let h = self.hist[k];
-                    if h == ZERO {
-                        continue;
-                    }
-                    let j = (self.partner[k] & INDEX_MASK) as usize;
-                    let (a, b) = (ps.id[i].0, ps.id[j].0);
-                    if a < b {
-                        pairs.push((a, b, h));
-                    } else {
-                        pairs.push((b, a, scale(h, -1.0)));
-                    }
+        // Only entries of the last evaluation's touching sets can hold history.
+        for cc in &self.chunks {
+            let c = cc.cur;
+            for (&k, &i) in cc.entry[c][..cc.count[c]].iter().zip(&cc.row[c]) {
+                let (k, i) = (k as usize, i as usize);
+                let h = self.hist[k];
+                if h == ZERO {
+                    continue;
+                }
+                let j = (self.partner[k] & INDEX_MASK) as usize;
+                let (a, b) = (ps.id[i].0, ps.id[j].0);
+                if a < b {
+                    pairs.push((a, b, h));
+                } else {
+                    pairs.push((b, a, scale(h, -1.0)));
                 }
             }
         }
@@ -425,8 +480,6 @@ impl NeighborList {
         HistoryById { start, entries }
     }
 
-    /// Largest squared displacement since the last build over particles `[lo, hi)` (m²); NaN
-    /// positions give +∞ so that they are caught.
     /// Number of listed pairs.
     pub(crate) fn entries(&self) -> usize {
         self.partner.len()

@@ -24,8 +24,8 @@ use crate::physics::dem::neighbor_grid::{
 use crate::physics::dem::particles::{Load, ParticleSet};
 use crate::physics::math::{V3, ZERO, add, axpy, norm2, scale, sub};
 
-/// Computes every particle–particle contact force into `ps.load` (which must hold zeros, or
-/// whatever the caller wants the contacts added to) and returns the number of touching pairs.
+/// Computes every particle–particle contact force into `ps.load` (overwriting it) and returns
+/// the number of touching pairs.
 pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
     list: &mut NeighborList,
     ps: &mut ParticleSet,
@@ -90,17 +90,21 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                 new_r.resize(ne, 0);
             }
 
+            // This chunk's rows start from zero: only this task adds to them before the spills.
+            load.fill(Load::default());
+
             // 1. select
             let mut cnt = 0usize;
             for i in lo..hi {
-                let si = shape[i];
+                let si = at(shape, i);
                 for k in row_start[i] as usize..row_start[i + 1] as usize {
-                    let p = partner[k];
-                    let sj = shape[(p & INDEX_MASK) as usize];
-                    let d = sub(add(sj.pos, shifts[(p >> INDEX_BITS) as usize]), si.pos);
+                    let p = at(partner, k);
+                    let sj = at(shape, (p & INDEX_MASK) as usize);
+                    let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
                     let r = si.radius + sj.radius;
-                    new_e[cnt] = k as u32;
-                    new_r[cnt] = i as u32;
+                    // cnt ≤ entries of this chunk so far < ne ≤ new_e.len()
+                    *at_mut(new_e, cnt) = k as u32;
+                    *at_mut(new_r, cnt) = i as u32;
                     cnt += (norm2(d) < r * r) as usize;
                 }
             }
@@ -120,18 +124,18 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
             // 3. force
             spill.clear();
             for t in 0..cnt {
-                let k = new_e[t] as usize;
-                let i = new_r[t] as usize;
-                let p = partner[k];
+                let k = at(new_e, t) as usize;
+                let i = at(new_r, t) as usize;
+                let p = at(partner, k);
                 let j = (p & INDEX_MASK) as usize;
-                let si = shape[i];
-                let sj = shape[j];
-                let d = sub(add(sj.pos, shifts[(p >> INDEX_BITS) as usize]), si.pos);
+                let si = at(shape, i);
+                let sj = at(shape, j);
+                let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
                 let dist = norm2(d).sqrt();
                 let nrm = scale(d, 1.0 / dist);
                 let delta = si.radius + sj.radius - dist;
-                let mi = motion[i];
-                let mj = motion[j];
+                let mi = at(motion, i);
+                let mj = at(motion, j);
                 let v_rel = relative_velocity(
                     mi.vel, mi.angvel, si.radius, mj.vel, mj.angvel, sj.radius, nrm,
                 );
@@ -150,24 +154,22 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                 } else {
                     ZERO
                 };
-                let pp = &table[material[i].0 as usize * nmat + material[j].0 as usize];
+                let pp = if nmat == 1 {
+                    &table[0]
+                } else {
+                    &table[material[i].0 as usize * nmat + material[j].0 as usize]
+                };
+                let h = at_mut(hist, k - base);
                 let out = contact_force::<HERTZ, RATIO, ROLL>(
-                    pp,
-                    dt,
-                    nrm,
-                    delta,
-                    v_rel,
-                    r_eff,
-                    m_eff,
-                    w_rel,
-                    &mut hist[k - base],
+                    pp, dt, nrm, delta, v_rel, r_eff, m_eff, w_rel, *h,
                 );
-                let li = &mut load[i - lo];
+                *h = out.hist;
+                let li = at_mut(load, i - lo);
                 li.force = add(li.force, out.force);
                 li.torque = add(li.torque, axpy(out.roll_torque, out.n_cross_ft, si.radius));
                 let tj = sub(scale(out.n_cross_ft, sj.radius), out.roll_torque);
                 if (lo..hi).contains(&j) {
-                    let lj = &mut load[j - lo];
+                    let lj = at_mut(load, j - lo);
                     lj.force = sub(lj.force, out.force);
                     lj.torque = add(lj.torque, tj);
                 } else {
@@ -192,4 +194,26 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         }
     }
     touching
+}
+
+/// Reads `s[i]` without a bounds check in release builds.
+///
+/// Used only in the force pass, with indices that are in range by construction of the list:
+/// partners and rows are storage indices of the particle set the list was built for (the list
+/// is rebuilt whenever the set is re-sorted and particles are never added after the build),
+/// entry indices lie in the chunk's own rows, shift codes below 125, and the touching buffers
+/// hold at least as many slots as the chunk has entries. Debug builds check every access.
+#[inline(always)]
+fn at<T: Copy>(s: &[T], i: usize) -> T {
+    debug_assert!(i < s.len());
+    // SAFETY: `i < s.len()` by the list invariants stated above (asserted in debug builds).
+    unsafe { *s.get_unchecked(i) }
+}
+
+/// Mutable counterpart of [`at`], under the same invariants.
+#[inline(always)]
+fn at_mut<T>(s: &mut [T], i: usize) -> &mut T {
+    debug_assert!(i < s.len());
+    // SAFETY: `i < s.len()` by the list invariants stated on [`at`] (asserted in debug builds).
+    unsafe { s.get_unchecked_mut(i) }
 }

@@ -75,9 +75,9 @@ impl Load {
 
 /// All spheres of a world.
 ///
-/// `load` holds, between steps, the total force and torque of the last force evaluation
-/// (contacts, walls, gravity, external loads, local damping), which the first half-kick of the
-/// next velocity-Verlet step uses.
+/// `load` holds, between steps, the force and torque of the last force evaluation (contacts,
+/// walls, external loads, local damping; gravity is added in the kick as an acceleration), which
+/// the first half-kick of the next velocity-Verlet step uses.
 #[derive(Clone, Debug, Default)]
 pub struct ParticleSet {
     /// Position and radius.
@@ -86,8 +86,6 @@ pub struct ParticleSet {
     pub motion: Vec<Motion>,
     /// Force and torque of the last force evaluation.
     pub load: Vec<Load>,
-    /// Mass (kg); 0 for frozen particles and clump members (the clump carries their weight).
-    pub mass: Vec<f64>,
     /// Material of each particle.
     pub material: Vec<MaterialId>,
     /// Clump each particle belongs to, or [`NO_CLUMP`].
@@ -114,7 +112,6 @@ impl ParticleSet {
         &mut self,
         shape: Shape,
         motion: Motion,
-        mass: f64,
         material: MaterialId,
         clump: u32,
     ) -> ParticleId {
@@ -122,7 +119,6 @@ impl ParticleSet {
         self.shape.push(shape);
         self.motion.push(motion);
         self.load.push(Load::default());
-        self.mass.push(mass);
         self.material.push(material);
         self.clump.push(clump);
         self.id.push(id);
@@ -142,7 +138,6 @@ impl ParticleSet {
         gather(&mut self.shape, order);
         gather(&mut self.motion, order);
         gather(&mut self.load, order);
-        gather(&mut self.mass, order);
         gather(&mut self.material, order);
         gather(&mut self.clump, order);
         gather(&mut self.id, order);

@@ -2,7 +2,7 @@
 //! partner of infinite mass and radius, so `R* = r_i` and `m* = m_i`.
 
 use crate::physics::dem::contact::{PairParams, contact_force};
-use crate::physics::dem::particles::{MaterialId, Motion, Shape};
+use crate::physics::dem::particles::{MaterialId, Motion, ParticleId, ParticleSet, Shape};
 use crate::physics::math::{V3, ZERO, add, axpy, cross, dot, norm, scale, sub};
 
 /// An infinite plane `normal · x = offset`; particles live on the side the normal points to.
@@ -38,39 +38,102 @@ impl Wall {
     }
 }
 
-/// Adds the forces of every wall on one particle to `force`/`torque` and the opposite force to
-/// `reaction` (one slot per wall). `hist` holds this particle's tangential history, one per
-/// wall. Frozen particles (`inv_mass == 0`) feel no walls.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn wall_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+/// The particles near each wall, found at every neighbour rebuild, with the tangential history
+/// of each particle–wall pair stored beside the entry.
+///
+/// A particle is listed for a wall when it is within `r + skin` of it at the build; it moves
+/// less than `skin / 2` before the next one, so no contact is missed. Walls touch only the
+/// particles at the boundary, so this list is short and the per-step wall pass does not read
+/// every particle.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct WallList {
+    /// (particle storage index, wall index), ascending.
+    pub entries: Vec<(u32, u32)>,
+    /// Tangential spring elongation of each entry (m).
+    pub hist: Vec<V3>,
+    /// Entries touching at the last evaluation.
+    pub touching: usize,
+}
+
+impl WallList {
+    /// The non-zero history keyed by (persistent id, wall), sorted: call before the particles
+    /// are re-sorted.
+    pub(crate) fn history_by_id(&self, ids: &[ParticleId]) -> Vec<(u32, u32, V3)> {
+        let mut v: Vec<(u32, u32, V3)> = self
+            .entries
+            .iter()
+            .zip(&self.hist)
+            .filter(|(_, h)| **h != ZERO)
+            .map(|(&(i, w), &h)| (ids[i as usize].0, w, h))
+            .collect();
+        v.sort_by_key(|&(p, w, _)| (p, w));
+        v
+    }
+
+    /// Lists the particles near each wall and restores their history from `old`.
+    pub(crate) fn rebuild(
+        &mut self,
+        shape: &[Shape],
+        motion: &[Motion],
+        ids: &[ParticleId],
+        walls: &[Wall],
+        skin: f64,
+        old: &[(u32, u32, V3)],
+    ) {
+        self.entries.clear();
+        self.hist.clear();
+        if walls.is_empty() {
+            return;
+        }
+        for (i, (s, m)) in shape.iter().zip(motion).enumerate() {
+            if m.inv_mass == 0.0 {
+                continue;
+            }
+            for (w, wall) in walls.iter().enumerate() {
+                if wall.distance(s.pos) < s.radius + skin {
+                    self.entries.push((i as u32, w as u32));
+                    let key = (ids[i].0, w as u32);
+                    let h = match old.binary_search_by_key(&key, |&(p, w, _)| (p, w)) {
+                        Ok(k) => old[k].2,
+                        Err(_) => ZERO,
+                    };
+                    self.hist.push(h);
+                }
+            }
+        }
+    }
+}
+
+/// Adds every wall contact's force and torque to the particles' loads (in the fixed order of
+/// the wall list) and returns the force the particles exert on each wall.
+pub(crate) fn wall_pass<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+    list: &mut WallList,
     walls: &[Wall],
     table: &[PairParams],
     nmat: usize,
-    material: MaterialId,
-    s: &Shape,
-    m: &Motion,
-    hist: &mut [V3],
+    ps: &mut ParticleSet,
     dt: f64,
-    force: &mut V3,
-    torque: &mut V3,
-    reaction: &mut [V3],
-) {
-    for (w, wall) in walls.iter().enumerate() {
+) -> Vec<V3> {
+    let mut reaction = vec![ZERO; walls.len()];
+    let mut touching = 0;
+    for (&(i, w), hist) in list.entries.iter().zip(list.hist.iter_mut()) {
+        let (i, w) = (i as usize, w as usize);
+        let wall = &walls[w];
+        let s = ps.shape[i];
+        let m = ps.motion[i];
         let delta = s.radius - wall.distance(s.pos);
-        if delta <= 0.0 || m.inv_mass == 0.0 {
-            if hist[w] != ZERO {
-                hist[w] = ZERO;
-            }
+        if delta <= 0.0 {
+            *hist = ZERO;
             continue;
         }
+        touching += 1;
         // From the particle towards the wall.
         let n = scale(wall.normal, -1.0);
         let v_rel = sub(
             sub(wall.velocity, m.vel),
             cross(scale(m.angvel, s.radius), n),
         );
-        let pp = &table[material.0 as usize * nmat + wall.material.0 as usize];
+        let pp = &table[ps.material[i].0 as usize * nmat + wall.material.0 as usize];
         let out = contact_force::<HERTZ, RATIO, ROLL>(
             pp,
             dt,
@@ -80,10 +143,14 @@ pub(crate) fn wall_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
             s.radius,
             1.0 / m.inv_mass,
             m.angvel,
-            &mut hist[w],
+            *hist,
         );
-        *force = add(*force, out.force);
-        *torque = add(*torque, axpy(out.roll_torque, out.n_cross_ft, s.radius));
+        *hist = out.hist;
+        let l = &mut ps.load[i];
+        l.force = add(l.force, out.force);
+        l.torque = add(l.torque, axpy(out.roll_torque, out.n_cross_ft, s.radius));
         reaction[w] = sub(reaction[w], out.force);
     }
+    list.touching = touching;
+    reaction
 }
