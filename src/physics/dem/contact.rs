@@ -15,7 +15,7 @@
 //! resistance (`ROLL`), so the benchmark's linear law with constant damping pays for nothing it
 //! does not use.
 
-use crate::physics::math::{V3, ZERO, axpy, cross, dot, norm2, scale, sub};
+use crate::physics::math::{V3, ZERO, axpy, cross, dot, norm2, scale};
 
 /// The normal (and matching tangential) stiffness law.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -291,7 +291,8 @@ pub(crate) struct ContactOut {
 }
 
 /// One contact's force: the normal law, the tangential spring with history and Coulomb limit,
-/// and the optional rolling torque.
+/// and the optional rolling torque. Straight-line code (the Coulomb limit and the rolling
+/// direction are selects), so that the pair kernel can vectorise it across contacts.
 ///
 /// `r_eff` is R* (m), `m_eff` is m* (kg, used only when `RATIO`), `w_rel` is `ω_i − ω_j` (rad/s,
 /// used only when `ROLL`), `hist` the tangential spring elongation ξ (m); the returned
@@ -334,22 +335,30 @@ pub(crate) fn contact_force<const HERTZ: bool, const RATIO: bool, const ROLL: bo
     // Tangential spring: keep it in the current tangent plane, then stretch by the slip.
     let h = axpy(hist, n, -dot(hist, n));
     let h = axpy(h, vt, dt);
-    let mut ft = axpy(scale(h, kt), vt, ct);
-    let ft2 = norm2(ft);
+    let ft_trial = axpy(scale(h, kt), vt, ct);
+    let ft2 = norm2(ft_trial);
     let limit = p.mu * fn_mag;
-    let mut hist = h;
-    // A branch, not a select: measured faster on the settle benchmark, where most contacts
-    // stick, than computing the square root and division for every contact.
-    if ft2 > limit * limit {
-        // Sliding: the spring holds exactly the Coulomb force, minus its dashpot part.
-        ft = scale(ft, limit / ft2.sqrt());
-        let inv_kt = if HERTZ {
-            if kt > 0.0 { 1.0 / kt } else { 0.0 }
-        } else {
-            p.inv_kt
-        };
-        hist = scale(axpy(ft, vt, -ct), inv_kt);
-    }
+    // Selects, not branches: the pair kernel evaluates blocks of contacts lane by lane and
+    // relies on this being straight-line code to vectorise it.
+    let sliding = ft2 > limit * limit;
+    let s = if sliding {
+        limit / ft2.sqrt().max(1e-300)
+    } else {
+        1.0
+    };
+    let ft = scale(ft_trial, s);
+    // While sliding the spring holds exactly the Coulomb force, minus its dashpot part.
+    let inv_kt = if HERTZ {
+        if kt > 0.0 { 1.0 / kt.max(1e-300) } else { 0.0 }
+    } else {
+        p.inv_kt
+    };
+    let h_slide = scale(axpy(ft, vt, -ct), inv_kt);
+    let hist = [
+        if sliding { h_slide[0] } else { h[0] },
+        if sliding { h_slide[1] } else { h[1] },
+        if sliding { h_slide[2] } else { h[2] },
+    ];
 
     let force = axpy(ft, n, -fn_mag);
     let n_cross_ft = cross(n, ft);
@@ -385,12 +394,4 @@ pub(crate) fn elastic_energy(p: &PairParams, hertz: bool, delta: f64, r_eff: f64
     } else {
         0.5 * p.kn * delta * delta + 0.5 * p.kt * norm2(hist)
     }
-}
-
-/// Relative surface velocity of *j* with respect to *i* at the contact (m/s):
-/// `v_j − v_i − (r_i ω_i + r_j ω_j) × n`.
-#[inline(always)]
-pub(crate) fn relative_velocity(vi: V3, wi: V3, ri: f64, vj: V3, wj: V3, rj: f64, n: V3) -> V3 {
-    let w = axpy(scale(wi, ri), wj, rj);
-    sub(sub(vj, vi), cross(w, n))
 }

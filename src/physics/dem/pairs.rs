@@ -17,12 +17,143 @@
 
 use rayon::prelude::*;
 
-use crate::physics::dem::contact::{PairParams, contact_force, relative_velocity};
+use crate::physics::dem::contact::{PairParams, contact_force};
 use crate::physics::dem::neighbor_grid::{
     CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill,
 };
 use crate::physics::dem::particles::{Load, ParticleSet};
-use crate::physics::math::{V3, ZERO, add, axpy, norm2, scale, sub};
+use crate::physics::math::{V3, ZERO, add, axpy, cross, norm2, scale, sub};
+
+/// Contacts evaluated side by side in the force phase (one AVX-512 register of f64).
+const LANES: usize = 8;
+
+type Lanes = [f64; LANES];
+
+/// A block of contacts in structure-of-arrays form: inputs, pair parameters and outputs.
+struct Block {
+    /// Vector from i to j (m).
+    d: [Lanes; 3],
+    ri: Lanes,
+    rj: Lanes,
+    /// `v_j − v_i` (m/s).
+    v: [Lanes; 3],
+    /// `r_i ω_i + r_j ω_j` (m/s).
+    w: [Lanes; 3],
+    /// `ω_i − ω_j` (rad/s), rolling resistance only.
+    wr: [Lanes; 3],
+    /// `1/m_i + 1/m_j` (1/kg), ratio damping only.
+    inv_m: Lanes,
+    /// Tangential history in, then out (m).
+    h: [Lanes; 3],
+    kn: Lanes,
+    kt: Lanes,
+    cn_abs: Lanes,
+    ct_abs: Lanes,
+    cn_ratio: Lanes,
+    ct_ratio: Lanes,
+    mu: Lanes,
+    mu_roll: Lanes,
+    inv_kt: Lanes,
+    /// Force on i (N).
+    f: [Lanes; 3],
+    /// `n × F_t` (N).
+    c: [Lanes; 3],
+    /// Rolling torque on i (N·m).
+    mr: [Lanes; 3],
+}
+
+impl Block {
+    /// Every lane a force-free contact (two touching half-unit spheres at rest) with `p`.
+    fn dummy(p: &PairParams) -> Self {
+        let z = [0.0; LANES];
+        let mut b = Block {
+            d: [[1.0; LANES], z, z],
+            ri: [0.5; LANES],
+            rj: [0.5; LANES],
+            v: [z; 3],
+            w: [z; 3],
+            wr: [z; 3],
+            inv_m: [2.0; LANES],
+            h: [z; 3],
+            kn: z,
+            kt: z,
+            cn_abs: z,
+            ct_abs: z,
+            cn_ratio: z,
+            ct_ratio: z,
+            mu: z,
+            mu_roll: z,
+            inv_kt: z,
+            f: [z; 3],
+            c: [z; 3],
+            mr: [z; 3],
+        };
+        for l in 0..LANES {
+            b.set_params(l, p);
+        }
+        b
+    }
+
+    #[inline(always)]
+    fn set_params(&mut self, l: usize, p: &PairParams) {
+        self.kn[l] = p.kn;
+        self.kt[l] = p.kt;
+        self.cn_abs[l] = p.cn_abs;
+        self.ct_abs[l] = p.ct_abs;
+        self.cn_ratio[l] = p.cn_ratio;
+        self.ct_ratio[l] = p.ct_ratio;
+        self.mu[l] = p.mu;
+        self.mu_roll[l] = p.mu_roll;
+        self.inv_kt[l] = p.inv_kt;
+    }
+
+    /// The contact law in every lane.
+    #[inline(always)]
+    fn evaluate<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(&mut self, dt: f64) {
+        for l in 0..LANES {
+            let d = [self.d[0][l], self.d[1][l], self.d[2][l]];
+            let (ri, rj) = (self.ri[l], self.rj[l]);
+            let dist = norm2(d).sqrt();
+            let n = scale(d, 1.0 / dist);
+            let delta = ri + rj - dist;
+            let v = [self.v[0][l], self.v[1][l], self.v[2][l]];
+            let w = [self.w[0][l], self.w[1][l], self.w[2][l]];
+            let v_rel = sub(v, cross(w, n));
+            let r_eff = if HERTZ || ROLL {
+                ri * rj / (ri + rj)
+            } else {
+                0.0
+            };
+            let m_eff = if RATIO { 1.0 / self.inv_m[l] } else { 0.0 };
+            let w_rel = if ROLL {
+                [self.wr[0][l], self.wr[1][l], self.wr[2][l]]
+            } else {
+                ZERO
+            };
+            let p = PairParams {
+                kn: self.kn[l],
+                kt: self.kt[l],
+                cn_abs: self.cn_abs[l],
+                ct_abs: self.ct_abs[l],
+                cn_ratio: self.cn_ratio[l],
+                ct_ratio: self.ct_ratio[l],
+                mu: self.mu[l],
+                mu_roll: self.mu_roll[l],
+                inv_kt: self.inv_kt[l],
+            };
+            let h = [self.h[0][l], self.h[1][l], self.h[2][l]];
+            let out = contact_force::<HERTZ, RATIO, ROLL>(
+                &p, dt, n, delta, v_rel, r_eff, m_eff, w_rel, h,
+            );
+            for a in 0..3 {
+                self.f[a][l] = out.force[a];
+                self.c[a][l] = out.n_cross_ft[a];
+                self.mr[a][l] = out.roll_torque[a];
+                self.h[a][l] = out.hist[a];
+            }
+        }
+    }
+}
 
 /// Computes every particle–particle contact force into `ps.load` (overwriting it) and returns
 /// the number of touching pairs.
@@ -121,64 +252,80 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                 }
             }
 
-            // 3. force
+            // 3. force, LANES touching contacts at a time: gather their inputs into
+            // structure-of-arrays lanes, evaluate the contact law across the lanes (straight-line
+            // code the compiler vectorises), scatter. Unused lanes of the last block hold a
+            // force-free dummy contact.
             spill.clear();
-            for t in 0..cnt {
-                let k = at(new_e, t) as usize;
-                let i = at(new_r, t) as usize;
-                let p = at(partner, k);
-                let j = (p & INDEX_MASK) as usize;
-                let si = at(shape, i);
-                let sj = at(shape, j);
-                let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
-                let dist = norm2(d).sqrt();
-                let nrm = scale(d, 1.0 / dist);
-                let delta = si.radius + sj.radius - dist;
-                let mi = at(motion, i);
-                let mj = at(motion, j);
-                let v_rel = relative_velocity(
-                    mi.vel, mi.angvel, si.radius, mj.vel, mj.angvel, sj.radius, nrm,
-                );
-                let r_eff = if HERTZ || ROLL {
-                    si.radius * sj.radius / (si.radius + sj.radius)
-                } else {
-                    0.0
-                };
-                let m_eff = if RATIO {
-                    1.0 / (mi.inv_mass + mj.inv_mass)
-                } else {
-                    0.0
-                };
-                let w_rel = if ROLL {
-                    sub(mi.angvel, mj.angvel)
-                } else {
-                    ZERO
-                };
-                let pp = if nmat == 1 {
-                    &table[0]
-                } else {
-                    &table[material[i].0 as usize * nmat + material[j].0 as usize]
-                };
-                let h = at_mut(hist, k - base);
-                let out = contact_force::<HERTZ, RATIO, ROLL>(
-                    pp, dt, nrm, delta, v_rel, r_eff, m_eff, w_rel, *h,
-                );
-                *h = out.hist;
-                let li = at_mut(load, i - lo);
-                li.force = add(li.force, out.force);
-                li.torque = add(li.torque, axpy(out.roll_torque, out.n_cross_ft, si.radius));
-                let tj = sub(scale(out.n_cross_ft, sj.radius), out.roll_torque);
-                if (lo..hi).contains(&j) {
-                    let lj = at_mut(load, j - lo);
-                    lj.force = sub(lj.force, out.force);
-                    lj.torque = add(lj.torque, tj);
-                } else {
-                    spill.push(Spill {
-                        j: j as u32,
-                        force: scale(out.force, -1.0),
-                        torque: tj,
-                    });
+            let mut blk = Block::dummy(&table[0]);
+            let mut t0 = 0usize;
+            while t0 < cnt {
+                let m = (cnt - t0).min(LANES);
+                if m < LANES {
+                    blk = Block::dummy(&table[0]);
                 }
+                for l in 0..m {
+                    let k = at(new_e, t0 + l) as usize;
+                    let i = at(new_r, t0 + l) as usize;
+                    let p = at(partner, k);
+                    let j = (p & INDEX_MASK) as usize;
+                    let (si, sj) = (at(shape, i), at(shape, j));
+                    let (mi, mj) = (at(motion, i), at(motion, j));
+                    let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
+                    let v = sub(mj.vel, mi.vel);
+                    let w = axpy(scale(mi.angvel, si.radius), mj.angvel, sj.radius);
+                    let h = at(hist, k - base);
+                    for a in 0..3 {
+                        blk.d[a][l] = d[a];
+                        blk.v[a][l] = v[a];
+                        blk.w[a][l] = w[a];
+                        blk.h[a][l] = h[a];
+                        if ROLL {
+                            blk.wr[a][l] = mi.angvel[a] - mj.angvel[a];
+                        }
+                    }
+                    blk.ri[l] = si.radius;
+                    blk.rj[l] = sj.radius;
+                    if RATIO {
+                        blk.inv_m[l] = mi.inv_mass + mj.inv_mass;
+                    }
+                    if nmat > 1 {
+                        blk.set_params(
+                            l,
+                            &table[material[i].0 as usize * nmat + material[j].0 as usize],
+                        );
+                    }
+                }
+                blk.evaluate::<HERTZ, RATIO, ROLL>(dt);
+                for l in 0..m {
+                    let k = at(new_e, t0 + l) as usize;
+                    let i = at(new_r, t0 + l) as usize;
+                    let j = (at(partner, k) & INDEX_MASK) as usize;
+                    let f = [blk.f[0][l], blk.f[1][l], blk.f[2][l]];
+                    let c = [blk.c[0][l], blk.c[1][l], blk.c[2][l]];
+                    let mr = if ROLL {
+                        [blk.mr[0][l], blk.mr[1][l], blk.mr[2][l]]
+                    } else {
+                        ZERO
+                    };
+                    *at_mut(hist, k - base) = [blk.h[0][l], blk.h[1][l], blk.h[2][l]];
+                    let li = at_mut(load, i - lo);
+                    li.force = add(li.force, f);
+                    li.torque = add(li.torque, axpy(mr, c, blk.ri[l]));
+                    let tj = sub(scale(c, blk.rj[l]), mr);
+                    if (lo..hi).contains(&j) {
+                        let lj = at_mut(load, j - lo);
+                        lj.force = sub(lj.force, f);
+                        lj.torque = add(lj.torque, tj);
+                    } else {
+                        spill.push(Spill {
+                            j: j as u32,
+                            force: scale(f, -1.0),
+                            torque: tj,
+                        });
+                    }
+                }
+                t0 += m;
             }
             count[nxt] = cnt;
             *cur = nxt;
