@@ -554,3 +554,19 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     assert_eq!(one, run(2));
     assert_eq!(one, run(3));
 }
+
+/// `World::run` fuses each step's second half kick with the next step's first half: it must
+/// give bitwise the same state as stepping one at a time.
+#[test]
+fn run_is_bitwise_identical_to_single_steps() {
+    let init = generate_init(2000, 9);
+    let mut a = settle_world(&init, 981.0, 2e-5, 1e-3).unwrap();
+    let mut b = a.clone();
+    a.run(300).unwrap();
+    for _ in 0..300 {
+        b.step().unwrap();
+    }
+    assert!(a.counters.neighbor_rebuilds > 2);
+    assert_eq!(a.state_hash(), b.state_hash());
+    assert_eq!(a.touching_pairs(), b.touching_pairs());
+}

@@ -346,12 +346,13 @@ impl WorldBuilder {
             list: NeighborList::default(),
             wall_list: WallList::default(),
             touching: 0,
+            pre_drifted: None,
             counters: Counters::default(),
             time: 0.0,
             steps: 0,
         };
         world.rebuild();
-        world.evaluate_and_kick(0.0)?;
+        world.evaluate_and_kick(0.0, false)?;
         world.counters.reset();
         Ok(world)
     }
@@ -425,6 +426,9 @@ pub struct World {
     list: NeighborList,
     wall_list: WallList,
     touching: usize,
+    /// Set when the free particles already had the next step's first half (see
+    /// [`World::run`]): their largest squared displacement since the last build.
+    pre_drifted: Option<f64>,
     /// Per-stage timers and counts.
     pub counters: Counters,
     time: f64,
@@ -449,16 +453,67 @@ macro_rules! dispatch {
 impl World {
     /// Advances the world by one time step.
     pub fn step(&mut self) -> Result<(), PhysicsError> {
+        self.step_inner(false)
+    }
+
+    /// Runs `n` steps. Bitwise the same as `n` calls of [`World::step`], but each step's second
+    /// half kick and the next step's first half kick and drift share one pass over the
+    /// particles.
+    pub fn run(&mut self, n: u64) -> Result<(), PhysicsError> {
+        for k in 0..n {
+            self.step_inner(k + 1 < n)?;
+        }
+        Ok(())
+    }
+
+    /// One step; with `fuse_next`, free particles also get the first half of the next step
+    /// (which must then follow without changes to the world in between).
+    fn step_inner(&mut self, fuse_next: bool) -> Result<(), PhysicsError> {
         let dt = self.dt;
         let h = 0.5 * dt;
         let t = Instant::now();
 
         // 1. half kick + drift of free particles, with the displacement since the last build.
+        let mut max_d2 = match self.pre_drifted.take() {
+            Some(m) => m,
+            None => self.first_half(),
+        };
+        for c in &mut self.clumps {
+            c.kick(h);
+            c.drift(dt);
+        }
+        max_d2 = max_d2.max(self.place_members());
+        let t = lap(&mut self.counters.integrate_time, t);
+        if max_d2.is_nan() || max_d2 == f64::INFINITY {
+            return Err(PhysicsError::NonFinite {
+                step: self.steps,
+                time: self.time,
+            });
+        }
+
+        // 2. neighbours
+        if max_d2 > 0.25 * self.skin * self.skin {
+            self.rebuild();
+            lap(&mut self.counters.neighbor_time, t);
+        }
+
+        // 3-4. forces and the second half kick
+        self.evaluate_and_kick(h, fuse_next)?;
+        self.steps += 1;
+        self.counters.steps += 1;
+        self.time += dt;
+        Ok(())
+    }
+
+    /// First half kick and drift of the free particles; returns their largest squared
+    /// displacement since the last neighbour build (+∞ for a non-finite one).
+    fn first_half(&mut self) -> f64 {
+        let dt = self.dt;
+        let h = 0.5 * dt;
         let g = self.params.gravity;
         let ps = &mut self.particles;
         let pos_at_build = &self.list.pos_at_build;
-        let mut max_d2 = ps
-            .shape
+        ps.shape
             .par_chunks_mut(CHUNK)
             .zip(ps.motion.par_chunks_mut(CHUNK))
             .zip(ps.load.par_chunks(CHUNK))
@@ -486,40 +541,7 @@ impl World {
                 }
                 m
             })
-            .reduce(|| 0.0, f64::max);
-        for c in &mut self.clumps {
-            c.kick(h);
-            c.drift(dt);
-        }
-        max_d2 = max_d2.max(self.place_members());
-        let t = lap(&mut self.counters.integrate_time, t);
-        if max_d2.is_nan() || max_d2 == f64::INFINITY {
-            return Err(PhysicsError::NonFinite {
-                step: self.steps,
-                time: self.time,
-            });
-        }
-
-        // 2. neighbours
-        if max_d2 > 0.25 * self.skin * self.skin {
-            self.rebuild();
-            lap(&mut self.counters.neighbor_time, t);
-        }
-
-        // 3-4. forces and the second half kick
-        self.evaluate_and_kick(h)?;
-        self.steps += 1;
-        self.counters.steps += 1;
-        self.time += dt;
-        Ok(())
-    }
-
-    /// Runs `n` steps.
-    pub fn run(&mut self, n: u64) -> Result<(), PhysicsError> {
-        for _ in 0..n {
-            self.step()?;
-        }
-        Ok(())
+            .reduce(|| 0.0, f64::max)
     }
 
     fn rebuild(&mut self) {
@@ -570,7 +592,7 @@ impl World {
 
     /// Contact forces, wall forces, gravity and local damping into every load, reduction of
     /// members' loads to their clumps, then the half kick `h` (0 to evaluate only).
-    fn evaluate_and_kick(&mut self, h: f64) -> Result<(), PhysicsError> {
+    fn evaluate_and_kick(&mut self, h: f64, fuse_next: bool) -> Result<(), PhysicsError> {
         let t = Instant::now();
         let nmat = self.contacts.materials();
         let law = self.law;
@@ -591,12 +613,17 @@ impl World {
             )
         );
         let t = lap(&mut self.counters.contact_time, t);
-        let ok = kick(
+        let (ok, max_d2) = kick(
             &mut self.particles,
+            &self.list.pos_at_build,
             self.params.gravity,
             self.params.local_damping,
             h,
+            if fuse_next { self.dt } else { 0.0 },
         );
+        if fuse_next {
+            self.pre_drifted = Some(max_d2);
+        }
         self.reduce_clumps(h);
         lap(&mut self.counters.integrate_time, t);
         if ok {
@@ -817,13 +844,27 @@ impl World {
 /// Gravity enters as an acceleration, `v += h (F/m + g)`, so the stored load holds the other
 /// forces only. With local damping the damped total `F + m g` is what moves the particle; the
 /// load then stores it minus `m g`, so that the next first half kick uses the same force.
-fn kick(ps: &mut ParticleSet, g: V3, alpha: f64, h: f64) -> bool {
+///
+/// With `drift_dt > 0` the same pass also applies the next step's first half kick and drift
+/// (`v += h (F/m + g)`, `x += drift_dt v`, the same arithmetic as [`World::step`] does at the
+/// start of a step) and returns the largest squared displacement since the last build.
+fn kick(
+    ps: &mut ParticleSet,
+    pos_at_build: &[V3],
+    g: V3,
+    alpha: f64,
+    h: f64,
+    drift_dt: f64,
+) -> (bool, f64) {
     ps.motion
         .par_chunks_mut(CHUNK)
         .zip(ps.load.par_chunks_mut(CHUNK))
         .zip(ps.clump.par_chunks(CHUNK))
-        .map(|((motion, load), clump)| {
+        .zip(ps.shape.par_chunks_mut(CHUNK))
+        .zip(pos_at_build.par_chunks(CHUNK))
+        .map(|((((motion, load), clump), shape), built)| {
             let mut finite = true;
+            let mut m = 0.0f64;
             for k in 0..motion.len() {
                 let mo = &mut motion[k];
                 if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
@@ -845,10 +886,23 @@ fn kick(ps: &mut ParticleSet, g: V3, alpha: f64, h: f64) -> bool {
                     + mo.angvel[1]
                     + mo.angvel[2])
                     .is_finite();
+                if drift_dt > 0.0 {
+                    mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
+                    mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+                    shape[k].pos = axpy(shape[k].pos, mo.vel, drift_dt);
+                    let d2 = norm2(sub(shape[k].pos, built[k]));
+                    m = if d2 <= m {
+                        m
+                    } else if d2.is_nan() {
+                        f64::INFINITY
+                    } else {
+                        d2
+                    };
+                }
             }
-            finite
+            (finite, m)
         })
-        .reduce(|| true, |a, b| a && b)
+        .reduce(|| (true, 0.0), |a, b| (a.0 && b.0, a.1.max(b.1)))
 }
 
 /// PFC's local damping: each component reduced by `α |F_k|` against the velocity component.
