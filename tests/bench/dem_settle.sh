@@ -4,23 +4,25 @@
 #
 #   bash tests/bench/dem_settle.sh                 # levee + LIGGGHTS, 1 g and 100 g, 1 and 2 threads
 #   PEERS="liggghts lammps" REPEATS=3 bash tests/bench/dem_settle.sh
-#   SCALING=1 bash tests/bench/dem_settle.sh      # also levee at 22k, 100k, 400k particles
+#   SCALING=1 GRAVITIES= bash tests/bench/dem_settle.sh   # only levee at 22k, 100k, 400k particles
 #
 # Knobs: NSTEPS (20000), REPEATS (3), GRAVITIES ("9.81 981"), THREADS ("1 2"), PEERS
 # ("liggghts"), OUTDIR (/tmp/levee-bench), LEVEE (target/release/levee), SCALING (0),
-# SCALING_STEPS (4000).
+# SCALING_STEPS (5000), SCALING_GRAVITY (981).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 SHARED="${SHARED:-$ROOT/../shared}"
 NSTEPS="${NSTEPS:-20000}"
 REPEATS="${REPEATS:-3}"
-GRAVITIES="${GRAVITIES:-9.81 981}"
-THREADS="${THREADS:-1 2}"
-PEERS="${PEERS:-liggghts}"
+GRAVITIES="${GRAVITIES-9.81 981}"
+THREADS="${THREADS-1 2}"
+PEERS="${PEERS-liggghts}"
 OUTDIR="${OUTDIR:-/tmp/levee-bench}"
 LEVEE="${LEVEE:-$ROOT/target/release/levee}"
 SCALING="${SCALING:-0}"
-SCALING_STEPS="${SCALING_STEPS:-4000}"
+SCALING_STEPS="${SCALING_STEPS:-5000}"
+# 100 g: the lattice lands within ~1000 steps, so most of the run is a dense, moving bed
+SCALING_GRAVITY="${SCALING_GRAVITY:-981}"
 
 mkdir -p "$OUTDIR"
 python3 "$SHARED/peers/common/gen_settle_init.py" "$OUTDIR" >/dev/null
@@ -49,7 +51,7 @@ done
 
 if [ "$SCALING" = 1 ]; then
   for n in 22303 100000 400000; do
-    line=$("$LEVEE" bench dem --particles "$n" --steps "$SCALING_STEPS" --threads 1 --json)
+    line=$("$LEVEE" bench dem --particles "$n" --steps "$SCALING_STEPS" --gravity "$SCALING_GRAVITY" --threads 1 --json)
     echo "SCALING n=$n $line"
   done
 fi
