@@ -136,12 +136,12 @@ fn wall_restitution() {
 
 /// A sphere resting on a floor under gravity tilted by θ (an incline). Returns the velocity
 /// along the slope at times t1 and t2 and the displacement along it at t2.
-fn incline(tan_theta: f64, rotation_locked: bool, mu: f64, mu_roll: f64) -> (f64, f64, f64, f64) {
+fn incline(tan_theta: f64, rotation_locked: bool, mu: f64) -> (f64, f64, f64, f64) {
     let g = 9.81;
     let th = tan_theta.atan();
     let gravity = [g * th.sin(), 0.0, -g * th.cos()];
     let kn = 1e5;
-    let mut props = ContactProps::linear(
+    let props = ContactProps::linear(
         kn,
         kn,
         mu,
@@ -150,7 +150,6 @@ fn incline(tan_theta: f64, rotation_locked: bool, mu: f64, mu_roll: f64) -> (f64
             tangential: 0.3,
         },
     );
-    props.rolling_friction = mu_roll;
     let m = mass(R);
     // start at the static overlap so the normal force needs no settling
     let z0 = R - m * g * th.cos() / kn;
@@ -179,12 +178,12 @@ fn incline(tan_theta: f64, rotation_locked: bool, mu: f64, mu_roll: f64) -> (f64
 #[test]
 fn incline_sticks_below_and_slides_above_friction_angle() {
     let mu = 0.5;
-    let (_, v, x, _) = incline(0.45, true, mu, 0.0);
+    let (_, v, x, _) = incline(0.45, true, mu);
     assert!(v.abs() < 1e-5, "sticking sphere still moves at {v} m/s");
     assert!(x.abs() < 1e-6, "sticking sphere crept {x} m");
 
     let tan = 0.7;
-    let (a, _, _, g) = incline(tan, true, mu, 0.0);
+    let (a, _, _, g) = incline(tan, true, mu);
     let th = f64::atan(tan);
     let expected = g * (th.sin() - mu * th.cos());
     assert!(
@@ -198,7 +197,7 @@ fn incline_sticks_below_and_slides_above_friction_angle() {
 #[test]
 fn sphere_rolls_down_incline_at_five_sevenths_g_sin_theta() {
     let tan = 0.4;
-    let (a, _, _, g) = incline(tan, false, 0.5, 0.0);
+    let (a, _, _, g) = incline(tan, false, 0.5);
     let expected = 5.0 / 7.0 * g * f64::atan(tan).sin();
     assert!(
         rel(a, expected) < 0.01,

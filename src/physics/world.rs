@@ -28,7 +28,7 @@ use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
 use crate::physics::dem::neighbor_grid::{CHUNK, MAX_PARTICLES, NeighborList};
 use crate::physics::dem::pairs::pair_forces;
 use crate::physics::dem::particles::{
-    MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
+    Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
 };
 use crate::physics::dem::walls::{Wall, WallList, wall_pass};
 use crate::physics::error::PhysicsError;
@@ -524,19 +524,7 @@ impl World {
                 for k in 0..shape.len() {
                     let mo = &mut motion[k];
                     if clump[k] == NO_CLUMP && mo.inv_mass > 0.0 {
-                        let l = &load[k];
-                        mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
-                        mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
-                        shape[k].pos = axpy(shape[k].pos, mo.vel, dt);
-                        // NaN fails every comparison: `max` would drop it, so turn it into +∞
-                        let d2 = norm2(sub(shape[k].pos, built[k]));
-                        m = if d2 <= m {
-                            m
-                        } else if d2.is_nan() {
-                            f64::INFINITY
-                        } else {
-                            d2
-                        };
+                        kick_drift(mo, &load[k], &mut shape[k], built[k], g, h, dt, &mut m);
                     }
                 }
                 m
@@ -887,22 +875,40 @@ fn kick(
                     + mo.angvel[2])
                     .is_finite();
                 if drift_dt > 0.0 {
-                    mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
-                    mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
-                    shape[k].pos = axpy(shape[k].pos, mo.vel, drift_dt);
-                    let d2 = norm2(sub(shape[k].pos, built[k]));
-                    m = if d2 <= m {
-                        m
-                    } else if d2.is_nan() {
-                        f64::INFINITY
-                    } else {
-                        d2
-                    };
+                    kick_drift(mo, l, &mut shape[k], built[k], g, h, drift_dt, &mut m);
                 }
             }
             (finite, m)
         })
         .reduce(|| (true, 0.0), |a, b| (a.0 && b.0, a.1.max(b.1)))
+}
+
+/// The first half of a velocity-Verlet step for one free particle: half kick with its stored
+/// load and gravity, drift, and the running maximum `max_d2` of the squared displacement since
+/// the last build (NaN fails every comparison and `max` would drop it, so it becomes +∞).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn kick_drift(
+    mo: &mut Motion,
+    l: &Load,
+    s: &mut Shape,
+    built: V3,
+    g: V3,
+    h: f64,
+    dt: f64,
+    max_d2: &mut f64,
+) {
+    mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
+    mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+    s.pos = axpy(s.pos, mo.vel, dt);
+    let d2 = norm2(sub(s.pos, built));
+    *max_d2 = if d2 <= *max_d2 {
+        *max_d2
+    } else if d2.is_nan() {
+        f64::INFINITY
+    } else {
+        d2
+    };
 }
 
 /// PFC's local damping: each component reduced by `α |F_k|` against the velocity component.
