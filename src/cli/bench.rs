@@ -75,6 +75,7 @@ fn dem(a: DemArgs) -> Result<()> {
         .context("starting the thread pool")?;
     let (world, wall_s) = pool.install(|| -> Result<_> {
         let mut world = settle_world(&init, a.gravity, a.dt, a.skin)?;
+        drop(init);
         let t = Instant::now();
         world.run(a.steps)?;
         Ok((world, t.elapsed().as_secs_f64()))

@@ -129,7 +129,7 @@ impl WorldBuilder {
 
     /// Checks everything, chooses the time step and the skin, builds the first neighbour list
     /// and evaluates the initial forces.
-    pub fn build(self) -> Result<World, PhysicsError> {
+    pub fn build(mut self) -> Result<World, PhysicsError> {
         let bad = |m: String| Err(PhysicsError::InvalidParameter(m));
         let p = &self.params;
         let nmat = self.contacts.materials();
@@ -293,6 +293,10 @@ impl WorldBuilder {
         if mobile == 0 {
             min_mass = 1.0; // nothing moves; any step is stable
         }
+        // The specifications are in the particle set now; free them before the first
+        // neighbour build, which is the memory peak.
+        self.spheres = Vec::new();
+        self.clumps = Vec::new();
 
         let min_radius = ps
             .shape

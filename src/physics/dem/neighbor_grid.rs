@@ -395,12 +395,28 @@ impl NeighborList {
         let shift_table = &self.shifts;
         let row_start = &self.row_start;
         let partner = &self.partner;
-        let per_chunk: Vec<(Vec<V3>, Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
-            .into_par_iter()
-            .map(|c| {
+        // Written in place, chunk by chunk (no second copy of the history at the peak).
+        let nchunks = n.div_ceil(CHUNK);
+        self.hist.clear();
+        self.hist.resize(total as usize, ZERO);
+        self.chunks.resize_with(nchunks, ChunkContacts::default);
+        self.chunks.truncate(nchunks);
+        let mut hist_slices: Vec<&mut [V3]> = Vec::with_capacity(nchunks);
+        let mut rest: &mut [V3] = &mut self.hist[..];
+        for c in 0..nchunks {
+            let len = (row_start[((c + 1) * CHUNK).min(n)] - row_start[c * CHUNK]) as usize;
+            let (a, b) = rest.split_at_mut(len);
+            hist_slices.push(a);
+            rest = b;
+        }
+        self.chunks
+            .par_iter_mut()
+            .zip(hist_slices.into_par_iter())
+            .enumerate()
+            .for_each(|(c, (cc, hist))| {
                 let lo = c * CHUNK;
                 let hi = (lo + CHUNK).min(n);
-                let mut hist = Vec::with_capacity((row_start[hi] - row_start[lo]) as usize);
+                let base = row_start[lo] as usize;
                 let mut touching = Vec::new();
                 let mut rows = Vec::new();
                 for i in lo..hi {
@@ -414,69 +430,58 @@ impl NeighborList {
                         let sj = shapes[j];
                         let d = sub(add(sj.pos, shift_table[(p >> INDEX_BITS) as usize]), si.pos);
                         let r = si.radius + sj.radius;
-                        let h = if norm2(d) < r * r {
-                            old.lookup(ids[i].0, ids[j].0)
-                        } else {
-                            ZERO
-                        };
-                        if h != ZERO {
-                            touching.push(k as u32);
-                            rows.push(i as u32);
+                        if norm2(d) < r * r {
+                            let h = old.lookup(ids[i].0, ids[j].0);
+                            if h != ZERO {
+                                touching.push(k as u32);
+                                rows.push(i as u32);
+                                hist[k - base] = h;
+                            }
                         }
-                        hist.push(h);
                     }
                 }
-                (hist, touching, rows)
-            })
-            .collect();
-        self.hist.clear();
-        self.hist.reserve(total as usize);
-        self.chunks
-            .resize_with(per_chunk.len(), ChunkContacts::default);
-        self.chunks.truncate(per_chunk.len());
-        for (cc, (h, t, r)) in self.chunks.iter_mut().zip(per_chunk) {
-            self.hist.extend_from_slice(&h);
-            cc.reset(t, r);
-        }
-        self.pos_at_build = ps.shape.iter().map(|s| s.pos).collect();
+                cc.reset(touching, rows);
+            });
+        drop(old);
+        self.pos_at_build.clear();
+        self.pos_at_build.extend(ps.shape.iter().map(|s| s.pos));
     }
 
     /// The non-zero history of the current list, keyed by persistent id (lower id first, the
     /// elongation oriented from the lower id's particle to the higher's).
     fn history_by_id(&self, ps: &ParticleSet) -> HistoryById {
         let n = ps.len();
-        let mut pairs: Vec<(u32, u32, V3)> = Vec::new();
-        // Only entries of the last evaluation's touching sets can hold history.
-        for cc in &self.chunks {
-            let c = cc.cur;
-            for (&k, &i) in cc.entry[c][..cc.count[c]].iter().zip(&cc.row[c]) {
-                let (k, i) = (k as usize, i as usize);
-                let h = self.hist[k];
-                if h == ZERO {
-                    continue;
-                }
-                let j = (self.partner[k] & INDEX_MASK) as usize;
-                let (a, b) = (ps.id[i].0, ps.id[j].0);
-                if a < b {
-                    pairs.push((a, b, h));
-                } else {
-                    pairs.push((b, a, scale(h, -1.0)));
+        // Only entries of the last evaluation's touching sets can hold history. Two passes
+        // over them (count, then fill) build the table without an intermediate list.
+        let each = |f: &mut dyn FnMut(u32, u32, V3)| {
+            for cc in &self.chunks {
+                let c = cc.cur;
+                for (&k, &i) in cc.entry[c][..cc.count[c]].iter().zip(&cc.row[c]) {
+                    let h = self.hist[k as usize];
+                    if h == ZERO {
+                        continue;
+                    }
+                    let j = (self.partner[k as usize] & INDEX_MASK) as usize;
+                    let (a, b) = (ps.id[i as usize].0, ps.id[j].0);
+                    if a < b {
+                        f(a, b, h);
+                    } else {
+                        f(b, a, scale(h, -1.0));
+                    }
                 }
             }
-        }
+        };
         let mut start = vec![0u32; n + 1];
-        for &(a, _, _) in &pairs {
-            start[a as usize + 1] += 1;
-        }
+        each(&mut |a, _, _| start[a as usize + 1] += 1);
         for k in 0..n {
             start[k + 1] += start[k];
         }
         let mut fill = start.clone();
-        let mut entries = vec![(0u32, ZERO); pairs.len()];
-        for &(a, b, h) in &pairs {
+        let mut entries = vec![(0u32, ZERO); start[n] as usize];
+        each(&mut |a, b, h| {
             entries[fill[a as usize] as usize] = (b, h);
             fill[a as usize] += 1;
-        }
+        });
         HistoryById { start, entries }
     }
 
