@@ -12,9 +12,9 @@ pub struct Counters {
     pub neighbor_rebuilds: u64,
     /// Wall time in neighbour rebuilds: re-sort, list build, history transfer.
     pub neighbor_time: Duration,
-    /// Wall time in particle–particle contact forces (including the gather of spilled forces).
+    /// Wall time in contact forces: particle pairs (with the gather of spilled forces) and walls.
     pub contact_time: Duration,
-    /// Wall time in integration, walls, gravity, damping and clumps.
+    /// Wall time in integration: kicks, drift, gravity, local damping and clumps.
     pub integrate_time: Duration,
 }
 

@@ -6,9 +6,13 @@
 //! 1. half kick and drift of every free particle (`v += ½dt F/m`, `x += dt v`), same for each
 //!    clump, whose members are then placed from the pose;
 //! 2. neighbour rebuild when a particle has moved more than half the skin;
-//! 3. particle–particle forces (the chunked two-pass kernel of `dem::pairs`);
-//! 4. per particle: wall contacts, gravity, local damping, and the second half kick; members'
-//!    loads are reduced to their clumps, which get their half kick.
+//! 3. particle–particle forces (the chunked two-pass kernel of `dem::pairs`), then the wall
+//!    contacts of the particles listed near each wall;
+//! 4. per particle: gravity, local damping and the second half kick; members' loads are
+//!    reduced to their clumps, which get their half kick.
+//!
+//! [`World::run`] does the same steps but fuses each step's second half kick with the next
+//! step's first half kick and drift into one pass (bitwise the same result).
 //!
 //! Every parallel loop runs over the fixed chunks of
 //! [`crate::physics::dem::neighbor_grid::CHUNK`] particles and every float reduction adds
@@ -726,6 +730,11 @@ impl World {
     /// Touching particle–particle pairs at the last evaluation.
     pub fn touching_pairs(&self) -> usize {
         self.touching
+    }
+
+    /// Touching particle–wall contacts at the last evaluation.
+    pub fn wall_contacts(&self) -> usize {
+        self.wall_list.touching
     }
 
     /// Listed neighbour pairs.
