@@ -218,6 +218,25 @@ pub(crate) struct NeighborList {
     pub chunks: Vec<ChunkContacts>,
 }
 
+/// Splits per-entry data (such as the history) into the runs owned by each chunk's rows, so
+/// that the chunks can be processed in parallel.
+pub(crate) fn entries_by_chunk<'a, T>(
+    v: &'a mut [T],
+    row_start: &[u32],
+    n: usize,
+) -> Vec<&'a mut [T]> {
+    let nchunks = n.div_ceil(CHUNK);
+    let mut out = Vec::with_capacity(nchunks);
+    let mut rest = v;
+    for c in 0..nchunks {
+        let len = (row_start[((c + 1) * CHUNK).min(n)] - row_start[c * CHUNK]) as usize;
+        let (a, b) = rest.split_at_mut(len);
+        out.push(a);
+        rest = b;
+    }
+    out
+}
+
 /// Shift code of "no periodic shift" (the shift per axis is in −2..=2, coded base 5).
 const NO_SHIFT: u32 = 2 * 25 + 2 * 5 + 2;
 
@@ -401,14 +420,7 @@ impl NeighborList {
         self.hist.resize(total as usize, ZERO);
         self.chunks.resize_with(nchunks, ChunkContacts::default);
         self.chunks.truncate(nchunks);
-        let mut hist_slices: Vec<&mut [V3]> = Vec::with_capacity(nchunks);
-        let mut rest: &mut [V3] = &mut self.hist[..];
-        for c in 0..nchunks {
-            let len = (row_start[((c + 1) * CHUNK).min(n)] - row_start[c * CHUNK]) as usize;
-            let (a, b) = rest.split_at_mut(len);
-            hist_slices.push(a);
-            rest = b;
-        }
+        let hist_slices = entries_by_chunk(&mut self.hist, row_start, n);
         self.chunks
             .par_iter_mut()
             .zip(hist_slices.into_par_iter())

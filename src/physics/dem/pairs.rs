@@ -19,10 +19,10 @@ use rayon::prelude::*;
 
 use crate::physics::dem::contact::{PairParams, contact_force};
 use crate::physics::dem::neighbor_grid::{
-    CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill,
+    CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, entries_by_chunk,
 };
 use crate::physics::dem::particles::{Load, ParticleSet};
-use crate::physics::math::{V3, ZERO, add, axpy, cross, norm2, scale, sub};
+use crate::physics::math::{ZERO, add, axpy, cross, norm2, scale, sub};
 
 /// Contacts evaluated side by side in the force phase (one AVX-512 register of f64).
 const LANES: usize = 8;
@@ -165,7 +165,6 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     dt: f64,
 ) -> usize {
     let n = ps.len();
-    let nchunks = n.div_ceil(CHUNK);
     let NeighborList {
         row_start,
         partner,
@@ -176,16 +175,7 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     } = list;
     let (row_start, partner, shifts) = (&row_start[..], &partner[..], &shifts[..]);
 
-    // Each chunk's rows own a contiguous run of entries: hand each its slice of the history.
-    let mut hist_slices: Vec<&mut [V3]> = Vec::with_capacity(nchunks);
-    let mut rest: &mut [V3] = &mut hist[..];
-    for c in 0..nchunks {
-        let lo = row_start[c * CHUNK] as usize;
-        let hi = row_start[((c + 1) * CHUNK).min(n)] as usize;
-        let (a, b) = rest.split_at_mut(hi - lo);
-        hist_slices.push(a);
-        rest = b;
-    }
+    let hist_slices = entries_by_chunk(hist, row_start, n);
 
     let shape = &ps.shape[..];
     let motion = &ps.motion[..];
