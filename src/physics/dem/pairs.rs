@@ -7,9 +7,10 @@
 //!    only for touching ones);
 //! 2. *forget*: clear the history of entries that touched at the last evaluation and no longer
 //!    do (a merge of two sorted arrays, so separated pairs cost nothing per step);
-//! 3. *force*: evaluate the contact law for the touching entries and add the results to both
-//!    particles when both are rows of the chunk, or to the row and to a spill array when the
-//!    partner belongs to another chunk.
+//! 3. *force*: gather the touching entries [`LANES`] at a time into structure-of-arrays
+//!    lanes, evaluate the contact law across the lanes (straight-line code that the compiler
+//!    vectorises), and add the results to both particles when both are rows of the chunk, or to
+//!    the row and to a spill array when the partner belongs to another chunk.
 //!
 //! Spills are then applied in chunk order. Every particle's force is therefore summed in an
 //! order fixed by the list alone, whatever the number of threads: bitwise identical results
