@@ -569,3 +569,58 @@ fn run_is_bitwise_identical_to_single_steps() {
     assert_eq!(a.state_hash(), b.state_hash());
     assert_eq!(a.touching_pairs(), b.touching_pairs());
 }
+
+/// The in-place re-sort: every field of every particle moves to where the order says, for a
+/// random permutation (long cycles) and for one that is nearly the identity (a re-sort).
+#[test]
+fn permute_moves_every_field() {
+    use levee::physics::dem::particles::{Load, Motion, ParticleSet, Shape};
+    let n = 5000usize;
+    let make = || {
+        let mut ps = ParticleSet::default();
+        for k in 0..n {
+            let f = k as f64;
+            ps.shape.push(Shape {
+                pos: [f, 2.0 * f, 3.0 * f],
+                radius: f + 0.5,
+            });
+            ps.motion.push(Motion {
+                vel: [-f; 3],
+                inv_mass: f,
+                angvel: [f * 7.0; 3],
+                inv_inertia: f * 9.0,
+            });
+            ps.load.push(Load::new([f * 11.0; 3], [f * 13.0; 3]));
+            ps.material.push(MaterialId((k % 7) as u16));
+            ps.clump.push(k as u32 * 3);
+            ps.id.push(ParticleId(k as u32));
+            ps.index_of.push(k as u32);
+        }
+        ps
+    };
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+    let mut random: Vec<u32> = (0..n as u32).collect();
+    for k in (1..n).rev() {
+        random.swap(k, (rng.next_u64() % (k as u64 + 1)) as usize);
+    }
+    let mut near: Vec<u32> = (0..n as u32).collect();
+    for k in (0..n - 3).step_by(97) {
+        near.swap(k, k + 3);
+    }
+    for order in [random, near] {
+        let mut ps = make();
+        ps.permute(&order);
+        for (k, &o) in order.iter().enumerate() {
+            let f = o as f64;
+            assert_eq!(ps.shape[k].pos, [f, 2.0 * f, 3.0 * f]);
+            assert_eq!(ps.shape[k].radius, f + 0.5);
+            assert_eq!(ps.motion[k].vel, [-f; 3]);
+            assert_eq!(ps.motion[k].inv_inertia, f * 9.0);
+            assert_eq!(ps.load[k].torque, [f * 13.0; 3]);
+            assert_eq!(ps.material[k], MaterialId((o % 7) as u16));
+            assert_eq!(ps.clump[k], o * 3);
+            assert_eq!(ps.id[k], ParticleId(o));
+            assert_eq!(ps.index_of[o as usize], k as u32);
+        }
+    }
+}

@@ -185,11 +185,18 @@ pub(crate) struct ChunkContacts {
 }
 
 impl ChunkContacts {
-    fn reset(&mut self, entry: Vec<u32>, row: Vec<u32>) {
+    /// Makes buffer 0 the current touching set, empty, keeping the buffers' allocations.
+    fn clear(&mut self) {
         self.cur = 0;
-        self.count = [entry.len(), 0];
-        self.entry[0] = entry;
-        self.row[0] = row;
+        self.count = [0, 0];
+        self.entry[0].clear();
+        self.row[0].clear();
+    }
+
+    fn push(&mut self, k: u32, i: u32) {
+        self.entry[0].push(k);
+        self.row[0].push(i);
+        self.count[0] += 1;
     }
 }
 
@@ -216,6 +223,31 @@ pub(crate) struct NeighborList {
     pub pos_at_build: Vec<V3>,
     /// Per-chunk contact state.
     pub chunks: Vec<ChunkContacts>,
+    /// Working storage of the rebuild, kept between rebuilds so that a rebuild allocates
+    /// nothing once the sizes have settled (freed and re-allocated temporaries of this size
+    /// would stay in the allocator's heap as high water).
+    scratch: RebuildScratch,
+}
+
+/// See [`NeighborList::scratch`].
+#[derive(Clone, Debug, Default)]
+struct RebuildScratch {
+    /// Cell of each particle.
+    cells: Vec<u32>,
+    /// First particle of each cell (counting sort), and the fill cursor.
+    start: Vec<u32>,
+    fill: Vec<u32>,
+    /// New storage order.
+    order: Vec<u32>,
+    /// Periodic image of each clump member (periods per axis), before and after the sort.
+    image: Vec<[i8; 3]>,
+    image_sorted: Vec<[i8; 3]>,
+    /// Positions in the box, when some clump member lies outside it.
+    wrapped: Vec<Shape>,
+    /// Each chunk's row lengths and partners.
+    built: Vec<(Vec<u32>, Vec<u32>)>,
+    /// History by persistent id.
+    old: HistoryById,
 }
 
 /// Splits per-entry data (such as the history) into the runs owned by each chunk's rows, so
@@ -270,19 +302,25 @@ impl NeighborList {
             .collect();
 
         // Old history keyed by persistent id, so that it survives the permutation.
-        let old = self.history_by_id(ps);
+        let mut sc = std::mem::take(&mut self.scratch);
+        self.history_by_id(ps, &mut sc.old);
 
         // Wrap free particles into the box. Clump members are placed from their body's pose
         // and keep their position; `image` counts the periods that bring each into the box.
-        let mut image = vec![[0i8; 3]; n];
+        sc.image.clear();
+        let mut any_image = false;
         for a in 0..3 {
             if domain.periodic[a] {
-                for ((s, &c), im) in ps.shape.iter_mut().zip(&ps.clump).zip(image.iter_mut()) {
+                if sc.image.is_empty() {
+                    sc.image.resize(n, [0; 3]);
+                }
+                for ((s, &c), im) in ps.shape.iter_mut().zip(&ps.clump).zip(sc.image.iter_mut()) {
                     let w = domain.lo[a] + (s.pos[a] - domain.lo[a]).rem_euclid(len[a]);
                     if c == NO_CLUMP {
                         s.pos[a] = w;
                     } else {
                         im[a] = ((w - s.pos[a]) / len[a]).round() as i8;
+                        any_image |= im[a] != 0;
                     }
                 }
             }
@@ -291,51 +329,72 @@ impl NeighborList {
         // Counting sort into cell order (stable: ties keep their current order).
         let cutoff = 2.0 * max_radius + skin;
         let grid = CellGrid::new(domain, cutoff, &ps.shape);
-        let cells: Vec<u32> = ps
-            .shape
+        sc.cells.clear();
+        ps.shape
             .par_iter()
             .map(|s| grid.cell_of(s.pos) as u32)
-            .collect();
-        let mut start = vec![0u32; grid.cell_count() + 1];
-        for &c in &cells {
+            .collect_into_vec(&mut sc.cells);
+        let start = &mut sc.start;
+        start.clear();
+        start.resize(grid.cell_count() + 1, 0);
+        for &c in &sc.cells {
             start[c as usize + 1] += 1;
         }
         for c in 0..grid.cell_count() {
             start[c + 1] += start[c];
         }
-        let mut fill = start.clone();
-        let mut order = vec![0u32; n];
-        for (k, &c) in cells.iter().enumerate() {
-            order[fill[c as usize] as usize] = k as u32;
-            fill[c as usize] += 1;
+        sc.fill.clear();
+        sc.fill.extend_from_slice(start);
+        sc.order.clear();
+        sc.order.resize(n, 0);
+        for (k, &c) in sc.cells.iter().enumerate() {
+            sc.order[sc.fill[c as usize] as usize] = k as u32;
+            sc.fill[c as usize] += 1;
         }
-        ps.permute(&order);
-        let image: Vec<[i8; 3]> = order.iter().map(|&o| image[o as usize]).collect();
-        // Positions in the box (members shifted by their image), for the search.
-        let wrapped: Vec<Shape> = ps
-            .shape
-            .iter()
-            .zip(&image)
-            .map(|(s, im)| Shape {
-                pos: std::array::from_fn(|a| s.pos[a] + im[a] as f64 * len[a]),
-                radius: s.radius,
-            })
-            .collect();
+        ps.permute(&sc.order);
+        // Images in the new order (all zero without periodic axes: an empty table).
+        sc.image_sorted.clear();
+        if !sc.image.is_empty() {
+            let image = &sc.image;
+            sc.image_sorted
+                .extend(sc.order.iter().map(|&o| image[o as usize]));
+        }
+        // Positions in the box (members shifted by their image), for the search; the stored
+        // positions themselves when no member is outside the box.
+        sc.wrapped.clear();
+        if any_image {
+            sc.wrapped
+                .extend(ps.shape.iter().zip(&sc.image_sorted).map(|(s, im)| Shape {
+                    pos: std::array::from_fn(|a| s.pos[a] + im[a] as f64 * len[a]),
+                    radius: s.radius,
+                }));
+        }
         // Build the half list: each pair once, in the row of its lower storage index.
-        let shapes = &wrapped;
-        let image = &image;
+        let shapes: &[Shape] = if any_image { &sc.wrapped } else { &ps.shape };
+        let image = |j: usize| -> [i8; 3] {
+            if any_image {
+                sc.image_sorted[j]
+            } else {
+                [0; 3]
+            }
+        };
         // Without clumps and frozen particles nothing is excluded from the list.
         let simple =
             ps.clump.iter().all(|&c| c == NO_CLUMP) && ps.motion.iter().all(|m| m.inv_mass > 0.0);
         let clump = &ps.clump;
         let motion = &ps.motion;
-        let built: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(CHUNK))
-            .into_par_iter()
-            .map(|c| {
+        let start = &sc.start;
+        let nchunks = n.div_ceil(CHUNK);
+        sc.built.resize_with(nchunks, Default::default);
+        sc.built.truncate(nchunks);
+        sc.built
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(c, (counts, partners))| {
                 let lo = c * CHUNK;
                 let hi = (lo + CHUNK).min(n);
-                let mut counts = Vec::with_capacity(hi - lo);
-                let mut partners = Vec::with_capacity((hi - lo) * 8);
+                counts.clear();
+                partners.clear();
                 let mut stencil = Vec::with_capacity(27);
                 let mut last_cell = usize::MAX;
                 for i in lo..hi {
@@ -368,6 +427,7 @@ impl NeighborList {
                             partners.truncate(cnt);
                             continue;
                         }
+                        let im_i = image(i);
                         for j in a..b {
                             let sj = shapes[j];
                             let d = sub(add(sj.pos, shift), si.pos);
@@ -378,8 +438,9 @@ impl NeighborList {
                                 && !(frozen_i && motion[j].inv_mass == 0.0)
                             {
                                 // the shift the kernel adds to the stored (unwrapped) positions
+                                let im_j = image(j);
                                 let s: [i64; 3] = std::array::from_fn(|a| {
-                                    im[a] + image[j][a] as i64 - image[i][a] as i64
+                                    im[a] + im_j[a] as i64 - im_i[a] as i64
                                 });
                                 partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
                             }
@@ -387,14 +448,12 @@ impl NeighborList {
                     }
                     counts.push((partners.len() - before) as u32);
                 }
-                (counts, partners)
-            })
-            .collect();
+            });
         self.row_start.clear();
         self.row_start.reserve(n + 1);
         self.row_start.push(0);
         let mut total = 0u32;
-        for (counts, _) in &built {
+        for (counts, _) in &sc.built {
             for &k in counts {
                 total += k;
                 self.row_start.push(total);
@@ -402,7 +461,7 @@ impl NeighborList {
         }
         self.partner.clear();
         self.partner.reserve(total as usize);
-        for (_, p) in &built {
+        for (_, p) in &sc.built {
             self.partner.extend_from_slice(p);
         }
 
@@ -415,7 +474,7 @@ impl NeighborList {
         let row_start = &self.row_start;
         let partner = &self.partner;
         // Written in place, chunk by chunk (no second copy of the history at the peak).
-        let nchunks = n.div_ceil(CHUNK);
+        let old = &sc.old;
         self.hist.clear();
         self.hist.resize(total as usize, ZERO);
         self.chunks.resize_with(nchunks, ChunkContacts::default);
@@ -429,8 +488,7 @@ impl NeighborList {
                 let lo = c * CHUNK;
                 let hi = (lo + CHUNK).min(n);
                 let base = row_start[lo] as usize;
-                let mut touching = Vec::new();
-                let mut rows = Vec::new();
+                cc.clear();
                 for i in lo..hi {
                     let si = shapes[i];
                     for k in row_start[i] as usize..row_start[i + 1] as usize {
@@ -445,23 +503,21 @@ impl NeighborList {
                         if norm2(d) < r * r {
                             let h = old.lookup(ids[i].0, ids[j].0);
                             if h != ZERO {
-                                touching.push(k as u32);
-                                rows.push(i as u32);
+                                cc.push(k as u32, i as u32);
                                 hist[k - base] = h;
                             }
                         }
                     }
                 }
-                cc.reset(touching, rows);
             });
-        drop(old);
+        self.scratch = sc;
         self.pos_at_build.clear();
         self.pos_at_build.extend(ps.shape.iter().map(|s| s.pos));
     }
 
     /// The non-zero history of the current list, keyed by persistent id (lower id first, the
     /// elongation oriented from the lower id's particle to the higher's).
-    fn history_by_id(&self, ps: &ParticleSet) -> HistoryById {
+    fn history_by_id(&self, ps: &ParticleSet, out: &mut HistoryById) {
         let n = ps.len();
         // Only entries of the last evaluation's touching sets can hold history. Two passes
         // over them (count, then fill) build the table without an intermediate list.
@@ -483,18 +539,25 @@ impl NeighborList {
                 }
             }
         };
-        let mut start = vec![0u32; n + 1];
+        let HistoryById {
+            start,
+            fill,
+            entries,
+        } = out;
+        start.clear();
+        start.resize(n + 1, 0);
         each(&mut |a, _, _| start[a as usize + 1] += 1);
         for k in 0..n {
             start[k + 1] += start[k];
         }
-        let mut fill = start.clone();
-        let mut entries = vec![(0u32, ZERO); start[n] as usize];
+        fill.clear();
+        fill.extend_from_slice(start);
+        entries.clear();
+        entries.resize(start[n] as usize, (0u32, ZERO));
         each(&mut |a, b, h| {
             entries[fill[a as usize] as usize] = (b, h);
             fill[a as usize] += 1;
         });
-        HistoryById { start, entries }
     }
 
     /// Number of listed pairs.
@@ -520,8 +583,10 @@ impl NeighborList {
     }
 }
 
+#[derive(Clone, Debug, Default)]
 struct HistoryById {
     start: Vec<u32>,
+    fill: Vec<u32>,
     entries: Vec<(u32, V3)>,
 }
 

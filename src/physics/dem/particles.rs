@@ -130,19 +130,35 @@ impl ParticleSet {
     /// updates `index_of`.
     pub fn permute(&mut self, order: &[u32]) {
         debug_assert_eq!(order.len(), self.len());
-        fn gather<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
-            use rayon::prelude::*;
-            let out: Vec<T> = order.par_iter().map(|&o| v[o as usize]).collect();
-            *v = out;
-        }
-        gather(&mut self.shape, order);
-        gather(&mut self.motion, order);
-        gather(&mut self.load, order);
-        gather(&mut self.material, order);
-        gather(&mut self.clump, order);
-        gather(&mut self.id, order);
-        for (k, id) in self.id.iter().enumerate() {
-            self.index_of[id.0 as usize] = k as u32;
+        // In place, cycle by cycle, so that a re-sort needs no second copy of any field (the
+        // order of a re-sort is close to the identity: its cycles are few and short).
+        let leaders = cycle_leaders(order);
+        let leaders = &leaders[..];
+        let ParticleSet {
+            shape,
+            motion,
+            load,
+            material,
+            clump,
+            id,
+            index_of,
+        } = self;
+        rayon::join(
+            || apply_cycles(motion, order, leaders),
+            || {
+                rayon::join(
+                    || apply_cycles(load, order, leaders),
+                    || {
+                        apply_cycles(shape, order, leaders);
+                        apply_cycles(material, order, leaders);
+                        apply_cycles(clump, order, leaders);
+                        apply_cycles(id, order, leaders);
+                    },
+                )
+            },
+        );
+        for (k, id) in id.iter().enumerate() {
+            index_of[id.0 as usize] = k as u32;
         }
     }
 
@@ -207,5 +223,45 @@ impl ParticleSet {
     pub fn set_angular_velocity(&mut self, id: ParticleId, w: V3) {
         let k = self.index_of[id.0 as usize] as usize;
         self.motion[k].angvel = w;
+    }
+}
+
+/// One index of every cycle of length > 1 of the permutation `order`, in ascending order.
+fn cycle_leaders(order: &[u32]) -> Vec<u32> {
+    let mut seen = vec![0u64; order.len().div_ceil(64)];
+    let mut leaders = Vec::new();
+    for s in 0..order.len() {
+        if seen[s / 64] >> (s % 64) & 1 == 1 || order[s] as usize == s {
+            continue;
+        }
+        leaders.push(s as u32);
+        let mut k = s;
+        loop {
+            seen[k / 64] |= 1 << (k % 64);
+            k = order[k] as usize;
+            if k == s {
+                break;
+            }
+        }
+    }
+    leaders
+}
+
+/// `v[k] = old v[order[k]]` for every `k`, following the cycles that start at `leaders`.
+fn apply_cycles<T: Copy>(v: &mut [T], order: &[u32], leaders: &[u32]) {
+    for &s in leaders {
+        let s = s as usize;
+        let first = v[s];
+        let mut k = s;
+        loop {
+            let src = order[k] as usize;
+            if src == s {
+                v[k] = first;
+                break;
+            }
+            // `src` is read here before the cycle reaches it and overwrites it
+            v[k] = v[src];
+            k = src;
+        }
     }
 }
