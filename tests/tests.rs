@@ -4,4 +4,5 @@ mod cli;
 mod clump;
 mod common;
 mod dem;
+mod fluid;
 mod layers;

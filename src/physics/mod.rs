@@ -6,12 +6,16 @@
 //! * [`dem`] holds the pieces of a step: particle storage ([`dem::particles`]), contact laws
 //!   ([`dem::contact`]), the neighbour grid and list ([`dem::neighbor_grid`]), walls.
 //! * [`clump`] is the rigid body made of member spheres (the hydraulic structure).
+//! * [`fluid::Fluid`] is the pore water on a coarse grid; [`coupling::CoupledWorld`] couples it
+//!   with a world both ways (porosity, drag, pressure forces, loads on the structure).
 //! * [`counters::Counters`] times each stage for benchmarks.
 
 pub mod clump;
 pub mod counters;
+pub mod coupling;
 pub mod dem;
 pub mod error;
+pub mod fluid;
 pub mod math;
 pub mod params;
 pub mod world;

@@ -36,7 +36,7 @@ use crate::physics::dem::particles::{
 };
 use crate::physics::dem::walls::{Wall, WallList, wall_pass};
 use crate::physics::error::PhysicsError;
-use crate::physics::math::{V3, ZERO, axpy, dot, from_na, norm2, sub, to_na};
+use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na};
 use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
 
 /// A sphere to add to a world.
@@ -356,6 +356,7 @@ impl WorldBuilder {
             touching: 0,
             pre_drifted: None,
             counters: Counters::default(),
+            ext_force: Vec::new(),
             time: 0.0,
             steps: 0,
         };
@@ -439,6 +440,9 @@ pub struct World {
     pre_drifted: Option<f64>,
     /// Per-stage timers and counts.
     pub counters: Counters,
+    /// External force on each particle by persistent id (N), held until changed (the fluid's
+    /// drag and pressure force); empty when there is none.
+    ext_force: Vec<V3>,
     time: f64,
     steps: u64,
 }
@@ -611,6 +615,7 @@ impl World {
         let t = lap(&mut self.counters.contact_time, t);
         let (ok, max_d2) = kick(
             &mut self.particles,
+            &self.ext_force,
             &self.list.pos_at_build,
             self.params.gravity,
             self.params.local_damping,
@@ -676,6 +681,26 @@ impl World {
     }
 
     // ---- inspection -------------------------------------------------------------------------
+
+    /// Sets the external force on every particle, by persistent id (N); held over the
+    /// following steps until changed. An empty vector removes them. Clump members and frozen
+    /// particles ignore theirs (a clump takes [`Clump::ext_force`]).
+    pub fn set_particle_forces(&mut self, f: Vec<V3>) -> Result<(), PhysicsError> {
+        if !f.is_empty() && f.len() != self.particles.len() {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "{} particle forces given for {} particles",
+                f.len(),
+                self.particles.len()
+            )));
+        }
+        self.ext_force = f;
+        Ok(())
+    }
+
+    /// The external force on each particle by persistent id (N); empty when there is none.
+    pub fn particle_forces(&self) -> &[V3] {
+        &self.ext_force
+    }
 
     /// Time step (s).
     pub fn dt(&self) -> f64 {
@@ -851,6 +876,7 @@ impl World {
 /// start of a step) and returns the largest squared displacement since the last build.
 fn kick(
     ps: &mut ParticleSet,
+    ext: &[V3],
     pos_at_build: &[V3],
     g: V3,
     alpha: f64,
@@ -863,7 +889,8 @@ fn kick(
         .zip(ps.clump.par_chunks(CHUNK))
         .zip(ps.shape.par_chunks_mut(CHUNK))
         .zip(pos_at_build.par_chunks(CHUNK))
-        .map(|((((motion, load), clump), shape), built)| {
+        .zip(ps.id.par_chunks(CHUNK))
+        .map(|(((((motion, load), clump), shape), built), ids)| {
             let mut finite = true;
             let mut m = 0.0f64;
             for k in 0..motion.len() {
@@ -872,6 +899,9 @@ fn kick(
                     continue;
                 }
                 let l = &mut load[k];
+                if !ext.is_empty() {
+                    l.force = add(l.force, ext[ids[k].0 as usize]);
+                }
                 if alpha > 0.0 {
                     let m = 1.0 / mo.inv_mass;
                     let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);

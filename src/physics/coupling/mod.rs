@@ -1,0 +1,380 @@
+//! Two-way coupling of the DEM particles and the pore fluid (DESIGN §2.3).
+//!
+//! A [`CoupledWorld`] holds a DEM [`World`] and a [`Fluid`] and advances them together: one
+//! fluid step of `K Δt_DEM` every `K` DEM steps (the paper uses K = 20), with the fluid's forces
+//! held constant over the substeps. Each coupled step:
+//!
+//! 1. **Averaging** from the particles at the current time: per cell the solid volume (hence
+//!    the porosity `n`), the mean solid velocity and the Sauter mean diameter `Σd³/Σd²`, each
+//!    particle spread over the eight nearest cell centres with trilinear (cloud-in-cell)
+//!    weights, so a particle crossing a face changes the fields continuously. Clump members are
+//!    not soil: the cells whose centres lie inside a clump's box are masked as impervious.
+//! 2. **Fluid step** ([`Fluid::step`]) with `∂n/∂t` from the change since the last step.
+//! 3. **Forces** on each particle, with the same weights: its volume share of the cells' drag,
+//!    `f V_p / (1 − n) = V_p β/(1 − n) (u − v_s)`, plus the pressure-gradient force `−V_p ∇p`
+//!    (with `∇p = ∇P − ρ g`, it includes the buoyancy `ρ g V_p`). Their sum over the particles
+//!    equals the drag the fluid feels (the reaction is in the fluid's implicit drag term).
+//!    The clumps get the pressure integrated over their box faces: the fluid's pressure where
+//!    the face is inside the grid (uplift on the base, lateral pressure on the sides, the free
+//!    water's hydrostatic thrust where the grid holds free water) and the hydrostatic pressure
+//!    of the water level above it where the face rises above the grid; the force and moment
+//!    act at the centre of mass.
+//! 4. **K DEM steps** ([`World::run`]).
+//!
+//! Everything here runs in a fixed order (particles in storage order, cells in index order),
+//! so a coupled run is bitwise the same for any thread count, like the DEM engine.
+
+pub mod drag;
+
+use std::time::{Duration, Instant};
+
+use nalgebra::Vector3;
+
+use crate::physics::counters::lap;
+use crate::physics::dem::particles::NO_CLUMP;
+use crate::physics::error::PhysicsError;
+use crate::physics::fluid::{Face, Fluid, StepReport};
+use crate::physics::math::{V3, ZERO};
+use crate::physics::world::World;
+
+/// A clump's box in its body frame (from its members' extent).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BodyBox {
+    /// Lower corner in the body frame (m).
+    pub lo: Vector3<f64>,
+    /// Upper corner in the body frame (m).
+    pub hi: Vector3<f64>,
+}
+
+/// Timers of the coupled step.
+#[derive(Clone, Debug, Default)]
+pub struct CouplingCounters {
+    /// Fluid steps taken.
+    pub fluid_steps: u64,
+    /// Pressure-solve iterations, summed.
+    pub solver_iterations: u64,
+    /// Largest pressure-solve iteration count of one step.
+    pub max_solver_iterations: u32,
+    /// Wall time of averaging, masks and forces.
+    pub coupling_time: Duration,
+    /// Wall time of the fluid steps.
+    pub fluid_time: Duration,
+    /// Wall time of the DEM substeps.
+    pub dem_time: Duration,
+}
+
+/// A DEM world coupled with a pore fluid.
+#[derive(Clone, Debug)]
+pub struct CoupledWorld {
+    /// The particles, walls and clumps.
+    pub dem: World,
+    /// The pore water.
+    pub fluid: Fluid,
+    substeps: u32,
+    boxes: Vec<BodyBox>,
+    /// Fluid force on each particle by persistent id (N), as applied over the current substeps.
+    forces: Vec<V3>,
+    /// Per-stage times.
+    pub counters: CouplingCounters,
+    last: StepReport,
+    /// Sample points per box-face edge for the clump pressure integral.
+    samples: usize,
+}
+
+impl CoupledWorld {
+    /// Couples `dem` and `fluid`, one fluid step every `substeps` DEM steps. The DEM gravity must
+    /// point along −z; the fluid takes its magnitude.
+    pub fn new(dem: World, fluid: Fluid, substeps: u32) -> Result<Self, PhysicsError> {
+        if substeps == 0 {
+            return Err(PhysicsError::InvalidParameter(
+                "fluid substeps must be at least 1".into(),
+            ));
+        }
+        let g = dem.params().gravity;
+        if g[0] != 0.0 || g[1] != 0.0 || g[2] > 0.0 {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "a coupled world needs gravity along −z (water levels are heights), got {g:?} m/s²"
+            )));
+        }
+        let boxes = dem
+            .clumps
+            .iter()
+            .map(|c| {
+                let mut lo = Vector3::repeat(f64::INFINITY);
+                let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+                for m in &c.members {
+                    let r = dem.particles.shape[dem.particles.index_of[m.id.0 as usize] as usize]
+                        .radius;
+                    lo = lo.inf(&(m.offset - Vector3::repeat(r)));
+                    hi = hi.sup(&(m.offset + Vector3::repeat(r)));
+                }
+                BodyBox { lo, hi }
+            })
+            .collect();
+        let n = dem.particles.len();
+        let mut w = CoupledWorld {
+            dem,
+            fluid,
+            substeps,
+            boxes,
+            forces: vec![ZERO; n],
+            counters: CouplingCounters::default(),
+            last: StepReport::default(),
+            samples: 12,
+        };
+        w.fluid.set_gravity(-g[2]);
+        w.average();
+        w.fluid.accept_porosity();
+        Ok(w)
+    }
+
+    /// DEM substeps per fluid step.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// The fluid step (s).
+    pub fn fluid_dt(&self) -> f64 {
+        self.substeps as f64 * self.dem.dt()
+    }
+
+    /// Simulated time (s).
+    pub fn time(&self) -> f64 {
+        self.dem.time()
+    }
+
+    /// The last fluid step's report.
+    pub fn last_report(&self) -> &StepReport {
+        &self.last
+    }
+
+    /// Each clump's box in its body frame.
+    pub fn body_boxes(&self) -> &[BodyBox] {
+        &self.boxes
+    }
+
+    /// Fluid force on each particle by persistent id (N), as applied over the current substeps.
+    pub fn particle_fluid_forces(&self) -> &[V3] {
+        &self.forces
+    }
+
+    /// Gravity magnitude along −z for both phases (m/s²).
+    pub fn set_gravity(&mut self, g: f64) {
+        self.dem.set_gravity([0.0, 0.0, -g]);
+        self.fluid.set_gravity(g);
+    }
+
+    /// One fluid step followed by its DEM substeps.
+    pub fn step(&mut self) -> Result<StepReport, PhysicsError> {
+        let t = Instant::now();
+        self.average();
+        let t = lap(&mut self.counters.coupling_time, t);
+        let report = self.fluid.step(self.fluid_dt())?;
+        let t = lap(&mut self.counters.fluid_time, t);
+        self.apply_forces()?;
+        let t = lap(&mut self.counters.coupling_time, t);
+        self.dem.run(self.substeps as u64)?;
+        lap(&mut self.counters.dem_time, t);
+        self.counters.fluid_steps += 1;
+        self.counters.solver_iterations += report.solve.iterations as u64;
+        self.counters.max_solver_iterations = self
+            .counters
+            .max_solver_iterations
+            .max(report.solve.iterations);
+        self.last = report;
+        Ok(report)
+    }
+
+    /// Whether a world point lies inside a clump's box.
+    fn inside_body(&self, p: V3) -> bool {
+        let p = Vector3::from(p);
+        self.dem.clumps.iter().zip(&self.boxes).any(|(c, b)| {
+            let l = c.orientation.inverse_transform_vector(&(p - c.pos));
+            (0..3).all(|a| l[a] > b.lo[a] && l[a] < b.hi[a])
+        })
+    }
+
+    /// Step 1: mask, porosity, solid velocity and diameter per cell from the particles.
+    fn average(&mut self) {
+        let g = *self.fluid.grid();
+        let nc = g.cells();
+        let active: Vec<bool> = (0..nc)
+            .map(|c| !self.inside_body(g.centre(g.coords(c))))
+            .collect();
+        self.fluid.set_active(&active);
+        let mut solid = vec![0.0; nc];
+        let mut mom = vec![ZERO; nc];
+        let mut d3 = vec![0.0; nc];
+        let mut d2 = vec![0.0; nc];
+        let ps = &self.dem.particles;
+        for k in 0..ps.len() {
+            if ps.clump[k] != NO_CLUMP {
+                continue;
+            }
+            let s = ps.shape[k];
+            let v = ps.motion[k].vel;
+            let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            let d = 2.0 * s.radius;
+            let w = active_weights(&g, &active, s.pos);
+            for &(c, wt) in &w {
+                if wt == 0.0 {
+                    continue;
+                }
+                solid[c] += wt * vp;
+                for a in 0..3 {
+                    mom[c][a] += wt * vp * v[a];
+                }
+                d3[c] += wt * d * d * d;
+                d2[c] += wt * d * d;
+            }
+        }
+        let vol = g.volume();
+        for c in 0..nc {
+            self.fluid.porosity[c] = 1.0 - solid[c] / vol;
+            if solid[c] > 0.0 {
+                self.fluid.solid_velocity[c] = std::array::from_fn(|a| mom[c][a] / solid[c]);
+                self.fluid.diameter[c] = d3[c] / d2[c];
+            } else {
+                self.fluid.solid_velocity[c] = ZERO;
+                self.fluid.diameter[c] = 0.0;
+            }
+        }
+    }
+
+    /// Step 3: the fluid's force on every particle and on every clump.
+    fn apply_forces(&mut self) -> Result<(), PhysicsError> {
+        let g = *self.fluid.grid();
+        let rho = self.fluid.params().density;
+        let grav = self.fluid.gravity();
+        let grad = self.fluid.pressure_gradient();
+        let u = self.fluid.cell_velocity();
+        let active = self.fluid.active().to_vec();
+        let ps = &self.dem.particles;
+        for k in 0..ps.len() {
+            let id = ps.id[k].0 as usize;
+            if ps.clump[k] != NO_CLUMP {
+                self.forces[id] = ZERO;
+                continue;
+            }
+            let s = ps.shape[k];
+            let v = ps.motion[k].vel;
+            let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            let mut f = ZERO;
+            for &(c, wt) in &active_weights(&g, &active, s.pos) {
+                if wt == 0.0 {
+                    continue;
+                }
+                let b = self.fluid.beta_per_solid[c];
+                for a in 0..3 {
+                    f[a] += wt * (b * (u[c][a] - v[a]) - grad[c][a]);
+                }
+            }
+            // −V_p ∇p with ∇p = ∇P − ρ g (g along −z): the buoyancy is +ρ g V_p in z
+            f[2] += rho * grav;
+            self.forces[id] = std::array::from_fn(|a| vp * f[a]);
+        }
+        self.dem.set_particle_forces(self.forces.clone())?;
+
+        // Clumps: pressure over the faces of their boxes.
+        let loads: Vec<(Vector3<f64>, Vector3<f64>)> = (0..self.dem.clumps.len())
+            .map(|i| self.body_pressure_load(i))
+            .collect();
+        for (c, (f, t)) in self.dem.clumps.iter_mut().zip(loads) {
+            c.ext_force = f;
+            c.ext_torque = t;
+        }
+        Ok(())
+    }
+
+    /// Pore pressure (not piezometric) at a point on a body's face with outward normal `n`: the
+    /// fluid's, from the first active cell outward of the point; above the grid, the
+    /// hydrostatic pressure of the water level of the top face there (zero where dry).
+    pub fn face_pressure(&self, x: Vector3<f64>, n: Vector3<f64>) -> f64 {
+        let g = self.fluid.grid();
+        let rho = self.fluid.params().density;
+        let grav = self.fluid.gravity();
+        let hmin = g.cell.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = g.hi();
+        for k in 1..=4 {
+            let q = x + n * (0.5 * k as f64 * hmin);
+            let inside = (0..3).all(|a| q[a] >= g.lo[a] && q[a] <= hi[a]);
+            if !inside {
+                break;
+            }
+            let c = g.index(g.cell_of([q[0], q[1], q[2]]));
+            if self.fluid.active()[c] {
+                return self.fluid.pressure[c] - rho * grav * x[2];
+            }
+        }
+        // above (or beside) the grid: the water level over this point on the top face
+        let level = self
+            .fluid
+            .patches()
+            .iter()
+            .rev()
+            .find(|p| {
+                p.face == Face::ZMax
+                    && x[0] >= p.lo[0]
+                    && x[0] <= p.hi[0]
+                    && x[1] >= p.lo[1]
+                    && x[1] <= p.hi[1]
+            })
+            .map(|p| self.fluid.levels()[p.level]);
+        match level {
+            Some(h) => rho * grav * (h - x[2]).max(0.0),
+            None => 0.0,
+        }
+    }
+
+    /// Force and moment about the centre of mass of the water pressure on clump `i`'s box
+    /// (midpoint rule on a square grid of sample points per face).
+    pub fn body_pressure_load(&self, i: usize) -> (Vector3<f64>, Vector3<f64>) {
+        let c = &self.dem.clumps[i];
+        let b = &self.boxes[i];
+        let m = self.samples;
+        let mut force = Vector3::zeros();
+        let mut torque = Vector3::zeros();
+        for a in 0..3 {
+            let (u, w) = ((a + 1) % 3, (a + 2) % 3);
+            let area = (b.hi[u] - b.lo[u]) * (b.hi[w] - b.lo[w]) / (m * m) as f64;
+            for up in [false, true] {
+                let mut nb = Vector3::zeros();
+                nb[a] = if up { 1.0 } else { -1.0 };
+                let nw = c.orientation.transform_vector(&nb);
+                for iu in 0..m {
+                    for iw in 0..m {
+                        let mut l = Vector3::zeros();
+                        l[a] = if up { b.hi[a] } else { b.lo[a] };
+                        l[u] = b.lo[u] + (iu as f64 + 0.5) / m as f64 * (b.hi[u] - b.lo[u]);
+                        l[w] = b.lo[w] + (iw as f64 + 0.5) / m as f64 * (b.hi[w] - b.lo[w]);
+                        let r = c.orientation.transform_vector(&l);
+                        let p = self.face_pressure(c.pos + r, nw);
+                        let f = -nw * (p * area);
+                        force += f;
+                        torque += r.cross(&f);
+                    }
+                }
+            }
+        }
+        (force, torque)
+    }
+}
+
+/// Trilinear weights of `p`, renormalised over the active cells (a particle next to an
+/// impervious body puts its whole volume into the cells that carry flow).
+fn active_weights(
+    g: &crate::physics::fluid::FluidGrid,
+    active: &[bool],
+    p: V3,
+) -> [(usize, f64); 8] {
+    let mut w = g.weights(p);
+    let sum: f64 = w.iter().filter(|(c, _)| active[*c]).map(|(_, x)| x).sum();
+    for (c, x) in w.iter_mut() {
+        *x = if active[*c] && sum > 0.0 {
+            *x / sum
+        } else {
+            0.0
+        };
+    }
+    w
+}
