@@ -461,3 +461,385 @@ fn mass_balance_every_step() {
     assert!(largest > 1e-9, "largest cell rate {largest:.3e} m³/s");
     assert!(checked >= 75, "checked {checked} of 80 steps");
 }
+
+/// Head on a 2-D grid of `nx × nz` square cells (the top row at k = nz − 1) by successive
+/// over-relaxation of the 5-point Laplacian, with the head fixed on the top face where
+/// `top(i)` gives a level and no flux elsewhere: the independent reference for the seepage
+/// test.
+fn laplace_2d(nx: usize, nz: usize, top: impl Fn(usize) -> Option<f64>) -> Vec<f64> {
+    let mut h = vec![0.0; nx * nz];
+    let idx = |i: usize, k: usize| i + nx * k;
+    let omega = 1.9;
+    for _ in 0..100_000 {
+        let mut change = 0.0f64;
+        for k in 0..nz {
+            for i in 0..nx {
+                let mut sum = 0.0;
+                let mut diag = 0.0;
+                if i > 0 {
+                    sum += h[idx(i - 1, k)];
+                    diag += 1.0;
+                }
+                if i + 1 < nx {
+                    sum += h[idx(i + 1, k)];
+                    diag += 1.0;
+                }
+                if k > 0 {
+                    sum += h[idx(i, k - 1)];
+                    diag += 1.0;
+                }
+                if k + 1 < nz {
+                    sum += h[idx(i, k + 1)];
+                    diag += 1.0;
+                } else if let Some(t) = top(i) {
+                    // boundary value half a cell above the centre: weight 2
+                    sum += 2.0 * t;
+                    diag += 2.0;
+                }
+                let new = h[idx(i, k)] + omega * (sum / diag - h[idx(i, k)]);
+                change = change.max((new - h[idx(i, k)]).abs());
+                h[idx(i, k)] = new;
+            }
+        }
+        if change < 1e-13 {
+            break;
+        }
+    }
+    h
+}
+
+/// Seepage under a flat impervious base on a frozen permeable layer (Harr's flow-net set-up,
+/// finite depth): the head under the base against an independent finite-difference Laplace
+/// solve on a 3× finer grid, within 3 % of the head difference at every cell under the base,
+/// and the seepage uplift (the base integral of the head above the tailwater) within 2 %.
+#[test]
+fn seepage_under_impervious_base() {
+    let d = 2e-3;
+    let h = 2.0 * d; // two lattice spacings per cell
+    let (nx, nz) = (24usize, 8usize);
+    // base over cells 5..15: off centre, so that the uplift is not fixed by symmetry
+    let (b0, b1) = (5usize, 15usize);
+    let hi = [nx as f64 * h, h, nz as f64 * h];
+    let x1 = b0 as f64 * h;
+    let x2 = b1 as f64 * h;
+    let patches = vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY, f64::NEG_INFINITY],
+            hi: [x1, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [x2, f64::NEG_INFINITY],
+            hi: [f64::INFINITY, f64::INFINITY],
+            level: 1,
+        },
+    ];
+    let fluid = FluidParams {
+        viscosity: 0.1,
+        tolerance: 1e-12,
+        ..FluidParams::default()
+    };
+    let spheres = lattice(d, d, [2 * nx, 2, 2 * nz]);
+    let mut w = coupled(&spheres, hi, [nx, 1, nz], fluid, patches, 5);
+    let (hu, hd) = (hi[2] + 0.02, hi[2] + 0.01);
+    w.fluid.set_level(0, hu);
+    w.fluid.set_level(1, hd);
+    for _ in 0..30 {
+        w.step().unwrap();
+    }
+    // Darcy regime: the inertial Ergun term is negligible
+    let g = *w.fluid.grid();
+    let qmax = w.fluid.flux[2].iter().map(|q| q.abs()).fold(0.0, f64::max);
+    assert!(
+        1000.0 * qmax * d / 0.1 < 0.05,
+        "Re_p = {:.3}",
+        1000.0 * qmax * d / 0.1
+    );
+    let r = 3usize;
+    let fine = laplace_2d(r * nx, r * nz, |i| {
+        let x = (i as f64 + 0.5) * h / r as f64;
+        if x < x1 {
+            Some(hu)
+        } else if x > x2 {
+            Some(hd)
+        } else {
+            None
+        }
+    });
+    let dh = hu - hd;
+    let head = |i: usize| w.fluid.pressure[g.index([i, 0, nz - 1])] / (1000.0 * G);
+    // the coarse cell centre half a cell below the top is the centre of fine cell (r i + 1,
+    // r nz − 2) for r = 3
+    let reference = |i: usize| fine[(r * i + 1) + r * nx * (r * nz - 2)];
+    let mut uplift = 0.0;
+    let mut uplift_ref = 0.0;
+    for i in b0..b1 {
+        let err = (head(i) - reference(i)).abs() / dh;
+        assert!(
+            err < 0.03,
+            "cell {i}: h/H {:.4} vs reference {:.4}",
+            (head(i) - hd) / dh,
+            (reference(i) - hd) / dh
+        );
+        uplift += (head(i) - hd) * h;
+        uplift_ref += (reference(i) - hd) * h;
+    }
+    // the profile falls from upstream to downstream, as a flow net must
+    assert!(head(b0) > head(b1 - 1) + 0.3 * dh);
+    assert!(
+        rel(uplift, uplift_ref) < 0.02,
+        "uplift {uplift:.6e} vs reference {uplift_ref:.6e} (m² of head)"
+    );
+}
+
+/// Heave (Terzaghi): a settled column under a slowly rising upward head difference heaves
+/// (its contacts open, then its top rises by more than one grain diameter) when the seepage
+/// force reaches its buoyant weight, Δh_c = (G_s − 1) V_s / A, i.e. at the gradient
+/// i_c = (G_s − 1)(1 − n) over its height with its porosity n. The gradient at which the
+/// contacts open (fewer than half of the settled ones) is asserted within 10 % of i_c.
+#[test]
+fn heave_at_critical_gradient() {
+    use levee::physics::dem::particles::MaterialId;
+    use levee::physics::dem::walls::Wall;
+    let d = 4e-3;
+    let (per, sp) = (3usize, 1.25 * d);
+    let side = per as f64 * sp;
+    let height = 0.08;
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -G],
+        skin: None,
+        local_damping: 0.3,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [side, side, height],
+            periodic: [true, true, false],
+        },
+    };
+    let c = ContactProps::linear(5e3, 5e3, 0.5, Damping::Restitution(0.3));
+    let mut b = WorldBuilder::new(params, ContactTable::single(c));
+    b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0)));
+    let mut rng = 99u64;
+    let mut next = || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng % 10_000) as f64 / 10_000.0
+    };
+    let mut solid = 0.0;
+    let layers = 16;
+    // a loose lattice, 3 × 3 per layer, 1.25 d apart, odd layers shifted by half a spacing
+    // (so that they nest), periodic across; diameters uniform in [0.85, 1.15] d
+    for k in 0..layers {
+        let shift = if k % 2 == 1 { 0.5 } else { 0.0 };
+        for j in 0..per {
+            for i in 0..per {
+                let di = d * (0.85 + 0.3 * next());
+                let p = [
+                    (i as f64 + 0.5 + shift) * sp,
+                    (j as f64 + 0.5 + shift) * sp,
+                    (k as f64 + 0.6) * sp,
+                ];
+                b.add_sphere(SphereSpec::new(p, 0.5 * di, RHO_S));
+                solid += std::f64::consts::PI / 6.0 * di.powi(3);
+            }
+        }
+    }
+    let count = layers * per * per;
+    let dem = b.build().unwrap();
+    let grid = FluidGrid::over([0.0; 3], [side, side, height], [1, 1, 8]);
+    let fluid = FluidParams {
+        viscosity: 0.02,
+        ..FluidParams::default()
+    };
+    let patches = vec![Patch::whole(Face::ZMin, 0), Patch::whole(Face::ZMax, 1)];
+    let fl = Fluid::new(grid, fluid, G, patches).unwrap();
+    let mut w = CoupledWorld::new(dem, fl, 10).unwrap();
+    let top_level = height + 0.05;
+    w.fluid.set_level(0, top_level);
+    w.fluid.set_level(1, top_level);
+    // settle under equal levels
+    while w.time() < 0.8 {
+        w.step().unwrap();
+    }
+    let ke = w.dem.kinetic_energy();
+    let top = |w: &CoupledWorld| {
+        let ps = &w.dem.particles;
+        let mut z: Vec<f64> = (0..ps.len()).map(|k| ps.shape[k].pos[2]).collect();
+        z.sort_by(f64::total_cmp);
+        // mean of the highest centres: one layer
+        z[z.len() - per * per..].iter().sum::<f64>() / (per * per) as f64
+    };
+    let settled_top = top(&w);
+    let settled_contacts = w.dem.touching_pairs();
+    assert!(ke < 1e-7, "settled: kinetic energy {ke:.3e} J");
+    assert!(settled_contacts > 2 * count, "contacts {settled_contacts}");
+    w.dem.set_local_damping(0.1);
+    // Critical head difference: seepage force ρ g Δh A equals the buoyant weight.
+    let dh_c = (RHO_S / 1000.0 - 1.0) * solid / (side * side);
+    // from 85 % of it, reaching it after 1 s (slowly: at twice this rate the contacts open
+    // about 8 % late, the lag of a column that must accelerate to part)
+    let rate = 0.15 * dh_c;
+    let t0 = w.time();
+    let mut open_dh = None;
+    let mut heaved = false;
+    while w.time() < t0 + 2.0 {
+        let dh = 0.85 * dh_c + rate * (w.time() - t0);
+        w.fluid.set_level(0, top_level + dh);
+        w.step().unwrap();
+        if open_dh.is_none() && w.dem.touching_pairs() < settled_contacts / 2 {
+            open_dh = Some(dh);
+        }
+        if open_dh.is_some() && top(&w) > settled_top + d {
+            heaved = true;
+            break;
+        }
+    }
+    let dh = open_dh.expect("the contacts open within 1.3 times the critical head");
+    assert!(
+        heaved,
+        "the top rises by a grain diameter after the contacts open"
+    );
+    // the same comparison as a gradient over the column height, with its porosity
+    let length = settled_top + 0.5 * d;
+    let n = 1.0 - solid / (side * side * length);
+    let ic = (RHO_S / 1000.0 - 1.0) * (1.0 - n);
+    let i = dh / length;
+    assert!(
+        rel(i, ic) < 0.10,
+        "heave at i = {i:.4}, Terzaghi i_c = {ic:.4} (n = {n:.3}, Δh {dh:.4} m vs {dh_c:.4} m)"
+    );
+}
+
+/// The water's load on a structure: a box-shaped clump half above the fluid grid, in still
+/// water whose level is above the box, feels the buoyancy ρ g V_box upwards within 0.5 %
+/// (the grid's pressure on its lower half, the water level's hydrostatic pressure on its upper
+/// half) and no horizontal force or moment (below 1e-6 of the buoyancy, in N and N·m/m).
+#[test]
+fn structure_buoyancy_from_face_pressure() {
+    use levee::physics::clump::MemberSphere;
+    use levee::physics::world::ClumpSpec;
+    use nalgebra::Vector3;
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -G],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [0.1, 0.05, 0.1],
+            periodic: [false; 3],
+        },
+    };
+    let mut b = WorldBuilder::new(params, ContactTable::single(contact()));
+    // a 40 × 20 × 30 mm box of 5 mm spheres, centred at (50, 25, 60) mm
+    let r = 2.5e-3;
+    let mut spheres = Vec::new();
+    for k in 0..6 {
+        for j in 0..4 {
+            for i in 0..8 {
+                spheres.push(MemberSphere {
+                    pos: Vector3::new(
+                        0.03 + r + 2.0 * r * i as f64,
+                        0.015 + r + 2.0 * r * j as f64,
+                        0.045 + r + 2.0 * r * k as f64,
+                    ),
+                    radius: r,
+                });
+            }
+        }
+    }
+    b.add_clump(ClumpSpec {
+        spheres,
+        density: 2000.0,
+        material: levee::physics::dem::particles::MaterialId(0),
+        vel: [0.0; 3],
+        angvel: [0.0; 3],
+    });
+    let dem = b.build().unwrap();
+    // grid up to z = 60 mm: the box's upper half is above it
+    let grid = FluidGrid::over([0.0; 3], [0.1, 0.05, 0.06], [10, 5, 6]);
+    let fl = Fluid::new(
+        grid,
+        FluidParams::default(),
+        G,
+        vec![Patch::whole(Face::ZMax, 0)],
+    )
+    .unwrap();
+    let mut w = CoupledWorld::new(dem, fl, 1).unwrap();
+    w.fluid.set_level(0, 0.09);
+    w.step().unwrap();
+    let bx = w.body_boxes()[0];
+    let vol = (bx.hi - bx.lo).product();
+    assert!(
+        rel(vol, 0.04 * 0.02 * 0.03) < 1e-9,
+        "box volume {vol:.6e} m³"
+    );
+    let c = &w.dem.clumps[0];
+    let buoyancy = 1000.0 * G * vol;
+    assert!(
+        rel(c.ext_force.z, buoyancy) < 5e-3,
+        "uplift {:.6e} N vs buoyancy {buoyancy:.6e} N",
+        c.ext_force.z
+    );
+    assert!(c.ext_force.x.abs() + c.ext_force.y.abs() < 1e-6 * buoyancy);
+    assert!(
+        c.ext_torque.norm() < 1e-6 * buoyancy,
+        "moment {:?}",
+        c.ext_torque
+    );
+}
+
+/// The coupled step keeps the DEM engine's determinism: a settling column of 3,000 grains in
+/// water (three rayon chunks), run at 1, 2 and 3 threads, ends in bitwise identical particle
+/// states and pressure fields.
+#[test]
+fn coupled_determinism_across_threads() {
+    let d = 3e-3;
+    let mut spheres = Vec::new();
+    for k in 0..30 {
+        for j in 0..10 {
+            for i in 0..10 {
+                let jitter = ((i * 7 + j * 13 + k * 29) % 17) as f64 / 17.0;
+                let p = [
+                    (i as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
+                    (j as f64 + 0.5) * 1.2 * d,
+                    (k as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
+                ];
+                spheres.push(SphereSpec::new(p, 0.5 * d * (0.9 + 0.2 * jitter), RHO_S));
+            }
+        }
+    }
+    let hi = [12.0 * d, 12.0 * d, 48.0 * d];
+    let run = |threads: usize| {
+        crate::common::with_threads(threads, || {
+            let fluid = FluidParams {
+                viscosity: 0.01,
+                ..FluidParams::default()
+            };
+            let mut w = coupled(
+                &spheres,
+                hi,
+                [3, 3, 8],
+                fluid,
+                vec![Patch::whole(Face::ZMax, 0)],
+                10,
+            );
+            w.fluid.set_level(0, 0.2);
+            for _ in 0..15 {
+                w.step().unwrap();
+            }
+            let p: Vec<u64> = w.fluid.pressure.iter().map(|x| x.to_bits()).collect();
+            (w.dem.state_hash(), p, w.dem.kinetic_energy())
+        })
+    };
+    let one = run(1);
+    assert!(one.2 > 0.0, "the grains move");
+    for t in [2, 3] {
+        let other = run(t);
+        assert_eq!(one.0, other.0, "particle state at {t} threads");
+        assert_eq!(one.1, other.1, "pressure field at {t} threads");
+    }
+}
