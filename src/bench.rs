@@ -16,9 +16,11 @@ use std::fmt;
 use rand_core::{Rng, SeedableRng};
 
 use crate::physics::PhysicsError;
+use crate::physics::coupling::CoupledWorld;
 use crate::physics::dem::contact::{ContactProps, Damping};
 use crate::physics::dem::particles::MaterialId;
 use crate::physics::dem::walls::Wall;
+use crate::physics::fluid::{Face, Fluid, FluidGrid, FluidParams, Patch};
 use crate::physics::params::{ContactTable, DemParams, Domain};
 use crate::physics::world::{SphereSpec, World, WorldBuilder};
 
@@ -218,4 +220,93 @@ pub fn settle_world(init: &SettleInit, g: f64, dt: f64, skin: f64) -> Result<Wor
     b.add_wall(Wall::new([init.length, 0.0, 0.0], [-1.0, 0.0, 0.0], m));
     b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], m));
     b.build()
+}
+
+/// The coupled benchmark: the settle scene in pore water (viscosity `mu`, Pa·s) on a fluid grid
+/// of `dims` cells over the whole box (the reference paper's grid is 44 × 3 × 8), one fluid
+/// step every `substeps` DEM steps. The top face is held at two water levels 10 mm apart (the
+/// left half above the right), so that water seeps through the bed as it settles.
+pub fn coupled_world(
+    init: &SettleInit,
+    g: f64,
+    dt: f64,
+    skin: f64,
+    dims: [usize; 3],
+    substeps: u32,
+    mu: f64,
+) -> Result<CoupledWorld, PhysicsError> {
+    let dem = settle_world(init, g, dt, skin)?;
+    let hi = [init.length, SETTLE_DEPTH, SETTLE_HEIGHT];
+    let grid = FluidGrid::over([0.0; 3], hi, dims);
+    let half = 0.5 * init.length;
+    let patches = vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [half, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [half, f64::NEG_INFINITY],
+            hi: [f64::INFINITY; 2],
+            level: 1,
+        },
+    ];
+    let params = FluidParams {
+        viscosity: mu,
+        ..FluidParams::default()
+    };
+    let mut fluid = Fluid::new(grid, params, g, patches)?;
+    fluid.set_level(0, SETTLE_HEIGHT + 0.02);
+    fluid.set_level(1, SETTLE_HEIGHT + 0.01);
+    CoupledWorld::new(dem, fluid, substeps)
+}
+
+/// A fluid-only scene for timing the pressure solve on a grid of `dims` cells over the
+/// benchmark box: a bed of 5 mm grains at porosity 0.4 in the lower 60 % of the cells, an
+/// impervious block (a structure's footprint) in the middle of the bed's top, and two water
+/// levels on the top face either side of it.
+pub fn fluid_scene(dims: [usize; 3], g: f64, mu: f64) -> Result<Fluid, PhysicsError> {
+    let hi = [SETTLE_LENGTH, SETTLE_DEPTH, SETTLE_HEIGHT];
+    let grid = FluidGrid::over([0.0; 3], hi, dims);
+    let half = 0.5 * SETTLE_LENGTH;
+    let patches = vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [half, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [half, f64::NEG_INFINITY],
+            hi: [f64::INFINITY; 2],
+            level: 1,
+        },
+    ];
+    let params = FluidParams {
+        viscosity: mu,
+        ..FluidParams::default()
+    };
+    let mut fluid = Fluid::new(grid, params, g, patches)?;
+    let bed = (0.6 * dims[2] as f64).round() as usize;
+    let mut active = vec![true; grid.cells()];
+    for c in 0..grid.cells() {
+        let [i, _, k] = grid.coords(c);
+        if k < bed {
+            fluid.porosity[c] = 0.4;
+            fluid.diameter[c] = 0.005;
+        }
+        // the block: the middle tenth in x, the top fifth of the bed
+        let x = (i as f64 + 0.5) / dims[0] as f64;
+        if k < bed && 5 * k >= 4 * bed && (0.45..0.55).contains(&x) {
+            active[c] = false;
+        }
+    }
+    fluid.set_active(&active);
+    fluid.accept_porosity();
+    fluid.set_level(0, SETTLE_HEIGHT + 0.02);
+    fluid.set_level(1, SETTLE_HEIGHT + 0.01);
+    Ok(fluid)
 }

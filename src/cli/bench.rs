@@ -5,13 +5,75 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use levee::bench::{SETTLE_PARTICLES, generate_init, parse_init_csv, settle_world};
+use levee::bench::{
+    SETTLE_PARTICLES, SettleInit, coupled_world, fluid_scene, generate_init, parse_init_csv,
+    settle_world,
+};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// The DEM settle benchmark: spheres released from a lattice into a box, timed over a fixed
     /// number of steps (the same work as shared/peers/liggghts/in.settle).
     Dem(DemArgs),
+    /// The coupled benchmark: the settle scene in pore water on the paper's fluid grid, with
+    /// the time split between DEM substeps, fluid steps and the coupling.
+    Coupled(CoupledArgs),
+    /// The pressure solve alone on a grid of any size (a porous bed with a structure's
+    /// footprint and two water levels), timed per fluid step.
+    Fluid(FluidArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct CoupledArgs {
+    /// Initial state `id,x,y,z,d` (SI); without it the reference lattice is generated.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Fluid steps timed.
+    #[arg(long, default_value_t = 500)]
+    fluid_steps: u64,
+    /// DEM steps per fluid step (the paper's 20).
+    #[arg(long, default_value_t = 20)]
+    substeps: u32,
+    /// Fluid grid cells per axis (the paper's 44,3,8).
+    #[arg(long, value_delimiter = ',', default_values_t = [44, 3, 8])]
+    grid: Vec<usize>,
+    /// Worker threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Gravity (m/s²); the paper's 100 g by default.
+    #[arg(long, default_value_t = 981.0)]
+    gravity: f64,
+    /// Pore fluid viscosity (Pa·s); the paper's 0.1 (100 × water).
+    #[arg(long, default_value_t = 0.1)]
+    viscosity: f64,
+    /// DEM time step (s).
+    #[arg(long, default_value_t = 2e-5)]
+    dt: f64,
+    /// Print one JSON line.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct FluidArgs {
+    /// Cells per axis.
+    #[arg(long, value_delimiter = ',', default_values_t = [44, 3, 8])]
+    grid: Vec<usize>,
+    /// Fluid steps timed (each with a slightly changed porosity, so that every solve works).
+    #[arg(long, default_value_t = 20)]
+    steps: u64,
+    /// Fluid step (s): 20 DEM steps of 2e-5 s.
+    #[arg(long, default_value_t = 4e-4)]
+    dt: f64,
+    /// Gravity (m/s²).
+    #[arg(long, default_value_t = 981.0)]
+    gravity: f64,
+    /// Viscosity (Pa·s).
+    #[arg(long, default_value_t = 0.1)]
+    viscosity: f64,
+    /// Print one JSON line.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -49,6 +111,8 @@ pub struct DemArgs {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Dem(a) => dem(a),
+        BenchCommand::Coupled(a) => coupled(a),
+        BenchCommand::Fluid(a) => fluid(a),
     }
 }
 
@@ -135,6 +199,144 @@ fn dem(a: DemArgs) -> Result<()> {
                 r as f64 / n as f64
             );
         }
+    }
+    Ok(())
+}
+
+fn read_init(path: &Option<PathBuf>) -> Result<SettleInit> {
+    match path {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            parse_init_csv(&text).with_context(|| format!("parsing {}", p.display()))
+        }
+        None => Ok(generate_init(SETTLE_PARTICLES, 20_240_611)),
+    }
+}
+
+fn grid_dims(v: &[usize]) -> Result<[usize; 3]> {
+    match v {
+        [a, b, c] if *a > 0 && *b > 0 && *c > 0 => Ok([*a, *b, *c]),
+        _ => bail!("--grid needs three positive cell counts, e.g. 44,3,8"),
+    }
+}
+
+fn coupled(a: CoupledArgs) -> Result<()> {
+    if a.threads == 0 {
+        bail!("--threads must be at least 1");
+    }
+    let dims = grid_dims(&a.grid)?;
+    let init = read_init(&a.init)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build()
+        .context("starting the thread pool")?;
+    let (w, wall_s) = pool.install(|| -> Result<_> {
+        let mut w = coupled_world(
+            &init,
+            a.gravity,
+            a.dt,
+            1e-3,
+            dims,
+            a.substeps,
+            a.viscosity,
+        )?;
+        let t = Instant::now();
+        for _ in 0..a.fluid_steps {
+            w.step()?;
+        }
+        Ok((w, t.elapsed().as_secs_f64()))
+    })?;
+    let c = &w.counters;
+    let n = w.dem.particles.len();
+    let dem_s = c.dem_time.as_secs_f64();
+    let fluid_s = c.fluid_time.as_secs_f64();
+    let coupling_s = c.coupling_time.as_secs_f64();
+    let share = (fluid_s + coupling_s) / wall_s;
+    let mean_it = c.solver_iterations as f64 / c.fluid_steps.max(1) as f64;
+    let out = serde_json::json!({
+        "particles": n,
+        "fluid_cells": dims[0] * dims[1] * dims[2],
+        "grid": dims,
+        "fluid_steps": c.fluid_steps,
+        "dem_steps": w.dem.steps(),
+        "substeps": a.substeps,
+        "threads": a.threads,
+        "gravity_m_s2": a.gravity,
+        "viscosity_pa_s": a.viscosity,
+        "dem_dt_s": w.dem.dt(),
+        "wall_s": wall_s,
+        "dem_s": dem_s,
+        "fluid_s": fluid_s,
+        "coupling_s": coupling_s,
+        "fluid_and_coupling_share": share,
+        "mean_solver_iterations": mean_it,
+        "max_solver_iterations": c.max_solver_iterations,
+        "state_hash": format!("{:016x}", w.dem.state_hash()),
+        "kinetic_energy_j": w.dem.kinetic_energy(),
+        "last_courant": w.last_report().courant,
+    });
+    if a.json {
+        println!("{out}");
+    } else {
+        println!(
+            "Coupled benchmark: {n} particles, {}x{}x{} cells, {} fluid steps x {} DEM steps, {} thread(s), g = {} m/s²",
+            dims[0], dims[1], dims[2], c.fluid_steps, a.substeps, a.threads, a.gravity
+        );
+        println!("  wall                  {wall_s:.3} s");
+        println!("  DEM / fluid / coupling {dem_s:.3} / {fluid_s:.3} / {coupling_s:.3} s");
+        println!("  fluid + coupling      {:.1} % of the coupled step", 100.0 * share);
+        println!(
+            "  pressure solve        {mean_it:.1} iterations per step (max {})",
+            c.max_solver_iterations
+        );
+        println!("  state hash            {:016x}", w.dem.state_hash());
+    }
+    Ok(())
+}
+
+fn fluid(a: FluidArgs) -> Result<()> {
+    let dims = grid_dims(&a.grid)?;
+    let mut f = fluid_scene(dims, a.gravity, a.viscosity)?;
+    let base: Vec<f64> = f.porosity.clone();
+    let mut iters = Vec::new();
+    let mut times = Vec::new();
+    for s in 0..a.steps {
+        // a small moving perturbation of the bed's porosity: ∂n/∂t ≠ 0 in every step
+        for (c, n) in f.porosity.iter_mut().enumerate() {
+            if base[c] < 1.0 {
+                *n = base[c] + 1e-4 * ((c as f64) * 0.37 + s as f64).sin();
+            }
+        }
+        let t = Instant::now();
+        let r = f.step(a.dt)?;
+        times.push(t.elapsed().as_secs_f64());
+        iters.push(r.solve.iterations);
+    }
+    let total: f64 = times.iter().sum();
+    let per_step = total / a.steps.max(1) as f64;
+    let mean_it = iters.iter().map(|&i| i as f64).sum::<f64>() / iters.len().max(1) as f64;
+    let max_it = iters.iter().copied().max().unwrap_or(0);
+    let out = serde_json::json!({
+        "grid": dims,
+        "fluid_cells": dims[0] * dims[1] * dims[2],
+        "steps": a.steps,
+        "dt_s": a.dt,
+        "wall_s": total,
+        "seconds_per_step": per_step,
+        "first_step_s": times.first(),
+        "mean_solver_iterations": mean_it,
+        "max_solver_iterations": max_it,
+    });
+    if a.json {
+        println!("{out}");
+    } else {
+        println!(
+            "Fluid step benchmark: {}x{}x{} cells, {} steps of {:.1e} s",
+            dims[0], dims[1], dims[2], a.steps, a.dt
+        );
+        println!("  per step              {:.4e} s", per_step);
+        println!("  pressure solve        {mean_it:.1} iterations per step (max {max_it})");
     }
     Ok(())
 }
