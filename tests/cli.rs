@@ -94,3 +94,20 @@ fn bench_dem_rejects_a_bad_init_file() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("line 3") && err.contains("field y"), "{err}");
 }
+
+/// `levee bench fluid --json` reports the solve on the paper's grid, converged within the
+/// issue's 100 iterations; a malformed `--grid` is refused with a message naming the option.
+#[test]
+fn bench_fluid_json_and_bad_grid() {
+    let out = levee(&["bench", "fluid", "--steps", "3", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["fluid_cells"], 44 * 3 * 8);
+    let max_it = v["max_solver_iterations"].as_u64().unwrap();
+    assert!((1..=100).contains(&max_it), "iterations {max_it}");
+    assert!(v["seconds_per_step"].as_f64().unwrap() > 0.0);
+    let bad = levee(&["bench", "fluid", "--grid", "44,3"]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--grid"), "{err}");
+}

@@ -716,7 +716,8 @@ fn heave_at_critical_gradient() {
 /// The water's load on a structure: a box-shaped clump half above the fluid grid, in still
 /// water whose level is above the box, feels the buoyancy ρ g V_box upwards within 0.5 %
 /// (the grid's pressure on its lower half, the water level's hydrostatic pressure on its upper
-/// half) and no horizontal force or moment (below 1e-6 of the buoyancy, in N and N·m/m).
+/// half) and no horizontal force or moment (below 1e-6 of the buoyancy, in N and N·m/m); the
+/// cells it covers are impervious and follow it when it moves.
 #[test]
 fn structure_buoyancy_from_face_pressure() {
     use levee::physics::clump::MemberSphere;

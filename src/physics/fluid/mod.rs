@@ -44,7 +44,7 @@ pub mod solver;
 use crate::physics::coupling::drag::DragLaw;
 use crate::physics::error::PhysicsError;
 use crate::physics::math::V3;
-use solver::{Pcg, SolveReport, StencilMatrix};
+pub use solver::{Pcg, SolveReport, StencilMatrix};
 
 /// A structured grid of `dims` cells of size `cell` starting at `lo`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -466,6 +466,11 @@ impl Fluid {
     /// Fluid steps taken and pressure-solve iterations summed over them.
     pub fn work(&self) -> (u64, u64) {
         (self.steps, self.iterations)
+    }
+
+    /// The pressure system `A P = b` of the last step (for solver comparisons).
+    pub fn last_system(&self) -> (&StencilMatrix, &[f64]) {
+        (&self.matrix, &self.rhs)
     }
 
     /// Whether each cell carries flow.
