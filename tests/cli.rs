@@ -100,7 +100,11 @@ fn bench_dem_rejects_a_bad_init_file() {
 #[test]
 fn bench_fluid_json_and_bad_grid() {
     let out = levee(&["bench", "fluid", "--steps", "3", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["fluid_cells"], 44 * 3 * 8);
     let max_it = v["max_solver_iterations"].as_u64().unwrap();

@@ -232,15 +232,7 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         .build()
         .context("starting the thread pool")?;
     let (w, wall_s) = pool.install(|| -> Result<_> {
-        let mut w = coupled_world(
-            &init,
-            a.gravity,
-            a.dt,
-            1e-3,
-            dims,
-            a.substeps,
-            a.viscosity,
-        )?;
+        let mut w = coupled_world(&init, a.gravity, a.dt, 1e-3, dims, a.substeps, a.viscosity)?;
         let t = Instant::now();
         for _ in 0..a.fluid_steps {
             w.step()?;
@@ -285,7 +277,10 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         );
         println!("  wall                  {wall_s:.3} s");
         println!("  DEM / fluid / coupling {dem_s:.3} / {fluid_s:.3} / {coupling_s:.3} s");
-        println!("  fluid + coupling      {:.1} % of the coupled step", 100.0 * share);
+        println!(
+            "  fluid + coupling      {:.1} % of the coupled step",
+            100.0 * share
+        );
         println!(
             "  pressure solve        {mean_it:.1} iterations per step (max {})",
             c.max_solver_iterations
