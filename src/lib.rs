@@ -11,3 +11,4 @@
 
 pub mod bench;
 pub mod physics;
+pub mod scenario;

@@ -6,3 +6,4 @@ mod common;
 mod dem;
 mod fluid;
 mod layers;
+mod scenario;

@@ -20,6 +20,11 @@ enum Command {
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Checks a scenario document: prints every problem (exit 2) or the scaling report.
+    Validate {
+        /// The scenario (JSON).
+        scenario: std::path::PathBuf,
+    },
 }
 
 /// Parses the arguments and runs the command; errors are printed with their causes.
@@ -27,12 +32,35 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Bench(b) => bench::run(b),
+        Command::Validate { scenario } => return validate(&scenario),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+/// `levee validate`: exit 0 with the scaling report, 2 with every problem, 1 when the file
+/// cannot be read.
+fn validate(path: &std::path::Path) -> ExitCode {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: reading {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    match levee::scenario::Scenario::parse(&bytes, &levee::scenario::Limits::default()) {
+        Ok(s) => {
+            print!("{}", levee::scenario::scaling::report(&s));
+            ExitCode::SUCCESS
+        }
+        Err(invalid) => {
+            eprint!("{}: {invalid}", path.display());
+            ExitCode::from(2)
         }
     }
 }

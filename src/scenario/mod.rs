@@ -1,0 +1,433 @@
+//! The scenario document (DESIGN §1 `scenario`, issue 4): JSON bytes in, a validated
+//! [`Scenario`] out, or every problem at once, each with the JSON pointer of the field it is
+//! about.
+//!
+//! Validation runs in three passes, all of which report every problem they find:
+//! 1. JSON syntax (the pointer is the document root, the message gives line and column);
+//! 2. the JSON Schema `api/schemas/scenario.schema.json` (types, ranges, required and unknown
+//!    fields), checked with the `jsonschema` crate;
+//! 3. the rules a schema cannot express ([`Scenario::check`]): consistent gradings, geometry
+//!    that fits the box, levels that exist, a DEM step under the stability limit, and the
+//!    limits that protect a shared server ([`Limits`]).
+//!
+//! Units: geometry, water levels, rates and times are prototype values; grains, contacts and
+//! the pore fluid are the model's (grains are not scaled, DESIGN §2.4). [`scaling`] converts.
+
+pub mod scaling;
+pub mod spec;
+
+use std::fmt;
+
+use crate::physics::coupling::drag::DragLaw;
+use scaling::Scaling;
+use spec::{Grading, Source, Spec};
+
+/// The scenario schema (draft 2020-12), as served under `api/schemas`.
+pub const SCHEMA: &str = include_str!("../../api/schemas/scenario.schema.json");
+
+/// One problem with a document: where (a JSON pointer, RFC 6901; empty for the root) and why.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Problem {
+    /// JSON pointer of the offending field.
+    pub pointer: String,
+    /// What is wrong, with the accepted range or values.
+    pub reason: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let p = if self.pointer.is_empty() {
+            "(document)"
+        } else {
+            &self.pointer
+        };
+        write!(f, "{p}: {}", self.reason)
+    }
+}
+
+/// Every problem found in a document.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Invalid(pub Vec<Problem>);
+
+impl fmt::Display for Invalid {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "{} problem(s) in the scenario:", self.0.len())?;
+        for p in &self.0 {
+            writeln!(f, "  {p}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for Invalid {}
+
+/// Limits that protect a shared server; a local run may raise them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Limits {
+    /// Most grains (generated or listed).
+    pub max_particles: u64,
+    /// Most simulated model time of the loading stages (s).
+    pub max_model_time_s: f64,
+    /// Largest estimated trajectory file (bytes).
+    pub max_output_bytes: f64,
+}
+
+impl Default for Limits {
+    /// 2 million grains, 600 s of model time, 20 GB of trajectory.
+    fn default() -> Self {
+        Limits {
+            max_particles: 2_000_000,
+            max_model_time_s: 600.0,
+            max_output_bytes: 20e9,
+        }
+    }
+}
+
+/// A validated scenario.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenario {
+    /// The document.
+    pub spec: Spec,
+    /// Its centrifuge scaling.
+    pub scaling: Scaling,
+    /// Grains the run will hold (estimated for a generated deposit).
+    pub particles: u64,
+    /// The DEM step's stability limit for the smallest grain (model s).
+    pub dem_dt_limit_s: f64,
+    /// The DEM step the run will use (model s).
+    pub dem_dt_s: f64,
+}
+
+/// Safety factor of the automatic DEM step on the stability limit (as the physics layer).
+pub const AUTO_DT_SAFETY: f64 = crate::physics::params::AUTO_DT_SAFETY;
+
+/// Porosity assumed to estimate a generated deposit's grain count.
+pub const DEPOSIT_POROSITY: f64 = 0.4;
+
+impl Scenario {
+    /// Parses and validates a document.
+    pub fn parse(bytes: &[u8], limits: &Limits) -> Result<Scenario, Invalid> {
+        let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| {
+            Invalid(vec![Problem {
+                pointer: String::new(),
+                reason: format!("not valid JSON: {e}"),
+            }])
+        })?;
+        let schema: serde_json::Value =
+            serde_json::from_str(SCHEMA).expect("the bundled schema is JSON");
+        let validator = jsonschema::validator_for(&schema).expect("the bundled schema compiles");
+        let mut problems: Vec<Problem> = validator
+            .iter_errors(&value)
+            .map(|e| Problem {
+                pointer: e.instance_path().to_string(),
+                reason: e.to_string(),
+            })
+            .collect();
+        if !problems.is_empty() {
+            problems.sort_by(|a, b| a.pointer.cmp(&b.pointer));
+            return Err(Invalid(problems));
+        }
+        let spec: Spec = serde_json::from_value(value).map_err(|e| {
+            Invalid(vec![Problem {
+                pointer: String::new(),
+                reason: format!("does not match the scenario types: {e}"),
+            }])
+        })?;
+        Scenario::check(spec, limits)
+    }
+
+    /// The rules beyond the schema, all reported together.
+    pub fn check(spec: Spec, limits: &Limits) -> Result<Scenario, Invalid> {
+        let mut p = Vec::new();
+        let mut bad = |pointer: &str, reason: String| {
+            p.push(Problem {
+                pointer: pointer.into(),
+                reason,
+            })
+        };
+        let scaling = Scaling::new(spec.centrifuge.g_level);
+        let d = &spec.domain;
+
+        // grading
+        let (d_min, d_max) = match &spec.soil.grading {
+            Grading::Uniformity {
+                d_min_m,
+                d_max_m,
+                uniformity_coefficient,
+            } => {
+                if d_min_m >= d_max_m {
+                    bad(
+                        "/soil/grading/d_max_m",
+                        format!("d_max_m {d_max_m} must exceed d_min_m {d_min_m}"),
+                    );
+                } else if *uniformity_coefficient > d_max_m / d_min_m {
+                    bad(
+                        "/soil/grading/uniformity_coefficient",
+                        format!(
+                            "a uniformity coefficient of {uniformity_coefficient} needs d60/d10 \
+                             above the whole size range d_max/d_min = {:.3}",
+                            d_max_m / d_min_m
+                        ),
+                    );
+                }
+                (*d_min_m, *d_max_m)
+            }
+            Grading::Curve { points } => {
+                for k in 1..points.len() {
+                    if points[k].diameter_m <= points[k - 1].diameter_m {
+                        bad(
+                            &format!("/soil/grading/points/{k}/diameter_m"),
+                            "diameters must increase along the curve".into(),
+                        );
+                    }
+                    if points[k].percent_finer < points[k - 1].percent_finer {
+                        bad(
+                            &format!("/soil/grading/points/{k}/percent_finer"),
+                            "percent finer must not decrease along the curve".into(),
+                        );
+                    }
+                }
+                let last = points.len() - 1;
+                if points[last].percent_finer != 100.0 {
+                    bad(
+                        &format!("/soil/grading/points/{last}/percent_finer"),
+                        "the curve must end at 100 % finer".into(),
+                    );
+                }
+                let lo = points
+                    .iter()
+                    .map(|q| q.diameter_m)
+                    .fold(f64::INFINITY, f64::min);
+                let hi = points.iter().map(|q| q.diameter_m).fold(0.0, f64::max);
+                (lo, hi)
+            }
+            Grading::Single { diameter_m } => (*diameter_m, *diameter_m),
+        };
+
+        // particles and the deposit
+        let model = |x: f64| scaling.length_to_model(x);
+        let box_volume = model(d.length_m) * model(d.width_m) * model(d.height_m);
+        let mean_volume = std::f64::consts::PI / 6.0 * (0.5 * (d_min + d_max)).powi(3);
+        let mut deposit_top = 0.0;
+        let particles: u64 = match &spec.soil.source {
+            Source::Deposit {
+                depth_m,
+                particle_count,
+            } => {
+                deposit_top = *depth_m;
+                if *depth_m > d.height_m {
+                    bad(
+                        "/soil/source/depth_m",
+                        format!(
+                            "the deposit ({depth_m} m) is deeper than the domain ({} m)",
+                            d.height_m
+                        ),
+                    );
+                }
+                let fill =
+                    (1.0 - DEPOSIT_POROSITY) * box_volume * (depth_m / d.height_m) / mean_volume;
+                particle_count.unwrap_or(fill.round().max(1.0) as u64)
+            }
+            Source::Lattice { counts } => counts.iter().product(),
+            Source::List { spheres } => spheres.len() as u64,
+        };
+        if particles > limits.max_particles {
+            let ptr = match &spec.soil.source {
+                Source::Deposit {
+                    particle_count: Some(_),
+                    ..
+                } => "/soil/source/particle_count",
+                Source::Deposit { .. } => "/soil/source/depth_m",
+                Source::Lattice { .. } => "/soil/source/counts",
+                Source::List { .. } => "/soil/source/spheres",
+            };
+            bad(
+                ptr,
+                format!(
+                    "{particles} grains exceed this server's limit of {}",
+                    limits.max_particles
+                ),
+            );
+        }
+
+        // structures
+        for (i, s) in spec.structures.iter().enumerate() {
+            let (a, b) = (
+                s.centre_x_m - 0.5 * s.length_m,
+                s.centre_x_m + 0.5 * s.length_m,
+            );
+            if a < 0.0 || b > d.length_m {
+                bad(
+                    &format!("/structures/{i}/centre_x_m"),
+                    format!(
+                        "the structure spans x = {a} to {b} m, outside the domain (0 to {} m)",
+                        d.length_m
+                    ),
+                );
+            }
+            if deposit_top + s.height_m > d.height_m {
+                bad(
+                    &format!("/structures/{i}/height_m"),
+                    format!(
+                        "on the deposit ({deposit_top} m) the structure's top ({} m) is above \
+                         the domain ({} m)",
+                        deposit_top + s.height_m,
+                        d.height_m
+                    ),
+                );
+            }
+        }
+
+        // water levels and boundaries
+        for (name, w) in &spec.water_levels {
+            let ptr = format!("/water_levels/{}", pointer_escape(name));
+            if w.rise_rate_pa_s != 0.0 && w.max_m.is_none() {
+                bad(
+                    &format!("{ptr}/max_m"),
+                    "a rising level needs a maximum".into(),
+                );
+            }
+            if let Some(m) = w.max_m
+                && w.rise_rate_pa_s > 0.0
+                && m < w.initial_m
+            {
+                bad(
+                    &format!("{ptr}/max_m"),
+                    format!("max_m {m} is below initial_m {}", w.initial_m),
+                );
+            }
+        }
+        if let Some(g) = &spec.fluid_grid
+            && let Some(h) = g.height_m
+        {
+            if h > d.height_m {
+                bad(
+                    "/fluid_grid/height_m",
+                    format!(
+                        "the grid's top ({h} m) is above the domain ({} m)",
+                        d.height_m
+                    ),
+                );
+            } else if h <= deposit_top {
+                bad(
+                    "/fluid_grid/height_m",
+                    format!(
+                        "the grid must reach above the deposit ({deposit_top} m) by at least                          one layer of free water"
+                    ),
+                );
+            }
+        }
+        if !spec.boundaries.is_empty() && spec.fluid_grid.is_none() {
+            bad(
+                "/boundaries",
+                "water-level boundaries need a fluid_grid".into(),
+            );
+        }
+        for (i, b) in spec.boundaries.iter().enumerate() {
+            if !spec.water_levels.contains_key(&b.level) {
+                let names: Vec<&str> = spec.water_levels.keys().map(|s| s.as_str()).collect();
+                bad(
+                    &format!("/boundaries/{i}/level"),
+                    format!("no water level named {:?} (defined: {names:?})", b.level),
+                );
+            }
+            if let (Some(f), Some(t)) = (b.from_m, b.to_m) {
+                for k in 0..2 {
+                    if f[k] >= t[k] {
+                        bad(
+                            &format!("/boundaries/{i}/to_m/{k}"),
+                            format!("to_m[{k}] = {} must exceed from_m[{k}] = {}", t[k], f[k]),
+                        );
+                    }
+                }
+            }
+        }
+        if DragLaw::ALL
+            .iter()
+            .all(|l| l.name() != spec.pore_fluid.drag)
+        {
+            bad("/pore_fluid/drag", "unknown drag law".into());
+        }
+
+        // the DEM step: the damped single-contact limit of two of the smallest grains,
+        // 2/ω₀ (√(1 + ζ²) − ζ) with ω₀ = √(k/m*) and ζ the damping ratio of the restitution
+        let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * d_min.powi(3);
+        let k = spec.soil.contact.normal_stiffness_n_m;
+        let ln_e = spec.soil.contact.restitution.ln();
+        let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
+        let limit = 2.0 * (0.5 * m / k).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
+        let dt = spec.dem.dt_s.unwrap_or(AUTO_DT_SAFETY * limit);
+        if dt > limit {
+            bad(
+                "/dem/dt_s",
+                format!(
+                    "{dt:.3e} s is above the stability limit {limit:.3e} s of the smallest grain \
+                     ({d_min} m, k_n {k} N/m); use at most {limit:.3e} s or leave it automatic"
+                ),
+            );
+        }
+
+        // server limits: loading time and output size
+        let mut rise_time: f64 = 0.0;
+        let rho_g = spec.pore_fluid.density_kg_m3 * 9.81;
+        for w in spec.water_levels.values() {
+            if let Some(mx) = w.max_m
+                && w.rise_rate_pa_s > 0.0
+            {
+                let t = (mx - w.initial_m).max(0.0) * rho_g / w.rise_rate_pa_s;
+                rise_time = rise_time.max(t);
+            }
+        }
+        let model_time = scaling.time_to_model(
+            rise_time + spec.stages.seepage_time_s + 3.0 * spec.stages.settle_max_time_s,
+        );
+        if model_time > limits.max_model_time_s {
+            bad(
+                "/stages/settle_max_time_s",
+                format!(
+                    "the stages and the rise add up to {model_time:.1} s of model time, above \
+                     this server's limit of {} s",
+                    limits.max_model_time_s
+                ),
+            );
+        }
+        let frames = (rise_time + spec.stages.seepage_time_s) / spec.output.particles_interval_s;
+        let bytes = frames * particles as f64 * 20.0;
+        if bytes > limits.max_output_bytes {
+            bad(
+                "/output/particles_interval_s",
+                format!(
+                    "about {:.1} GB of particle frames (above the limit of {:.1} GB): use a \
+                     longer interval",
+                    bytes / 1e9,
+                    limits.max_output_bytes / 1e9
+                ),
+            );
+        }
+
+        if p.is_empty() {
+            Ok(Scenario {
+                spec,
+                scaling,
+                particles,
+                dem_dt_limit_s: limit,
+                dem_dt_s: dt,
+            })
+        } else {
+            Err(Invalid(p))
+        }
+    }
+
+    /// The drag law named by the document.
+    pub fn drag(&self) -> DragLaw {
+        DragLaw::ALL
+            .into_iter()
+            .find(|l| l.name() == self.spec.pore_fluid.drag)
+            .unwrap_or_default()
+    }
+}
+
+/// Escapes a JSON pointer token (RFC 6901).
+pub fn pointer_escape(s: &str) -> String {
+    s.replace('~', "~0").replace('/', "~1")
+}

@@ -1,0 +1,159 @@
+//! The scenario document (issue 4): schema and rule checks with JSON pointers, the examples,
+//! the centrifuge scaling, and `levee validate`.
+
+use levee::scenario::{Limits, Scenario};
+
+fn example(name: &str) -> Vec<u8> {
+    std::fs::read(format!(
+        "{}/api/examples/{name}.json",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap()
+}
+
+fn pointers(bytes: &[u8]) -> Vec<String> {
+    let err = Scenario::parse(bytes, &Limits::default()).expect_err("invalid");
+    err.0.into_iter().map(|p| p.pointer).collect()
+}
+
+/// Every example in `api/examples` is valid; el-shamy's generated deposit matches the paper's
+/// 22,303 grains, and its automatic DEM step is 0.15 of the damped limit of two 1.7 mm grains
+/// (2 √(m*/k) (√(1+ζ²) − ζ), ζ = 0.2155 for e = 0.5), within 1e-9.
+#[test]
+fn examples_are_valid() {
+    for entry in std::fs::read_dir(format!("{}/api/examples", env!("CARGO_MANIFEST_DIR"))).unwrap()
+    {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        if let Err(e) = Scenario::parse(&bytes, &Limits::default()) {
+            panic!("{}: {e}", path.display());
+        }
+    }
+    let s = Scenario::parse(&example("el-shamy"), &Limits::default()).unwrap();
+    assert_eq!(s.particles, 22_303);
+    let m = 2650.0 * std::f64::consts::PI / 6.0 * 0.0017f64.powi(3);
+    let ln_e = 0.5f64.ln();
+    let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
+    let limit = 2.0 * (0.5 * m / 1e5).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
+    assert!((s.dem_dt_limit_s / limit - 1.0).abs() < 1e-9);
+    assert!((s.dem_dt_s / (0.15 * limit) - 1.0).abs() < 1e-9);
+    // without particle_count the deposit's count is estimated from its volume at n = 0.4
+    let q = Scenario::parse(&example("quick-levee"), &Limits::default()).unwrap();
+    let vol = 0.2 * 0.03 * 0.05 * 0.6;
+    let grain = std::f64::consts::PI / 6.0 * 0.006f64.powi(3);
+    assert_eq!(q.particles, (vol / grain).round() as u64);
+}
+
+/// Schema problems are all reported at once, each with its JSON pointer: an unknown field
+/// (reported at the object that holds it), a wrong type, an out-of-range number and a missing
+/// required field.
+#[test]
+fn schema_problems_all_at_once_with_pointers() {
+    let mut v: serde_json::Value = serde_json::from_slice(&example("el-shamy")).unwrap();
+    v["colour"] = "blue".into();
+    v["seed"] = "one".into();
+    v["centrifuge"]["g_level"] = 5000.into();
+    v["domain"].as_object_mut().unwrap().remove("width_m");
+    v["pore_fluid"]["drag"] = "stokes".into();
+    let p = pointers(&serde_json::to_vec(&v).unwrap());
+    for want in [
+        "",
+        "/seed",
+        "/centrifuge/g_level",
+        "/domain",
+        "/pore_fluid/drag",
+    ] {
+        assert!(p.iter().any(|x| x == want), "{want:?} missing from {p:?}");
+    }
+    assert_eq!(p.len(), 5, "{p:?}");
+    // not JSON at all: one problem at the root, naming the line
+    let err = Scenario::parse(b"{ \"name\": ", &Limits::default()).unwrap_err();
+    assert_eq!(err.0.len(), 1);
+    assert!(err.0[0].reason.contains("line 1"), "{}", err.0[0].reason);
+}
+
+/// The rules beyond the schema, all at once with pointers: an inverted size range, a boundary
+/// naming a level that does not exist, a DEM step above the stability limit (the message names
+/// the limit), a structure outside the box, a rising level without a maximum, and a grain count
+/// above the server's limit.
+#[test]
+fn rule_problems_all_at_once_with_pointers() {
+    let mut v: serde_json::Value = serde_json::from_slice(&example("el-shamy")).unwrap();
+    v["soil"]["grading"]["d_min_m"] = 0.009.into();
+    v["boundaries"][1]["level"] = "tailwater".into();
+    v["dem"]["dt_s"] = 4e-4.into();
+    v["structures"][0]["centre_x_m"] = 52.0.into();
+    v["water_levels"]["upstream"]
+        .as_object_mut()
+        .unwrap()
+        .remove("max_m");
+    v["soil"]["source"]["particle_count"] = 5_000_000.into();
+    let err = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap_err();
+    let p: Vec<&str> = err.0.iter().map(|x| x.pointer.as_str()).collect();
+    for want in [
+        "/soil/grading/d_max_m",
+        "/boundaries/1/level",
+        "/dem/dt_s",
+        "/structures/0/centre_x_m",
+        "/water_levels/upstream/max_m",
+        "/soil/source/particle_count",
+    ] {
+        assert!(p.contains(&want), "{want:?} missing from {p:?}");
+    }
+    let dt = err.0.iter().find(|x| x.pointer == "/dem/dt_s").unwrap();
+    assert!(dt.reason.contains("stability limit"), "{}", dt.reason);
+}
+
+/// Centrifuge factors at 100 g (DESIGN §2.4): model = prototype × factor.
+#[test]
+fn scaling_factors_at_100g() {
+    let s = levee::scenario::scaling::Scaling::new(100.0);
+    let f = |q: &str| {
+        s.table()
+            .into_iter()
+            .find(|x| x.quantity.starts_with(q))
+            .unwrap()
+            .model_over_prototype
+    };
+    assert_eq!(f("length"), 0.01);
+    assert_eq!(f("time"), 0.01);
+    assert_eq!(f("acceleration"), 100.0);
+    assert_eq!(f("stress"), 1.0);
+    assert_eq!(f("hydraulic gradient"), 1.0);
+    assert!((f("force") - 1e-4).abs() < 1e-18);
+    assert!((f("mass") - 1e-6).abs() < 1e-18);
+    // the paper's rise of 100 Pa/s (prototype) is 1e4 Pa/s in the model
+    assert_eq!(s.rate_to_model(100.0), 10_000.0);
+}
+
+/// `levee validate`: exit 0 with the scaling report for a valid file, 2 with every problem
+/// (one per line, pointer first) for an invalid one.
+#[test]
+fn validate_command() {
+    let bin = env!("CARGO_BIN_EXE_levee");
+    let dir = std::env::temp_dir().join(format!("levee-validate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = format!("{}/api/examples/el-shamy.json", env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(bin)
+        .args(["validate", &good])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("domain length (m)") && text.contains("0.530000"),
+        "{text}"
+    );
+    let bad = dir.join("bad.json");
+    std::fs::write(&bad, br#"{"name": "x", "domain": {"length_m": -1, "width_m": 1, "height_m": 1}, "soil": {}, "extra": 1}"#).unwrap();
+    let out = std::process::Command::new(bin)
+        .args(["validate", bad.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    for want in ["/domain/length_m: ", "/soil: ", "(document): "] {
+        assert!(err.contains(want), "{want:?} in {err}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
