@@ -844,3 +844,139 @@ fn coupled_determinism_across_threads() {
         assert_eq!(one.1, other.1, "pressure field at {t} threads");
     }
 }
+
+/// The water's load on a structure under seepage: a box-shaped clump resting on a frozen
+/// permeable layer with the water 20 mm above its base upstream and 10 mm downstream. Its
+/// vertical load equals the integral of the fluid's pressure along its base (the profile of
+/// the grid cells under it), its horizontal load the difference of the two hydrostatic
+/// thrusts W ρ g (h_u² − h_d²)/2 on its sides, and its moment about the centre of mass the sum
+/// of the moments of both, all within 1e-3 (relative to the uplift × base length for the
+/// moment).
+#[test]
+fn structure_load_under_seepage() {
+    use levee::physics::clump::MemberSphere;
+    use levee::physics::world::ClumpSpec;
+    use nalgebra::Vector3;
+    let d = 2e-3;
+    let h = 2.0 * d;
+    let (nx, nz) = (24usize, 8usize);
+    let (b0, b1) = (6usize, 12usize); // base over cells 6..12: two samples per cell
+    let top = nz as f64 * h;
+    let (x1, x2) = (b0 as f64 * h, b1 as f64 * h);
+    let hs = 0.024; // box height: the water lines fall on sample boundaries
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -G],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [nx as f64 * h, h, 0.1],
+            periodic: [false; 3],
+        },
+    };
+    let mut b = WorldBuilder::new(params, ContactTable::single(contact()));
+    for s in lattice(d, d, [2 * nx, 2, 2 * nz]) {
+        b.add_sphere(s);
+    }
+    let r = 1e-3;
+    let mut members = Vec::new();
+    for k in 0..12 {
+        for j in 0..2 {
+            for i in 0..12 {
+                members.push(MemberSphere {
+                    pos: Vector3::new(
+                        x1 + r + 2.0 * r * i as f64,
+                        r + 2.0 * r * j as f64,
+                        top + r + 2.0 * r * k as f64,
+                    ),
+                    radius: r,
+                });
+            }
+        }
+    }
+    b.add_clump(ClumpSpec {
+        spheres: members,
+        density: 8000.0,
+        material: levee::physics::dem::particles::MaterialId(0),
+        vel: [0.0; 3],
+        angvel: [0.0; 3],
+    });
+    let dem = b.build().unwrap();
+    let patches = vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [x1, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [x2, f64::NEG_INFINITY],
+            hi: [f64::INFINITY; 2],
+            level: 1,
+        },
+    ];
+    let grid = FluidGrid::over([0.0; 3], [nx as f64 * h, h, top], [nx, 1, nz]);
+    let fluid = FluidParams {
+        viscosity: 0.1,
+        tolerance: 1e-12,
+        ..FluidParams::default()
+    };
+    let fl = Fluid::new(grid, fluid, G, patches).unwrap();
+    let mut w = CoupledWorld::new(dem, fl, 5).unwrap();
+    let (hu, hd) = (top + 0.02, top + 0.01);
+    w.fluid.set_level(0, hu);
+    w.fluid.set_level(1, hd);
+    for _ in 0..30 {
+        w.step().unwrap();
+    }
+    let c = &w.dem.clumps[0];
+    let (f, m) = w.body_pressure_load(0);
+    let rho_g = 1000.0 * G;
+    let width = h;
+    // base: the pore pressure of the cells under it, each over its length
+    let zb = top;
+    let mut uplift = 0.0;
+    let mut m_base = 0.0;
+    for i in b0..b1 {
+        let p = w.fluid.pressure[w.fluid.grid().index([i, 0, nz - 1])] - rho_g * zb;
+        let fz = p * h * width;
+        let xc = (i as f64 + 0.5) * h;
+        uplift += fz;
+        // torque about y of an upward force at x: −(x − x_c) F_z, with the arm from the box's
+        // middle (the body has slid a few µm on the bed; its samples moved with it and still
+        // fall in the same cells)
+        m_base -= (xc - 0.5 * (x1 + x2)) * fz;
+    }
+    // sides: hydrostatic, upstream pushes +x, downstream −x; torque about y: (z − z_c) F_x
+    let thrust = |hw: f64| 0.5 * rho_g * hw * hw * width;
+    // ∫ (z − z_c) ρ g (H − z) dz over [z_b, H]
+    let moment = |level: f64| {
+        let hw = level - zb;
+        let zc = c.pos.z - zb;
+        rho_g * width * (hw.powi(3) / 6.0 - zc * hw * hw / 2.0)
+    };
+    let fx = thrust(hu - zb) - thrust(hd - zb);
+    let my = m_base + moment(hu) - moment(hd);
+    assert!(uplift > 0.0);
+    assert!(
+        rel(f.z, uplift) < 1e-3,
+        "F_z {:.6e} N vs base integral {uplift:.6e} N",
+        f.z
+    );
+    assert!(
+        rel(f.x, fx) < 1e-3,
+        "F_x {:.6e} N vs thrusts {fx:.6e} N",
+        f.x
+    );
+    assert!(
+        (m.y - my).abs() < 1e-3 * uplift * (x2 - x1),
+        "M_y {:.6e} vs {my:.6e} N·m",
+        m.y
+    );
+    // nothing across the strip: the body's rotation about z is below 1e-6 rad, so the side
+    // thrusts tilt into y by less than 1e-6 of themselves
+    assert!(f.y.abs() < 1e-6 * uplift, "F_y {:.3e} N", f.y);
+    assert!(m.x.abs() < 1e-6 * uplift * hs, "M_x {:.3e} N·m", m.x);
+}

@@ -288,7 +288,8 @@ impl CoupledWorld {
 
     /// Pore pressure (not piezometric) at a point on a body's face with outward normal `n`: the
     /// fluid's, from the first active cell outward of the point; above the grid, the
-    /// hydrostatic pressure of the water level of the top face there (zero where dry).
+    /// hydrostatic pressure of the water level of the top-face patch over the point just
+    /// outside the face (zero where no level covers it, or above the water).
     pub fn face_pressure(&self, x: Vector3<f64>, n: Vector3<f64>) -> f64 {
         let g = self.fluid.grid();
         let rho = self.fluid.params().density;
@@ -306,7 +307,9 @@ impl CoupledWorld {
                 return self.fluid.pressure[c] - rho * grav * x[2];
             }
         }
-        // above (or beside) the grid: the water level over this point on the top face
+        // above (or beside) the grid: the water level over the point just outside the face
+        // (a side face at a patch's edge sees the water on its own side)
+        let q = x + n * (0.5 * hmin);
         let level = self
             .fluid
             .patches()
@@ -314,10 +317,10 @@ impl CoupledWorld {
             .rev()
             .find(|p| {
                 p.face == Face::ZMax
-                    && x[0] >= p.lo[0]
-                    && x[0] <= p.hi[0]
-                    && x[1] >= p.lo[1]
-                    && x[1] <= p.hi[1]
+                    && q[0] >= p.lo[0]
+                    && q[0] <= p.hi[0]
+                    && q[1] >= p.lo[1]
+                    && q[1] <= p.hi[1]
             })
             .map(|p| self.fluid.levels()[p.level]);
         match level {
