@@ -15,6 +15,28 @@ use nalgebra::DVector;
 use nalgebra_sparse::factorization::CscCholesky;
 use nalgebra_sparse::{CooMatrix, CscMatrix};
 
+use faer::linalg::solvers::SolveCore;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Conj, Mat, Side};
+
+fn to_faer(a: &StencilMatrix) -> SparseColMat<usize, f64> {
+    let n = a.diag.len();
+    let s = [1, a.dims[0], a.dims[0] * a.dims[1]];
+    let mut t = Vec::with_capacity(7 * n);
+    for c in 0..n {
+        t.push(Triplet::new(c, c, a.diag[c]));
+        for k in 0..3 {
+            let l = a.low[k][c];
+            if l != 0.0 {
+                t.push(Triplet::new(c, c - s[k], l));
+                t.push(Triplet::new(c - s[k], c, l));
+            }
+        }
+    }
+    SparseColMat::try_new_from_triplets(n, n, &t).unwrap()
+}
+
 fn to_csc(a: &StencilMatrix) -> CscMatrix<f64> {
     let n = a.diag.len();
     let s = [1, a.dims[0], a.dims[0] * a.dims[1]];
@@ -44,6 +66,9 @@ fn main() {
     let mut pcg = Pcg::default();
     let mut chol: Option<CscCholesky<f64>> = None;
     let mut x_prev = vec![0.0; base.len()];
+    let (mut t_faer, mut worst_faer) = (0.0, 0.0f64);
+    let mut symbolic: Option<SymbolicLlt<usize>> = None;
+    let skip_nalgebra = std::env::var("SKIP_NALGEBRA").is_ok();
     for s in 0..steps {
         for (c, n) in f.porosity.iter_mut().enumerate() {
             if base[c] < 1.0 {
@@ -57,6 +82,30 @@ fn main() {
         let t = Instant::now();
         pcg.solve(a, b, &mut x, 1e-10, 5000);
         t_pcg += t.elapsed().as_secs_f64();
+        // (c) faer's sparse Cholesky (fill-reducing ordering in its symbolic analysis, done
+        // once; numeric factorisation every step)
+        let t = Instant::now();
+        let fm = to_faer(a);
+        if symbolic.is_none() {
+            symbolic = Some(SymbolicLlt::try_new(fm.symbolic(), Side::Lower).unwrap());
+        }
+        let llt = Llt::try_new_with_symbolic(symbolic.clone().unwrap(), fm.as_ref(), Side::Lower)
+            .unwrap();
+        let mut rhs = Mat::<f64>::from_fn(b.len(), 1, |i, _| b[i]);
+        llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+        let dt = t.elapsed().as_secs_f64();
+        if s > 0 {
+            t_faer += dt;
+        }
+        let range = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - x.iter().cloned().fold(f64::INFINITY, f64::min);
+        for (i, p) in x.iter().enumerate() {
+            worst_faer = worst_faer.max((p - rhs[(i, 0)]).abs() / range);
+        }
+        if skip_nalgebra {
+            x_prev = x;
+            continue;
+        }
         // (b) Cholesky: assembly into CSC included (levee would have to assemble it too)
         let t = Instant::now();
         let csc = to_csc(a);
@@ -93,5 +142,10 @@ fn main() {
         per(t_chol, steps - 1),
         t_factor0,
         worst
+    );
+    println!(
+        "  faer {:.4e} s/solve (numeric factorisation + solve, symbolic analysis once), max difference {:.1e}",
+        per(t_faer, steps - 1),
+        worst_faer
     );
 }
