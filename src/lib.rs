@@ -11,4 +11,5 @@
 
 pub mod bench;
 pub mod physics;
+pub mod run;
 pub mod scenario;

@@ -6,4 +6,5 @@ mod common;
 mod dem;
 mod fluid;
 mod layers;
+mod run;
 mod scenario;

@@ -1,6 +1,7 @@
 //! Command-line front end (clap). Subcommands map one to one onto library entry points.
 
 mod bench;
+mod run;
 
 use std::process::ExitCode;
 
@@ -25,6 +26,25 @@ enum Command {
         /// The scenario (JSON).
         scenario: std::path::PathBuf,
     },
+    /// Runs a scenario locally: writes summary.json, probes.csv and trajectory.mcap.
+    Run {
+        /// The scenario (JSON).
+        scenario: std::path::PathBuf,
+        /// Output directory (created).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Worker threads (the result is bitwise the same for any count).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Prints a preset scenario, or lists them.
+    Preset {
+        /// Preset name (see --list).
+        name: Option<String>,
+        /// List the presets.
+        #[arg(long)]
+        list: bool,
+    },
 }
 
 /// Parses the arguments and runs the command; errors are printed with their causes.
@@ -32,35 +52,19 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Bench(b) => bench::run(b),
-        Command::Validate { scenario } => return validate(&scenario),
+        Command::Validate { scenario } => return run::validate(&scenario),
+        Command::Run {
+            scenario,
+            out,
+            threads,
+        } => return run::run(&scenario, &out, threads),
+        Command::Preset { name, list } => return run::preset(name.as_deref(), list),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
-        }
-    }
-}
-
-/// `levee validate`: exit 0 with the scaling report, 2 with every problem, 1 when the file
-/// cannot be read.
-fn validate(path: &std::path::Path) -> ExitCode {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) => {
-            eprintln!("error: reading {}: {e}", path.display());
-            return ExitCode::FAILURE;
-        }
-    };
-    match levee::scenario::Scenario::parse(&bytes, &levee::scenario::Limits::default()) {
-        Ok(s) => {
-            print!("{}", levee::scenario::scaling::report(&s));
-            ExitCode::SUCCESS
-        }
-        Err(invalid) => {
-            eprint!("{}: {invalid}", path.display());
-            ExitCode::from(2)
         }
     }
 }

@@ -13,6 +13,7 @@
 //! Units: geometry, water levels, rates and times are prototype values; grains, contacts and
 //! the pore fluid are the model's (grains are not scaled, DESIGN §2.4). [`scaling`] converts.
 
+pub mod build;
 pub mod scaling;
 pub mod spec;
 
@@ -203,6 +204,20 @@ impl Scenario {
             }
             Grading::Single { diameter_m } => (*diameter_m, *diameter_m),
         };
+
+        // a periodic width must hold more than two neighbour cut-offs (largest diameter plus
+        // the skin, which is at most 10 % of the largest diameter)
+        if d.periodic_width && scaling.length_to_model(d.width_m) <= 2.2 * d_max {
+            bad(
+                "/domain/width_m",
+                format!(
+                    "a periodic width of {} m ({:.4e} m in the model) must exceed 2.2 largest                      diameters ({:.4e} m); widen the strip or set periodic_width to false",
+                    d.width_m,
+                    scaling.length_to_model(d.width_m),
+                    2.2 * d_max
+                ),
+            );
+        }
 
         // particles and the deposit
         let model = |x: f64| scaling.length_to_model(x);

@@ -1,0 +1,159 @@
+//! `levee run`, `levee validate` and `levee preset` (DESIGN §3.1).
+
+use std::io::IsTerminal;
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use levee::run::Progress;
+use levee::scenario::{Limits, Scenario};
+
+/// The presets: the paper's simulation, a small one for trying things, and verification set-ups.
+pub const PRESETS: [(&str, &str, &str); 3] = [
+    (
+        "el-shamy",
+        "the paper's simulation (Table 1: 22,303 grains, 100 g, 100 Pa/s, tailwater 1.0 m)",
+        include_str!("../../api/examples/el-shamy.json"),
+    ),
+    (
+        "quick-levee",
+        "the same story with about 1,600 coarser grains",
+        include_str!("../../api/examples/quick-levee.json"),
+    ),
+    (
+        "ergun-column",
+        "verification: upward flow through a frozen bed (Ergun)",
+        include_str!("../../api/examples/ergun-column.json"),
+    ),
+];
+
+/// `levee preset NAME` / `--list`.
+pub fn preset(name: Option<&str>, list: bool) -> ExitCode {
+    if list || name.is_none() {
+        for (n, d, _) in PRESETS {
+            println!("{n:<14} {d}");
+        }
+        return ExitCode::SUCCESS;
+    }
+    let name = name.unwrap_or_default();
+    match PRESETS.iter().find(|p| p.0 == name) {
+        Some(p) => {
+            print!("{}", p.2);
+            ExitCode::SUCCESS
+        }
+        None => {
+            let names: Vec<&str> = PRESETS.iter().map(|p| p.0).collect();
+            eprintln!(
+                "error: no preset {name:?}; the presets are {}",
+                names.join(", ")
+            );
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn load(path: &Path) -> Result<Scenario, ExitCode> {
+    let bytes = std::fs::read(path).map_err(|e| {
+        eprintln!("error: reading {}: {e}", path.display());
+        ExitCode::FAILURE
+    })?;
+    Scenario::parse(&bytes, &Limits::default()).map_err(|invalid| {
+        eprint!("{}: {invalid}", path.display());
+        ExitCode::from(2)
+    })
+}
+
+/// `levee validate`: exit 0 with the scaling report, 2 with every problem, 1 when the file
+/// cannot be read.
+pub fn validate(path: &Path) -> ExitCode {
+    match load(path) {
+        Ok(s) => {
+            print!("{}", levee::scenario::scaling::report(&s));
+            ExitCode::SUCCESS
+        }
+        Err(code) => code,
+    }
+}
+
+/// `levee run SCENARIO --out DIR [--threads N]`.
+pub fn run(path: &Path, out: &Path, threads: usize) -> ExitCode {
+    let s = match load(path) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    if threads == 0 {
+        eprintln!("error: --threads must be at least 1");
+        return ExitCode::FAILURE;
+    }
+    let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: starting the thread pool: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let tty = std::io::stderr().is_terminal();
+    let bar = if tty {
+        let b = ProgressBar::new(1000);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {msg} (ETA {eta})",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b.enable_steady_tick(Duration::from_millis(200));
+        Some(b)
+    } else {
+        None
+    };
+    let mut last_stage = String::new();
+    let mut last_log = Instant::now();
+    let n = s.scaling.n;
+    let mut on_progress = |p: &Progress| {
+        let level = p
+            .upstream_level_m
+            .map(|h| format!(", upstream level {h:.2} m"))
+            .unwrap_or_default();
+        let msg = format!(
+            "{}: t = {:.2} s prototype ({:.4} s model){level}",
+            p.stage,
+            p.model_time_s * n,
+            p.model_time_s
+        );
+        match &bar {
+            Some(b) => {
+                b.set_position((1000.0 * p.rise_fraction) as u64);
+                b.set_message(msg);
+            }
+            None => {
+                if p.stage != last_stage || last_log.elapsed() > Duration::from_secs(5) {
+                    eprintln!("{msg}");
+                    last_log = Instant::now();
+                }
+            }
+        }
+        last_stage = p.stage.to_string();
+    };
+    let result = pool.install(|| levee::run::run(&s, out, &mut on_progress));
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    match result {
+        Ok(summary) => {
+            eprintln!(
+                "done in {:.1} s: {} grains, {} DEM and {} fluid steps; outputs in {}",
+                summary.wall_time_s,
+                summary.particles,
+                summary.dem_steps,
+                summary.fluid_steps,
+                out.display()
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

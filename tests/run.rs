@@ -1,0 +1,128 @@
+//! `levee run` (issue 4): stages, probes and the output files of DESIGN §3.1.
+
+use std::process::Command;
+
+/// A tiny levee runs through every stage and writes `summary.json` with the DESIGN §3.1
+/// fields, `probes.csv` with units in its header and one row per probe sample, and a
+/// `trajectory.mcap` whose probe channel holds the same number of messages, read back with
+/// the mcap crate's reader. Some probe values are checked for sense: the head difference
+/// follows the levels, the first uplift is positive and the critical gradient lies in
+/// (0, 1.65). (The scene is too small to be a physics check: its light slab tilts.)
+#[test]
+fn tiny_levee_runs_and_writes_outputs() {
+    let dir = std::env::temp_dir().join(format!("levee-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args([
+            "run",
+            &scenario,
+            "--out",
+            dir.to_str().unwrap(),
+            "--threads",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    // not a terminal: plain log lines naming the stages
+    for stage in [
+        "settle_1g",
+        "settle_ng",
+        "place_structure",
+        "seepage",
+        "rise",
+    ] {
+        assert!(log.contains(stage), "{stage} in {log}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    for key in [
+        "first_settlement_head_m",
+        "failure_head_m",
+        "initial_critical_gradient_toe",
+        "safety_factor_at_first_settlement",
+        "min_safety_factor",
+        "min_safety_factor_head_m",
+        "final_settlement_m",
+        "final_tilt_deg",
+        "particles",
+        "dem_steps",
+        "fluid_steps",
+        "dem_dt_s",
+        "model_time_s",
+        "wall_time_s",
+    ] {
+        assert!(summary.get(key).is_some(), "summary.json lacks {key}");
+    }
+    assert_eq!(summary["particles"], 100);
+    let stages: Vec<&str> = summary["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        stages,
+        [
+            "settle_1g",
+            "settle_ng",
+            "place_structure",
+            "seepage",
+            "rise"
+        ]
+    );
+    let ic = summary["initial_critical_gradient_toe"].as_f64().unwrap();
+    assert!(ic > 0.0 && ic < 1.65, "i_c = {ic}");
+
+    let csv = std::fs::read_to_string(dir.join("probes.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert!(header.contains(&"head_difference_m") && header.contains(&"uplift_kn_per_m"));
+    let rows: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    // 0.5 s of seepage and 2 s of rise at 0.1 s: about 26 samples
+    assert!((24..=28).contains(&rows.len()), "{} rows", rows.len());
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let last = rows.last().unwrap();
+    let dh: f64 = last[col("head_difference_m")].parse().unwrap();
+    // the upstream level rose from 0.75 m to 0.95 m against 0.70 m downstream
+    assert!((dh - 0.25).abs() < 0.02, "final head difference {dh}");
+    // the water pushes up on the base at the start of the seepage stage
+    let uplift: f64 = rows[0][col("uplift_kn_per_m")].parse().unwrap();
+    assert!(uplift > 0.0, "uplift {uplift}");
+
+    let bytes = std::fs::read(dir.join("trajectory.mcap")).unwrap();
+    let mut count = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.topic, "/probes");
+        let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        assert!(v.get("head_m").is_some());
+        count += 1;
+    }
+    assert_eq!(count, rows.len());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `levee preset --list` names the presets; every preset validates; an unknown name fails.
+#[test]
+fn presets_list_and_validate() {
+    let bin = env!("CARGO_BIN_EXE_levee");
+    let list = Command::new(bin)
+        .args(["preset", "--list"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&list.stdout);
+    for name in ["el-shamy", "quick-levee", "ergun-column"] {
+        assert!(text.contains(name), "{text}");
+        let out = Command::new(bin).args(["preset", name]).output().unwrap();
+        assert!(out.status.success());
+        levee::scenario::Scenario::parse(&out.stdout, &levee::scenario::Limits::default())
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    let bad = Command::new(bin).args(["preset", "nope"]).output().unwrap();
+    assert!(!bad.status.success());
+}
