@@ -126,3 +126,82 @@ fn presets_list_and_validate() {
     let bad = Command::new(bin).args(["preset", "nope"]).output().unwrap();
     assert!(!bad.status.success());
 }
+
+fn run_levee(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dir = args[args.iter().position(|a| *a == "--out").unwrap() + 1];
+    serde_json::from_slice(&std::fs::read(format!("{dir}/summary.json")).unwrap()).unwrap()
+}
+
+/// Checkpoints: a run stopped after its seepage stage and resumed (`--resume`) ends in the
+/// same final state (hash of every particle's position and velocity) and writes the same
+/// probes.csv, byte for byte, as an uninterrupted run. A second scenario with a faster rise
+/// starts from the first run's saved `place_structure` stage (`--from`): it reuses the
+/// settled deposit (the same stages before the water) and rises faster.
+#[test]
+fn resume_and_start_from_a_saved_stage() {
+    let base = std::env::temp_dir().join(format!("levee-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let a = base.join("a");
+    let b = base.join("b");
+    let (a, b) = (a.to_str().unwrap(), b.to_str().unwrap());
+    let full = run_levee(&["run", &scenario, "--out", a]);
+    let stopped = run_levee(&["run", &scenario, "--out", b, "--stop-after", "seepage"]);
+    assert_eq!(stopped["completed"], false);
+    let resumed = run_levee(&["run", &scenario, "--out", b, "--resume"]);
+    assert_eq!(resumed["completed"], true);
+    assert_eq!(full["final_state_hash"], resumed["final_state_hash"]);
+    assert_eq!(full["dem_steps"], resumed["dem_steps"]);
+    assert_eq!(
+        std::fs::read(format!("{a}/probes.csv")).unwrap(),
+        std::fs::read(format!("{b}/probes.csv")).unwrap()
+    );
+
+    // a parameter study: the same deposit, a rise twice as fast
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+    v["water_levels"]["upstream"]["rise_rate_pa_s"] = 2000.into();
+    let fast = base.join("fast.json");
+    std::fs::write(&fast, serde_json::to_vec(&v).unwrap()).unwrap();
+    let c = base.join("c");
+    let saved = format!("{a}/checkpoints/place_structure.ckpt");
+    let other = run_levee(&[
+        "run",
+        fast.to_str().unwrap(),
+        "--out",
+        c.to_str().unwrap(),
+        "--from",
+        &saved,
+    ]);
+    let names = |s: &serde_json::Value| -> Vec<String> {
+        s["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["stage"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(names(&other), names(&full));
+    assert_eq!(
+        other["stages"][2]["model_time_end_s"],
+        full["stages"][2]["model_time_end_s"]
+    );
+    assert_ne!(other["final_state_hash"], full["final_state_hash"]);
+    let rise = |s: &serde_json::Value| {
+        s["stages"][4]["model_time_end_s"].as_f64().unwrap()
+            - s["stages"][3]["model_time_end_s"].as_f64().unwrap()
+    };
+    // 0.2 m at 1000 Pa/s: 1.96 s prototype, 0.196 s model; twice as fast: half of it
+    assert!((rise(&full) - 0.196).abs() < 0.01, "rise {}", rise(&full));
+    assert!((rise(&other) - 0.098).abs() < 0.01, "rise {}", rise(&other));
+    std::fs::remove_dir_all(&base).ok();
+}

@@ -36,6 +36,18 @@ enum Command {
         /// Worker threads (the result is bitwise the same for any count).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Stop after this stage (its checkpoint is in DIR/checkpoints/STAGE.ckpt).
+        #[arg(long)]
+        stop_after: Option<String>,
+        /// Resume the run in --out from its latest checkpoint.
+        #[arg(long, conflicts_with = "from")]
+        resume: bool,
+        /// Start from a checkpoint of an earlier run with the same grains (a saved stage).
+        #[arg(long)]
+        from: Option<std::path::PathBuf>,
+        /// Wall seconds between checkpoints within a stage.
+        #[arg(long, default_value_t = 300.0)]
+        checkpoint_interval_s: f64,
     },
     /// Prints a preset scenario, or lists them.
     Preset {
@@ -57,7 +69,23 @@ pub fn main() -> ExitCode {
             scenario,
             out,
             threads,
-        } => return run::run(&scenario, &out, threads),
+            stop_after,
+            resume,
+            from,
+            checkpoint_interval_s,
+        } => {
+            let from = if resume {
+                Some(out.join("checkpoints").join("latest.ckpt"))
+            } else {
+                from
+            };
+            let opts = levee::run::RunOptions {
+                stop_after,
+                from,
+                checkpoint_interval_s,
+            };
+            return run::run(&scenario, &out, threads, opts);
+        }
         Command::Preset { name, list } => return run::preset(name.as_deref(), list),
     };
     match result {

@@ -76,8 +76,17 @@ pub fn validate(path: &Path) -> ExitCode {
     }
 }
 
-/// `levee run SCENARIO --out DIR [--threads N]`.
-pub fn run(path: &Path, out: &Path, threads: usize) -> ExitCode {
+/// `levee run SCENARIO --out DIR [--threads N] [--stop-after STAGE] [--resume | --from CKPT]`.
+pub fn run(path: &Path, out: &Path, threads: usize, opts: levee::run::RunOptions) -> ExitCode {
+    if let Some(stage) = &opts.stop_after
+        && !levee::run::STAGES.contains(&stage.as_str())
+    {
+        eprintln!(
+            "error: --stop-after {stage:?}: the stages are {}",
+            levee::run::STAGES.join(", ")
+        );
+        return ExitCode::FAILURE;
+    }
     let s = match load(path) {
         Ok(s) => s,
         Err(code) => return code,
@@ -135,7 +144,7 @@ pub fn run(path: &Path, out: &Path, threads: usize) -> ExitCode {
         }
         last_stage = p.stage.to_string();
     };
-    let result = pool.install(|| levee::run::run(&s, out, &mut on_progress));
+    let result = pool.install(|| levee::run::run(&s, out, &opts, &mut on_progress));
     if let Some(b) = &bar {
         b.finish_and_clear();
     }

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 /// Work and wall time per stage of the DEM step, accumulated since the world was built (or since
 /// [`Counters::reset`]).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Counters {
     /// DEM steps taken.
     pub steps: u64,

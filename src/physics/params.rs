@@ -7,7 +7,7 @@ use crate::physics::math::V3;
 /// The simulated box. Particles live in `[lo, hi]`; an axis is either periodic or bounded by
 /// whatever walls the world has (a particle that leaves a non-periodic axis is still simulated,
 /// it just has no neighbours there).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Domain {
     /// Lower corner (m).
     pub lo: V3,
@@ -38,7 +38,7 @@ impl Domain {
 pub const AUTO_DT_SAFETY: f64 = 0.15;
 
 /// Global parameters of the DEM step.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DemParams {
     /// Time step (s); `None` = automatic ([`AUTO_DT_SAFETY`] × the stability limit).
     pub dt: Option<f64>,
@@ -56,7 +56,7 @@ pub struct DemParams {
 }
 
 /// Contact properties of every pair of materials, as LIGGGHTS' `peratomtypepair` tables.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ContactTable {
     n: usize,
     props: Vec<ContactProps>,

@@ -40,7 +40,7 @@ use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na}
 use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
 
 /// A sphere to add to a world.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SphereSpec {
     /// Centre (m).
     pub pos: V3,
@@ -77,7 +77,7 @@ impl SphereSpec {
 }
 
 /// A clump to add to a world.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ClumpSpec {
     /// Member spheres, world frame.
     pub spheres: Vec<MemberSphere>,
@@ -92,7 +92,7 @@ pub struct ClumpSpec {
 }
 
 /// Collects the parts of a world and checks them.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct WorldBuilder {
     params: DemParams,
     contacts: ContactTable,
@@ -415,7 +415,7 @@ pub fn stability_limit(
 }
 
 /// A DEM world.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct World {
     params: DemParams,
     dt: f64,

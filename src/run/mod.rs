@@ -21,6 +21,8 @@
 //! prototype units. The structure's *head* is the upstream level above the ground (the base of
 //! the first structure as placed).
 
+pub mod checkpoint;
+
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -29,7 +31,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use nalgebra::{UnitQuaternion, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::physics::coupling::CoupledWorld;
 use crate::physics::world::{SphereSpec, World};
@@ -53,7 +55,7 @@ pub struct Progress<'a> {
 }
 
 /// One probe sample, prototype units.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct ProbeSample {
     /// Stage name.
     pub stage: String,
@@ -94,7 +96,7 @@ pub struct ProbeSample {
 }
 
 /// An event, with the head when it happened.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Event {
     /// What happened.
     pub kind: String,
@@ -105,7 +107,7 @@ pub struct Event {
 }
 
 /// `summary.json` (DESIGN §3.1), prototype units.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
@@ -143,10 +145,14 @@ pub struct Summary {
     pub events: Vec<Event>,
     /// The centrifuge factor table (model / prototype).
     pub scaling: BTreeMap<String, f64>,
+    /// Hash of the final particle state (for resume and determinism checks).
+    pub final_state_hash: String,
+    /// Whether every stage ran (false when stopped after a stage).
+    pub completed: bool,
 }
 
 /// A stage's wall time.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StageTime {
     /// Stage name.
     pub stage: String,
@@ -304,113 +310,281 @@ impl Sinks {
     }
 }
 
-/// Runs the scenario, writing its outputs into `dir`; `progress` is called every probe
-/// interval and at stage changes.
-pub fn run(s: &Scenario, dir: &Path, progress: &mut dyn FnMut(&Progress)) -> Result<Summary> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+/// The stages, in order.
+pub const STAGES: [&str; 5] = [
+    "settle_1g",
+    "settle_ng",
+    "place_structure",
+    "seepage",
+    "rise",
+];
+
+/// The world of a run: DEM alone until the water comes in, then coupled.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+enum Phase {
+    Dry(Box<World>),
+    Wet(Box<CoupledWorld>),
+    /// Only while the dry world is being moved into the coupled one.
+    Moving,
+}
+
+/// Everything a run needs to continue: saved in checkpoints.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct RunState {
+    /// Index into [`STAGES`] of the stage to run next (or in progress).
+    stage: usize,
+    phase: Phase,
+    /// Model time and DEM steps of worlds replaced by a rebuild.
+    time_offset: f64,
+    steps_offset: u64,
+    /// Ground height (model m) and the structure's pose at placement.
+    ground: f64,
+    pose0: (Vector3<f64>, UnitQuaternion<f64>),
+    seepage_end: Option<f64>,
+    next_probe: f64,
+    rise_start: Option<f64>,
+    first_settlement: bool,
+    failed: bool,
+    min_fs: Option<(f64, f64)>,
+    samples: Vec<ProbeSample>,
+    summary: Summary,
+    /// Grain specifications (for rebuilding the world with the structure).
+    specs: Vec<SphereSpec>,
+}
+
+/// How to run.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Stop after this stage (its checkpoint written), e.g. to reuse a settled deposit.
+    pub stop_after: Option<String>,
+    /// Start from this checkpoint (of this run, to resume it, or of an earlier run with the
+    /// same grains, to start from its saved stage).
+    pub from: Option<std::path::PathBuf>,
+    /// Wall seconds between checkpoints within a stage (0: at stage ends only).
+    pub checkpoint_interval_s: f64,
+}
+
+/// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
+/// one per finished stage, `<stage>.ckpt`, and `latest.ckpt`); `progress` is called every
+/// probe interval and at stage changes.
+pub fn run(
+    s: &Scenario,
+    dir: &Path,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<Summary> {
+    std::fs::create_dir_all(dir.join("checkpoints"))
+        .with_context(|| format!("creating {}", dir.display()))?;
     let wall = Instant::now();
     let sp = &s.spec;
     let n_g = s.scaling.n * G;
-    let l = |x: f64| s.scaling.length_to_model(x);
     let t_model = |t: f64| s.scaling.time_to_model(t);
-    let mut summary = Summary {
-        scenario: sp.name.clone(),
-        dem_dt_s: s.dem_dt_s,
-        scaling: s
-            .scaling
-            .table()
-            .into_iter()
-            .map(|f| (f.quantity.to_string(), f.model_over_prototype))
-            .collect(),
-        ..Summary::default()
+    let mut st: RunState = match &opts.from {
+        Some(p) => {
+            let st: RunState = checkpoint::load(p)?;
+            let n = build::grains(s).len();
+            if st.specs.len() != n {
+                anyhow::bail!(
+                    "{} holds {} grains, the scenario makes {n}: not a checkpoint of this scenario",
+                    p.display(),
+                    st.specs.len(),
+                );
+            }
+            st
+        }
+        None => {
+            let specs = build::grains(s);
+            let world = build::builder(s, &specs, G, 0.3)?.build()?;
+            RunState {
+                stage: 0,
+                phase: Phase::Dry(Box::new(world)),
+                time_offset: 0.0,
+                steps_offset: 0,
+                ground: 0.0,
+                pose0: (Vector3::zeros(), UnitQuaternion::identity()),
+                seepage_end: None,
+                next_probe: 0.0,
+                rise_start: None,
+                first_settlement: false,
+                failed: false,
+                min_fs: None,
+                samples: Vec::new(),
+                summary: Summary {
+                    scenario: sp.name.clone(),
+                    particles: specs.len(),
+                    dem_dt_s: s.dem_dt_s,
+                    scaling: s
+                        .scaling
+                        .table()
+                        .into_iter()
+                        .map(|f| (f.quantity.to_string(), f.model_over_prototype))
+                        .collect(),
+                    ..Summary::default()
+                },
+                specs,
+            }
+        }
     };
-    let mut stage_start = Instant::now();
-    let end_stage = |summary: &mut Summary, name: &str, model_t: f64, start: &mut Instant| {
-        summary.stages.push(StageTime {
-            stage: name.into(),
-            wall_s: start.elapsed().as_secs_f64(),
-            model_time_end_s: model_t,
-        });
-        summary.events.push(Event {
-            kind: format!("stage_end:{name}"),
-            time_s: model_t * s.scaling.n,
-            head_m: None,
-        });
-        *start = Instant::now();
-    };
-
-    let specs = build::grains(s);
-    summary.particles = specs.len();
+    let wall_before = st.summary.wall_time_s;
     let check = t_model(sp.probes.interval_s).max(100.0 * s.dem_dt_s);
     let settle_t = t_model(sp.stages.settle_max_time_s);
     let v_settle = sp.stages.settle_velocity_m_s;
-
-    // 1-2: settle at 1 g, then at N g
-    let mut world = build::builder(s, &specs, G, 0.3)?.build()?;
-    if !sp.soil.frozen {
-        progress(&Progress {
-            stage: "settle_1g",
-            model_time_s: world.time(),
-            upstream_level_m: None,
-            rise_fraction: 0.0,
-        });
-        settle(&mut world, v_settle, settle_t, check)?;
-        end_stage(&mut summary, "settle_1g", world.time(), &mut stage_start);
-        world.set_gravity([0.0, 0.0, -n_g]);
-        progress(&Progress {
-            stage: "settle_ng",
-            model_time_s: world.time(),
-            upstream_level_m: None,
-            rise_fraction: 0.0,
-        });
-        settle(&mut world, v_settle, settle_t, check)?;
-        end_stage(&mut summary, "settle_ng", world.time(), &mut stage_start);
-    } else {
-        world.set_gravity([0.0, 0.0, -n_g]);
-    }
-
-    // 3: structures (a rebuilt world: its clock restarts, so earlier time and steps are kept
-    // in `time_offset` and `steps_offset`)
-    let mut ground = 0.0;
-    let mut time_offset = 0.0;
-    let mut steps_offset = 0;
-    if !sp.structures.is_empty() {
-        time_offset = world.time();
-        steps_offset = world.steps();
-        let (w, gr) = place_structures(s, &world, &specs)?;
-        world = w;
-        ground = gr;
-        progress(&Progress {
-            stage: "place_structure",
-            model_time_s: time_offset,
-            upstream_level_m: None,
-            rise_fraction: 0.0,
-        });
-        settle(&mut world, v_settle, settle_t, check)?;
-        end_stage(
-            &mut summary,
-            "place_structure",
-            time_offset + world.time(),
-            &mut stage_start,
-        );
-    }
-    let pose0 = world
-        .clumps
-        .first()
-        .map(|c| (c.pos, c.orientation))
-        .unwrap_or((Vector3::zeros(), UnitQuaternion::identity()));
-
-    // 4-5: water
-    let Some(fluid) = build::fluid(s, n_g)? else {
-        summary.dem_steps = steps_offset + world.steps();
-        summary.model_time_s = world.time() + time_offset;
-        summary.wall_time_s = wall.elapsed().as_secs_f64();
-        finish_outputs(dir, &summary, None)?;
-        return Ok(summary);
-    };
-    world.set_local_damping(0.0);
-    let mut cw = CoupledWorld::new(world, fluid, sp.dem.fluid_substeps)?;
     let mut sinks = Sinks::new(dir)?;
+    for p in &st.samples {
+        sinks.write(p)?;
+    }
+    let mut stage_start = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let model_now = |st: &RunState| {
+        st.time_offset
+            + match &st.phase {
+                Phase::Dry(w) => w.time(),
+                Phase::Wet(c) => c.time(),
+                Phase::Moving => 0.0,
+            }
+    };
+
+    while st.stage < STAGES.len() {
+        let name = STAGES[st.stage];
+        progress(&Progress {
+            stage: name,
+            model_time_s: model_now(&st),
+            upstream_level_m: None,
+            rise_fraction: 0.0,
+        });
+        match (name, &mut st.phase) {
+            ("settle_1g", Phase::Dry(w)) => {
+                if !sp.soil.frozen {
+                    settle(w, v_settle, settle_t, check)?;
+                }
+            }
+            ("settle_ng", Phase::Dry(w)) => {
+                w.set_gravity([0.0, 0.0, -n_g]);
+                if !sp.soil.frozen {
+                    settle(w, v_settle, settle_t, check)?;
+                }
+            }
+            ("place_structure", Phase::Dry(w)) => {
+                if !sp.structures.is_empty() {
+                    st.time_offset += w.time();
+                    st.steps_offset += w.steps();
+                    let (mut nw, gr) = place_structures(s, w, &st.specs)?;
+                    st.ground = gr;
+                    settle(&mut nw, v_settle, settle_t, check)?;
+                    if let Some(c) = nw.clumps.first() {
+                        st.pose0 = (c.pos, c.orientation);
+                    }
+                    st.phase = Phase::Dry(Box::new(nw));
+                }
+            }
+            ("seepage" | "rise", _) => {
+                if let Phase::Dry(_) = &st.phase {
+                    let Some(fluid) = build::fluid(s, n_g)? else {
+                        // a dry scenario ends here
+                        st.stage = STAGES.len();
+                        break;
+                    };
+                    let Phase::Dry(mut w) = std::mem::replace(&mut st.phase, Phase::Moving) else {
+                        unreachable!()
+                    };
+                    w.set_local_damping(0.0);
+                    let cw = CoupledWorld::new(*w, fluid, sp.dem.fluid_substeps)?;
+                    st.seepage_end = Some(cw.time() + t_model(sp.stages.seepage_time_s));
+                    // the first sample after the first fluid step (before it the pressure
+                    // field is unset)
+                    st.next_probe = cw.time() + 0.5 * cw.fluid_dt();
+                    st.phase = Phase::Wet(Box::new(cw));
+                }
+                let done = wet_stage(
+                    s,
+                    &mut st,
+                    name,
+                    &mut sinks,
+                    progress,
+                    opts,
+                    dir,
+                    &mut last_checkpoint,
+                )?;
+                if !done {
+                    continue;
+                }
+            }
+            (other, _) => anyhow::bail!("stage {other} cannot follow the saved state"),
+        }
+        let t_end = model_now(&st);
+        st.summary.stages.push(StageTime {
+            stage: name.into(),
+            wall_s: stage_start.elapsed().as_secs_f64(),
+            model_time_end_s: t_end,
+        });
+        st.summary.events.push(Event {
+            kind: format!("stage_end:{name}"),
+            time_s: t_end * s.scaling.n,
+            head_m: None,
+        });
+        stage_start = Instant::now();
+        st.stage += 1;
+        if st.failed {
+            st.stage = STAGES.len();
+        }
+        st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+        checkpoint::save(&dir.join("checkpoints").join(format!("{name}.ckpt")), &st)?;
+        checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
+        if opts.stop_after.as_deref() == Some(name) {
+            break;
+        }
+    }
+
+    // final figures
+    let mut summary = st.summary.clone();
+    if let Some((fs, h)) = st.min_fs {
+        summary.min_safety_factor = Some(fs);
+        summary.min_safety_factor_head_m = Some(h);
+    }
+    if !sp.structures.is_empty()
+        && let Some(last) = st.samples.last()
+    {
+        summary.final_settlement_m = Some(last.settlement_m);
+        summary.final_tilt_deg = Some(last.tilt_deg);
+    }
+    let (steps, time, fluid_steps, hash) = match &st.phase {
+        Phase::Dry(w) => (w.steps(), w.time(), 0, w.state_hash()),
+        Phase::Wet(c) => (
+            c.dem.steps(),
+            c.time(),
+            c.counters.fluid_steps,
+            c.dem.state_hash(),
+        ),
+        Phase::Moving => unreachable!("the world is moved back at once"),
+    };
+    summary.dem_steps = st.steps_offset + steps;
+    summary.fluid_steps = fluid_steps;
+    summary.model_time_s = st.time_offset + time;
+    summary.final_state_hash = format!("{hash:016x}");
+    summary.completed = st.stage >= STAGES.len();
+    summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+    sinks.finish()?;
+    let f = File::create(dir.join("summary.json"))?;
+    serde_json::to_writer_pretty(f, &summary)?;
+    Ok(summary)
+}
+
+/// Runs the seepage or rise stage of a wet run until its end (true) or until a wall-time
+/// checkpoint is due (false: the caller comes back).
+#[allow(clippy::too_many_arguments)]
+fn wet_stage(
+    s: &Scenario,
+    st: &mut RunState,
+    name: &str,
+    sinks: &mut Sinks,
+    progress: &mut dyn FnMut(&Progress),
+    opts: &RunOptions,
+    dir: &Path,
+    last_checkpoint: &mut Instant,
+) -> Result<bool> {
+    let sp = &s.spec;
+    let l = |x: f64| s.scaling.length_to_model(x);
+    let interval = s.scaling.time_to_model(sp.probes.interval_s);
     let names: Vec<&String> = sp.water_levels.keys().collect();
     let up = names
         .iter()
@@ -422,15 +596,6 @@ pub fn run(s: &Scenario, dir: &Path, progress: &mut dyn FnMut(&Progress)) -> Res
         });
     let down = names.iter().position(|n| n.as_str() == "downstream");
     let rho_g_proto = sp.pore_fluid.density_kg_m3 * G;
-    let seepage_end = cw.time() + t_model(sp.stages.seepage_time_s);
-    // the first sample after the first fluid step (before it the pressure field is unset)
-    let mut next_probe = cw.time() + 0.5 * cw.fluid_dt();
-    let interval = t_model(sp.probes.interval_s);
-    let mut rise_start: Option<f64> = None;
-    let mut first_settlement = false;
-    let mut failed = false;
-    let mut min_fs: Option<(f64, f64)> = None;
-    let mut last = ProbeSample::default();
     let gs = sp.soil.density_kg_m3 / sp.pore_fluid.density_kg_m3;
     let rise_total: f64 = sp
         .water_levels
@@ -438,22 +603,25 @@ pub fn run(s: &Scenario, dir: &Path, progress: &mut dyn FnMut(&Progress)) -> Res
         .filter(|w| w.rise_rate_pa_s > 0.0)
         .map(|w| (w.max_m.unwrap_or(w.initial_m) - w.initial_m) * rho_g_proto / w.rise_rate_pa_s)
         .fold(0.0, f64::max);
+    let seepage_end = st.seepage_end.unwrap_or(0.0);
     loop {
+        let Phase::Wet(cw) = &mut st.phase else {
+            anyhow::bail!("the {name} stage needs the water");
+        };
         let now = cw.time();
-        let stage = if now < seepage_end { "seepage" } else { "rise" };
-        if stage == "rise" && rise_start.is_none() {
-            rise_start = Some(now);
-            end_stage(&mut summary, "seepage", now + time_offset, &mut stage_start);
-            summary.initial_critical_gradient_toe = Some(last.critical_gradient_toe);
+        if name == "seepage" && now >= seepage_end {
+            st.rise_start = Some(now);
+            st.summary.initial_critical_gradient_toe =
+                st.samples.last().map(|p| p.critical_gradient_toe);
+            return Ok(true);
         }
-        // levels (prototype m) at this time
-        let t_rise_proto = rise_start.map_or(0.0, |t0| (now - t0) * s.scaling.n);
+        let t_rise_proto = st.rise_start.map_or(0.0, |t0| (now - t0) * s.scaling.n);
         let mut all_max = true;
         let levels: Vec<f64> = sp
             .water_levels
             .values()
             .map(|w| {
-                if w.rise_rate_pa_s > 0.0 {
+                if w.rise_rate_pa_s > 0.0 && name == "rise" {
                     let mx = w.max_m.unwrap_or(w.initial_m);
                     let h = w.initial_m + w.rise_rate_pa_s * t_rise_proto / rho_g_proto;
                     if h < mx {
@@ -470,41 +638,45 @@ pub fn run(s: &Scenario, dir: &Path, progress: &mut dyn FnMut(&Progress)) -> Res
                 cw.fluid.set_level(k, l(*h));
             }
         }
-        if now >= next_probe - 1e-12 {
-            next_probe += interval;
+        if now >= st.next_probe - 1e-12 {
+            st.next_probe += interval;
             let p = probe(
-                &cw,
+                cw,
                 s,
-                stage,
-                (now + time_offset) * s.scaling.n,
+                name,
+                (now + st.time_offset) * s.scaling.n,
                 up.map(|k| levels[k]),
                 down.map(|k| levels[k]),
-                ground,
-                pose0,
+                st.ground,
+                st.pose0,
                 gs,
             );
-            if stage == "rise" {
+            if name == "rise" {
                 if let Some(fs) = p.safety_factor
-                    && min_fs.is_none_or(|(m, _)| fs < m)
+                    && st.min_fs.is_none_or(|(m, _)| fs < m)
                 {
-                    min_fs = Some((fs, p.head_m));
+                    st.min_fs = Some((fs, p.head_m));
                 }
-                if !first_settlement && p.settlement_m >= sp.failure.first_settlement_m {
-                    first_settlement = true;
-                    summary.first_settlement_head_m = Some(p.head_m);
-                    summary.safety_factor_at_first_settlement = p.safety_factor;
-                    summary.events.push(Event {
+                if !sp.structures.is_empty()
+                    && !st.first_settlement
+                    && p.settlement_m >= sp.failure.first_settlement_m
+                {
+                    st.first_settlement = true;
+                    st.summary.first_settlement_head_m = Some(p.head_m);
+                    st.summary.safety_factor_at_first_settlement = p.safety_factor;
+                    st.summary.events.push(Event {
                         kind: "first_settlement".into(),
                         time_s: p.time_s,
                         head_m: Some(p.head_m),
                     });
                 }
-                if p.settlement_m >= sp.failure.failure_settlement_m
-                    || p.tilt_deg >= sp.failure.failure_tilt_deg
+                if !sp.structures.is_empty()
+                    && (p.settlement_m >= sp.failure.failure_settlement_m
+                        || p.tilt_deg >= sp.failure.failure_tilt_deg)
                 {
-                    failed = true;
-                    summary.failure_head_m = Some(p.head_m);
-                    summary.events.push(Event {
+                    st.failed = true;
+                    st.summary.failure_head_m = Some(p.head_m);
+                    st.summary.events.push(Event {
                         kind: "failure".into(),
                         time_s: p.time_s,
                         head_m: Some(p.head_m),
@@ -513,55 +685,31 @@ pub fn run(s: &Scenario, dir: &Path, progress: &mut dyn FnMut(&Progress)) -> Res
             }
             sinks.write(&p)?;
             progress(&Progress {
-                stage,
-                model_time_s: now + time_offset,
+                stage: name,
+                model_time_s: now + st.time_offset,
                 upstream_level_m: up.map(|k| levels[k]),
-                rise_fraction: if rise_total > 0.0 {
+                rise_fraction: if rise_total > 0.0 && name == "rise" {
                     (t_rise_proto / rise_total).min(1.0)
                 } else {
-                    1.0
+                    0.0
                 },
             });
-            last = p;
-            if failed || (stage == "rise" && all_max) {
-                break;
+            st.samples.push(p);
+            if st.failed || (name == "rise" && all_max) {
+                return Ok(true);
+            }
+            if opts.checkpoint_interval_s > 0.0
+                && last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_interval_s
+            {
+                *last_checkpoint = Instant::now();
+                checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &*st)?;
             }
         }
+        let Phase::Wet(cw) = &mut st.phase else {
+            unreachable!()
+        };
         cw.step()?;
     }
-    end_stage(
-        &mut summary,
-        "rise",
-        cw.time() + time_offset,
-        &mut stage_start,
-    );
-    if let Some((fs, h)) = min_fs {
-        summary.min_safety_factor = Some(fs);
-        summary.min_safety_factor_head_m = Some(h);
-    }
-    if !sp.structures.is_empty() {
-        summary.final_settlement_m = Some(last.settlement_m);
-        summary.final_tilt_deg = Some(last.tilt_deg);
-    }
-    summary.dem_steps = steps_offset + cw.dem.steps();
-    summary.fluid_steps = cw.counters.fluid_steps;
-    summary.model_time_s = cw.time() + time_offset;
-    summary.wall_time_s = wall.elapsed().as_secs_f64();
-    sinks.finish()?;
-    finish_outputs(dir, &summary, Some(()))?;
-    Ok(summary)
-}
-
-fn finish_outputs(dir: &Path, summary: &Summary, had_probes: Option<()>) -> Result<()> {
-    if had_probes.is_none() {
-        // a dry run: header-only probes and a probe channel without messages
-        let mut csv = File::create(dir.join("probes.csv"))?;
-        writeln!(csv, "{CSV_HEADER}")?;
-        Sinks::new(dir)?.finish()?;
-    }
-    let f = File::create(dir.join("summary.json"))?;
-    serde_json::to_writer_pretty(f, summary)?;
-    Ok(())
 }
 
 /// One probe sample (prototype units).

@@ -15,11 +15,13 @@ use crate::physics::dem::particles::ParticleId;
 
 /// Id of a clump.
 #[repr(transparent)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
 pub struct ClumpId(pub u32);
 
 /// A member sphere: its particle and its centre in the body (principal) frame (m).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Member {
     /// The member's particle.
     pub id: ParticleId,
@@ -28,7 +30,7 @@ pub struct Member {
 }
 
 /// A rigid body.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Clump {
     /// Mass (kg).
     pub mass: f64,
@@ -55,7 +57,7 @@ pub struct Clump {
 }
 
 /// A member sphere as given to [`Clump::from_spheres`]: centre in the world frame (m), radius (m).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MemberSphere {
     /// Centre (m).
     pub pos: Vector3<f64>,

@@ -12,7 +12,7 @@
 //! one particle needs (`F_p = V_p · β/(1 − n) · (u − v_s)`).
 
 /// A drag closure. The default is Ergun's, as in the reference paper.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum DragLaw {
     /// Ergun (1952), packed beds: `β = 150 μ φ² / (n d²) + 1.75 ρ φ u_r / d`, so that a fixed
     /// bed gives `Δp/L = 150 μ U φ² / (n³ d²) + 1.75 ρ U² φ / (n³ d)` for the superficial

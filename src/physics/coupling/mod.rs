@@ -38,7 +38,7 @@ use crate::physics::math::{V3, ZERO};
 use crate::physics::world::World;
 
 /// A clump's box in its body frame (from its members' extent).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BodyBox {
     /// Lower corner in the body frame (m).
     pub lo: Vector3<f64>,
@@ -47,7 +47,7 @@ pub struct BodyBox {
 }
 
 /// Timers of the coupled step.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct CouplingCounters {
     /// Fluid steps taken.
     pub fluid_steps: u64,
@@ -64,7 +64,7 @@ pub struct CouplingCounters {
 }
 
 /// A DEM world coupled with a pore fluid.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct CoupledWorld {
     /// The particles, walls and clumps.
     pub dem: World,

@@ -18,7 +18,7 @@
 use crate::physics::math::{V3, ZERO, axpy, cross, dot, norm2, scale};
 
 /// The normal (and matching tangential) stiffness law.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum NormalLaw {
     /// Linear spring (Cundall & Strack 1979, the reference paper's model): `F_n = k_n δ`, and a
     /// tangential spring `F_t = k_t ξ`. `kn` and `kt` in N/m (paper: 1e5 N/m each).
@@ -58,7 +58,7 @@ impl NormalLaw {
 }
 
 /// How contacts dissipate energy.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Damping {
     /// Coefficient of restitution e in [0.05, 1] of a binary head-on collision.
     ///
@@ -90,7 +90,7 @@ pub enum Damping {
 }
 
 /// Contact properties of one pair of materials.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ContactProps {
     /// Stiffness law.
     pub law: NormalLaw,
@@ -211,7 +211,7 @@ pub fn damping_ratio_for_restitution(e: f64) -> f64 {
 /// Stiffness and damping are stored in the one form `c = c_abs + c_ratio √(m* k)`, where `k` is the
 /// current stiffness (`kn` for the linear law, `2 E* √(R* δ)` for Hertz), so that every damping
 /// option costs the same multiply-adds in the kernel.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PairParams {
     /// Linear: k_n (N/m). Hertz: 2 E* (Pa), the normal stiffness is `kn √(R* δ)`.
     pub kn: f64,
@@ -278,7 +278,7 @@ impl PairParams {
 }
 
 /// What one contact does to particle *i*.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct ContactOut {
     /// Total force on *i* (N).
     pub force: V3,

@@ -29,7 +29,7 @@ pub(crate) const INDEX_MASK: u32 = (1 << INDEX_BITS) - 1;
 pub const MAX_PARTICLES: usize = INDEX_MASK as usize;
 
 /// The cell grid of one rebuild.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub(crate) struct CellGrid {
     lo: V3,
     inv_cell: V3,
@@ -174,7 +174,7 @@ impl CellGrid {
 /// entry indices, with their rows), the other receives the next evaluation's, and the entries in
 /// the old set but not in the new get their history cleared. The buffers keep their length so
 /// that no step re-initialises them; `count` says how much of each is valid.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct ChunkContacts {
     pub entry: [Vec<u32>; 2],
     pub row: [Vec<u32>; 2],
@@ -201,7 +201,7 @@ impl ChunkContacts {
 }
 
 /// A load owed to particle `j` by a contact of another chunk.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
 pub(crate) struct Spill {
     pub j: u32,
     pub force: V3,
@@ -209,7 +209,7 @@ pub(crate) struct Spill {
 }
 
 /// The half Verlet list with its history.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct NeighborList {
     /// CSR row starts, one row per particle plus the end.
     pub row_start: Vec<u32>,
@@ -225,12 +225,14 @@ pub(crate) struct NeighborList {
     pub chunks: Vec<ChunkContacts>,
     /// Working storage of the rebuild, kept between rebuilds so that a rebuild allocates
     /// nothing once the sizes have settled (freed and re-allocated temporaries of this size
-    /// would stay in the allocator's heap as high water).
+    /// would stay in the allocator's heap as high water). Not part of the state: every rebuild
+    /// overwrites it, so checkpoints leave it out.
+    #[serde(skip)]
     scratch: RebuildScratch,
 }
 
 /// See [`NeighborList::scratch`].
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 struct RebuildScratch {
     /// Cell of each particle.
     cells: Vec<u32>,
@@ -583,7 +585,7 @@ impl NeighborList {
     }
 }
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 struct HistoryById {
     start: Vec<u32>,
     fill: Vec<u32>,

@@ -13,12 +13,26 @@ use crate::physics::math::V3;
 /// Persistent particle id: the index the particle had when it was added. Stable across spatial
 /// re-sorts (the storage index is not).
 #[repr(transparent)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
 pub struct ParticleId(pub u32);
 
 /// Index of a material in the contact table.
 #[repr(transparent)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 pub struct MaterialId(pub u16);
 
 /// Marker in [`ParticleSet::clump`] for a particle that is not a clump member.
@@ -26,7 +40,7 @@ pub const NO_CLUMP: u32 = u32::MAX;
 
 /// Position and radius.
 #[repr(C, align(32))]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Shape {
     /// Centre (m).
     pub pos: V3,
@@ -36,7 +50,7 @@ pub struct Shape {
 
 /// Velocities and inverse mass properties.
 #[repr(C, align(64))]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Motion {
     /// Linear velocity (m/s).
     pub vel: V3,
@@ -51,7 +65,7 @@ pub struct Motion {
 
 /// Force and torque.
 #[repr(C, align(64))]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Load {
     /// Force (N).
     pub force: V3,
@@ -78,7 +92,7 @@ impl Load {
 /// `load` holds, between steps, the force and torque of the last force evaluation (contacts,
 /// walls, external loads, local damping; gravity is added in the kick as an acceleration), which
 /// the first half-kick of the next velocity-Verlet step uses.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct ParticleSet {
     /// Position and radius.
     pub shape: Vec<Shape>,

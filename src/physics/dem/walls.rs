@@ -6,7 +6,7 @@ use crate::physics::dem::particles::{MaterialId, Motion, ParticleId, ParticleSet
 use crate::physics::math::{V3, ZERO, add, axpy, cross, dot, norm, scale, sub};
 
 /// An infinite plane `normal · x = offset`; particles live on the side the normal points to.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Wall {
     /// Unit normal pointing into the domain.
     pub normal: V3,
@@ -45,7 +45,7 @@ impl Wall {
 /// less than `skin / 2` before the next one, so no contact is missed. Walls touch only the
 /// particles at the boundary, so this list is short and the per-step wall pass does not read
 /// every particle.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct WallList {
     /// (particle storage index, wall index), ascending.
     pub entries: Vec<(u32, u32)>,

@@ -47,7 +47,7 @@ use crate::physics::math::V3;
 pub use solver::{Pcg, SolveReport, StencilMatrix};
 
 /// A structured grid of `dims` cells of size `cell` starting at `lo`.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FluidGrid {
     /// Lower corner (m).
     pub lo: V3,
@@ -180,7 +180,7 @@ fn others(a: usize) -> (usize, usize) {
 }
 
 /// One of the six faces of the grid's box.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Face {
     /// x = lo.
     XMin,
@@ -223,7 +223,7 @@ impl Face {
 /// A part of a box face held at a water level: the face cells whose centres lie within
 /// `[lo, hi]` (m, the two in-face coordinates in cyclic order after the normal axis: y, z for
 /// an x face, z, x for a y face, x, y for a z face). Later patches override earlier ones.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Patch {
     /// The box face.
     pub face: Face,
@@ -248,7 +248,7 @@ impl Patch {
 }
 
 /// Fluid properties and solver settings.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FluidParams {
     /// Density (kg/m³).
     pub density: f64,
@@ -282,7 +282,7 @@ impl Default for FluidParams {
 }
 
 /// What one fluid step did.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StepReport {
     /// The pressure solve.
     pub solve: SolveReport,
@@ -295,7 +295,7 @@ pub struct StepReport {
 }
 
 /// The fluid state on its grid.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Fluid {
     grid: FluidGrid,
     params: FluidParams,

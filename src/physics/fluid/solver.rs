@@ -9,7 +9,7 @@
 /// The pressure matrix: `A x` at cell `c` is `diag[c] x[c] + Σ_a low[a][c] x[c − s_a] +
 /// Σ_a low[a][c + s_a] x[c + s_a]`, with `s = (1, nx, nx ny)`. `low[a][c]` is zero where `c`
 /// has no lower neighbour along `a`.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct StencilMatrix {
     /// Cells per axis.
     pub dims: [usize; 3],
@@ -20,7 +20,7 @@ pub struct StencilMatrix {
 }
 
 /// Outcome of a solve.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SolveReport {
     /// Iterations taken.
     pub iterations: u32,
@@ -116,7 +116,7 @@ impl StencilMatrix {
 }
 
 /// Working vectors of the solver, kept between solves.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Pcg {
     d: Vec<f64>,
     r: Vec<f64>,

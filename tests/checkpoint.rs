@@ -1,0 +1,138 @@
+//! Checkpoints (issue 4): a coupled run resumed from a checkpoint ends bitwise where the
+//! uninterrupted run ends.
+
+use levee::physics::clump::MemberSphere;
+use levee::physics::coupling::CoupledWorld;
+use levee::physics::dem::contact::{ContactProps, Damping};
+use levee::physics::dem::particles::MaterialId;
+use levee::physics::dem::walls::Wall;
+use levee::physics::fluid::{Face, Fluid, FluidGrid, FluidParams, Patch};
+use levee::physics::params::{ContactTable, DemParams, Domain};
+use levee::physics::world::{ClumpSpec, SphereSpec, WorldBuilder};
+use levee::run::checkpoint;
+
+/// Grains settling in water under a falling box clump, with walls and a water level.
+fn scene() -> CoupledWorld {
+    let d = 3e-3;
+    let hi = [0.036, 0.012, 0.06];
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -98.1],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi,
+            periodic: [false, true, false],
+        },
+    };
+    let c = ContactProps::linear(1e5, 1e5, 0.5, Damping::Restitution(0.5));
+    let mut b = WorldBuilder::new(params, ContactTable::single(c));
+    b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0)));
+    b.add_wall(Wall::new([0.0; 3], [1.0, 0.0, 0.0], MaterialId(0)));
+    b.add_wall(Wall::new(
+        [hi[0], 0.0, 0.0],
+        [-1.0, 0.0, 0.0],
+        MaterialId(0),
+    ));
+    for k in 0..6 {
+        for j in 0..3 {
+            for i in 0..10 {
+                let jitter = ((i * 7 + j * 13 + k * 29) % 11) as f64 / 11.0;
+                b.add_sphere(SphereSpec::new(
+                    [
+                        (i as f64 + 0.5) * 3.5e-3 + 1e-4 * jitter,
+                        (j as f64 + 0.5) * 4e-3,
+                        (k as f64 + 0.5) * 3.5e-3,
+                    ],
+                    0.5 * d * (0.9 + 0.2 * jitter),
+                    2650.0,
+                ));
+            }
+        }
+    }
+    let mut members = Vec::new();
+    for i in 0..4 {
+        for k in 0..2 {
+            members.push(MemberSphere {
+                pos: nalgebra::Vector3::new(0.012 + 3e-3 * i as f64, 0.006, 0.03 + 3e-3 * k as f64),
+                radius: 1.5e-3,
+            });
+        }
+    }
+    b.add_clump(ClumpSpec {
+        spheres: members,
+        density: 3000.0,
+        material: MaterialId(0),
+        vel: [0.0; 3],
+        angvel: [0.0; 3],
+    });
+    let dem = b.build().unwrap();
+    let grid = FluidGrid::over([0.0; 3], [hi[0], hi[1], 0.04], [4, 1, 4]);
+    let fluid = FluidParams {
+        viscosity: 0.01,
+        ..FluidParams::default()
+    };
+    let mut f = Fluid::new(grid, fluid, 98.1, vec![Patch::whole(Face::ZMax, 0)]).unwrap();
+    f.set_level(0, 0.05);
+    CoupledWorld::new(dem, f, 10).unwrap()
+}
+
+fn fingerprint(w: &CoupledWorld) -> (u64, Vec<u64>, Vec<u64>) {
+    let p = w.fluid.pressure.iter().map(|x| x.to_bits()).collect();
+    let c = &w.dem.clumps[0];
+    let pose = c
+        .pos
+        .iter()
+        .chain(c.orientation.coords.iter())
+        .chain(c.vel.iter())
+        .map(|x| x.to_bits())
+        .collect();
+    (w.dem.state_hash(), p, pose)
+}
+
+/// 100 coupled steps, a checkpoint (encoded, written to a file and read back), 300 more: the
+/// resumed run's particles, clump pose and pressure field are bitwise those of the
+/// uninterrupted run, over neighbour rebuilds and contact history.
+#[test]
+fn resume_is_bitwise_identical() {
+    let mut a = scene();
+    for _ in 0..100 {
+        a.step().unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("levee-ck-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("state.ckpt");
+    checkpoint::save(&path, &a).unwrap();
+    let rebuilds_before = a.dem.counters.neighbor_rebuilds;
+    for _ in 0..300 {
+        a.step().unwrap();
+    }
+    assert!(
+        a.dem.counters.neighbor_rebuilds > rebuilds_before,
+        "the continued part rebuilds the neighbour list"
+    );
+    assert!(a.dem.touching_pairs() > 0, "there are contacts to carry");
+    let mut b: CoupledWorld = checkpoint::load(&path).unwrap();
+    for _ in 0..300 {
+        b.step().unwrap();
+    }
+    assert_eq!(fingerprint(&a), fingerprint(&b));
+    assert!(a.dem.kinetic_energy() > 0.0);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A file that is not a checkpoint, or of another format version, is refused clearly.
+#[test]
+fn bad_checkpoints_are_refused() {
+    let err = checkpoint::from_bytes::<CoupledWorld>(b"hello world, not a checkpoint")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("not a levee checkpoint"), "{err}");
+    let mut bytes = checkpoint::to_bytes(&scene()).unwrap();
+    bytes[8] = 99;
+    let err = checkpoint::from_bytes::<CoupledWorld>(&bytes)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("format 99"), "{err}");
+}
