@@ -104,6 +104,29 @@ fn tiny_levee_runs_and_writes_outputs() {
         count += 1;
     }
     assert_eq!(count, rows.len());
+
+    // `levee plot` draws the figures from these outputs, PNG and SVG
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["plot", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for stem in [
+        "uplift_profile",
+        "settlement_tilt",
+        "toe_porosity_gradient",
+        "exit_gradient_safety",
+        "particles_side",
+    ] {
+        let png = std::fs::read(dir.join("plots").join(format!("{stem}.png"))).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{stem}.png is a PNG");
+        let svg = std::fs::read_to_string(dir.join("plots").join(format!("{stem}.svg"))).unwrap();
+        assert!(svg.contains("<svg") && svg.len() > 1000, "{stem}.svg");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -49,6 +49,11 @@ enum Command {
         #[arg(long, default_value_t = 300.0)]
         checkpoint_interval_s: f64,
     },
+    /// Draws a run's figures (PNG and SVG) into DIR/plots.
+    Plot {
+        /// A run's output directory.
+        dir: std::path::PathBuf,
+    },
     /// Prints a preset scenario, or lists them.
     Preset {
         /// Preset name (see --list).
@@ -87,6 +92,11 @@ pub fn main() -> ExitCode {
             return run::run(&scenario, &out, threads, opts);
         }
         Command::Preset { name, list } => return run::preset(name.as_deref(), list),
+        Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
+            for f in files {
+                println!("{}", f.display());
+            }
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

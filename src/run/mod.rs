@@ -22,6 +22,7 @@
 //! the first structure as placed).
 
 pub mod checkpoint;
+pub mod plot;
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -244,8 +245,12 @@ struct Sinks {
     seq: u32,
 }
 
-/// Column names of `probes.csv` with their units.
-const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination";
+/// Column names of `probes.csv` with their units,
+/// followed by `uplift_p0_kpa` … `uplift_p9_kpa`, the base profile upstream to downstream.
+pub const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination";
+
+/// Points of the base pressure profile.
+pub const PROFILE_POINTS: usize = 10;
 
 /// The probe message schema (JSON Schema), also kept in `api/schemas/probe.schema.json`.
 pub const PROBE_SCHEMA: &str = include_str!("../../api/schemas/probe.schema.json");
@@ -253,7 +258,11 @@ pub const PROBE_SCHEMA: &str = include_str!("../../api/schemas/probe.schema.json
 impl Sinks {
     fn new(dir: &Path) -> Result<Self> {
         let mut csv = BufWriter::new(File::create(dir.join("probes.csv"))?);
-        writeln!(csv, "{CSV_HEADER}")?;
+        write!(csv, "{CSV_HEADER}")?;
+        for k in 0..PROFILE_POINTS {
+            write!(csv, ",uplift_p{k}_kpa")?;
+        }
+        writeln!(csv)?;
         let f = BufWriter::new(File::create(dir.join("trajectory.mcap"))?);
         let mut mcap = mcap::Writer::new(f)?;
         let schema = mcap.add_schema("levee.Probe", "jsonschema", PROBE_SCHEMA.as_bytes())?;
@@ -268,7 +277,7 @@ impl Sinks {
 
     fn write(&mut self, p: &ProbeSample) -> Result<()> {
         let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
-        writeln!(
+        write!(
             self.csv,
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             p.stage,
@@ -289,6 +298,13 @@ impl Sinks {
             p.kinetic_energy_j,
             p.coordination
         )?;
+        for k in 0..PROFILE_POINTS {
+            match p.uplift_profile_kpa.get(k) {
+                Some(v) => write!(self.csv, ",{v}")?,
+                None => write!(self.csv, ",")?,
+            }
+        }
+        writeln!(self.csv)?;
         let t = (p.time_s * 1e9) as u64;
         self.mcap.write_to_known_channel(
             &mcap::records::MessageHeader {
@@ -321,7 +337,7 @@ pub const STAGES: [&str; 5] = [
 
 /// The world of a run: DEM alone until the water comes in, then coupled.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-enum Phase {
+pub(crate) enum Phase {
     Dry(Box<World>),
     Wet(Box<CoupledWorld>),
     /// Only while the dry world is being moved into the coupled one.
@@ -330,7 +346,7 @@ enum Phase {
 
 /// Everything a run needs to continue: saved in checkpoints.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-struct RunState {
+pub(crate) struct RunState {
     /// Index into [`STAGES`] of the stage to run next (or in progress).
     stage: usize,
     phase: Phase,
