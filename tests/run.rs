@@ -228,3 +228,40 @@ fn resume_and_start_from_a_saved_stage() {
     assert!((rise(&other) - 0.098).abs() < 0.01, "rise {}", rise(&other));
     std::fs::remove_dir_all(&base).ok();
 }
+
+/// `levee verify --quick --json`: every case with its reference, expected and measured values,
+/// error and tolerance, all passing (exit 0).
+#[test]
+fn verify_quick_passes() {
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["verify", "--quick", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cases = v.as_array().unwrap();
+    assert!(cases.len() >= 6);
+    for c in cases {
+        for key in [
+            "case",
+            "reference",
+            "expected",
+            "measured",
+            "error",
+            "tolerance",
+            "pass",
+        ] {
+            assert!(c.get(key).is_some(), "{key} in {c}");
+        }
+        let (e, t) = (
+            c["error"].as_f64().unwrap(),
+            c["tolerance"].as_f64().unwrap(),
+        );
+        assert_eq!(c["pass"], e <= t);
+        assert_eq!(c["pass"], true, "{c}");
+    }
+}

@@ -49,6 +49,16 @@ enum Command {
         #[arg(long, default_value_t = 300.0)]
         checkpoint_interval_s: f64,
     },
+    /// Runs the verification cases and prints case, reference, expected, measured, error,
+    /// tolerance and pass; exit 0 only if all pass.
+    Verify {
+        /// The small versions (seconds).
+        #[arg(long)]
+        quick: bool,
+        /// One JSON array instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Draws a run's figures (PNG and SVG) into DIR/plots.
     Plot {
         /// A run's output directory.
@@ -92,6 +102,26 @@ pub fn main() -> ExitCode {
             return run::run(&scenario, &out, threads, opts);
         }
         Command::Preset { name, list } => return run::preset(name.as_deref(), list),
+        Command::Verify { quick, json } => {
+            return match levee::run::verify::run_all(quick) {
+                Ok(cases) => {
+                    if json {
+                        println!("{}", serde_json::to_string(&cases).unwrap_or_default());
+                    } else {
+                        print!("{}", levee::run::verify::table(&cases));
+                    }
+                    if cases.iter().all(|c| c.pass) {
+                        ExitCode::SUCCESS
+                    } else {
+                        ExitCode::FAILURE
+                    }
+                }
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    ExitCode::FAILURE
+                }
+            };
+        }
         Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
             for f in files {
                 println!("{}", f.display());

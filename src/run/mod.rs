@@ -23,6 +23,7 @@
 
 pub mod checkpoint;
 pub mod plot;
+pub mod verify;
 
 use std::collections::BTreeMap;
 use std::fs::File;

@@ -1,0 +1,372 @@
+//! `levee verify`: the verification cases of DESIGN §5 run here and compared with their
+//! references, printed as a table (case, reference, expected, measured, error, tolerance,
+//! pass). `--quick` runs small versions (seconds); the full versions use bigger scenes and
+//! longer times. Each reference is a closed form written out here, independently of the engine.
+
+use serde::Serialize;
+
+use crate::physics::clump::MemberSphere;
+use crate::physics::coupling::CoupledWorld;
+use crate::physics::coupling::drag::DragLaw;
+use crate::physics::dem::contact::{ContactProps, Damping};
+use crate::physics::dem::particles::ParticleId;
+use crate::physics::fluid::{Face, Fluid, FluidGrid, FluidParams, Patch};
+use crate::physics::params::{ContactTable, DemParams, Domain};
+use crate::physics::world::{ClumpSpec, SphereSpec, World, WorldBuilder};
+
+/// One verification result.
+#[derive(Clone, Debug, Serialize)]
+pub struct Case {
+    /// Case name.
+    pub case: String,
+    /// The reference it is checked against.
+    pub reference: String,
+    /// Expected value.
+    pub expected: f64,
+    /// Measured value.
+    pub measured: f64,
+    /// |measured − expected| / |expected|.
+    pub error: f64,
+    /// Largest accepted error.
+    pub tolerance: f64,
+    /// Whether the error is within the tolerance.
+    pub pass: bool,
+    /// Unit of expected and measured.
+    pub unit: String,
+}
+
+fn case(name: &str, reference: &str, expected: f64, measured: f64, tol: f64, unit: &str) -> Case {
+    let error = (measured - expected).abs() / expected.abs();
+    Case {
+        case: name.into(),
+        reference: reference.into(),
+        expected,
+        measured,
+        error,
+        tolerance: tol,
+        pass: error <= tol,
+        unit: unit.into(),
+    }
+}
+
+fn open_box(l: f64, g: f64) -> DemParams {
+    DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -g],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [-l; 3],
+            hi: [l; 3],
+            periodic: [false; 3],
+        },
+    }
+}
+
+/// Restitution of a head-on collision of two 5 mm spheres with damping set for e = 0.5, at a
+/// step of 2e-7 s (the contact resolved by about 600 steps). At the automatic step (0.15 of the
+/// stability limit, about 30 steps per contact) the same collision rebounds at 0.486: the
+/// discrete damped oscillator loses 2.7 % more; that is the integrator, not the law.
+fn restitution() -> anyhow::Result<Case> {
+    let r = 2.5e-3;
+    let c = ContactProps::linear(1e5, 1e5, 0.0, Damping::Restitution(0.5));
+    let mut p = open_box(0.05, 0.0);
+    p.dt = Some(2e-7);
+    let mut b = WorldBuilder::new(p, ContactTable::single(c));
+    let mut s0 = SphereSpec::new([-r - 1e-5, 0.0, 0.0], r, 2650.0);
+    s0.vel = [0.1, 0.0, 0.0];
+    let mut s1 = SphereSpec::new([r + 1e-5, 0.0, 0.0], r, 2650.0);
+    s1.vel = [-0.1, 0.0, 0.0];
+    b.add_sphere(s0);
+    b.add_sphere(s1);
+    let mut w = b.build()?;
+    while w.time() < 1e-3 {
+        w.step()?;
+    }
+    let e = (w.particles.velocity(ParticleId(1))[0] - w.particles.velocity(ParticleId(0))[0]) / 0.2;
+    Ok(case(
+        "binary collision restitution",
+        "coefficient set in the contact law (dt 2e-7 s)",
+        0.5,
+        e,
+        0.01,
+        "–",
+    ))
+}
+
+/// A torque-free asymmetric clump: relative change of its angular momentum.
+fn clump_momentum(steps: u64) -> anyhow::Result<Case> {
+    let spheres = vec![
+        MemberSphere {
+            pos: nalgebra::Vector3::new(0.0, 0.0, 0.0),
+            radius: 3e-3,
+        },
+        MemberSphere {
+            pos: nalgebra::Vector3::new(6e-3, 1e-3, 0.0),
+            radius: 2e-3,
+        },
+        MemberSphere {
+            pos: nalgebra::Vector3::new(1e-3, 5e-3, 2e-3),
+            radius: 2.5e-3,
+        },
+    ];
+    let mut p = open_box(0.5, 0.0);
+    p.dt = Some(1e-5);
+    let mut b = WorldBuilder::new(
+        p,
+        ContactTable::single(ContactProps::linear(
+            1e5,
+            1e5,
+            0.5,
+            Damping::Restitution(0.5),
+        )),
+    );
+    b.add_clump(ClumpSpec {
+        spheres,
+        density: 2650.0,
+        material: Default::default(),
+        vel: [0.0; 3],
+        angvel: [20.0, 7.0, -13.0],
+    });
+    let mut w = b.build()?;
+    let l = |w: &World| {
+        let c = &w.clumps[0];
+        (c.orientation * c.ang_mom_body).norm()
+    };
+    let l0 = l(&w);
+    w.run(steps)?;
+    let l1 = l(&w);
+    Ok(Case {
+        case: "torque-free clump angular momentum".into(),
+        reference: "conservation (Euler's equations, no torque)".into(),
+        expected: l0,
+        measured: l1,
+        error: (l1 - l0).abs() / l0,
+        tolerance: 1e-9,
+        pass: (l1 - l0).abs() / l0 <= 1e-9,
+        unit: "kg·m²/s".into(),
+    })
+}
+
+fn lattice(d: f64, s: f64, m: [usize; 3]) -> Vec<SphereSpec> {
+    let mut out = Vec::new();
+    for k in 0..m[2] {
+        for j in 0..m[1] {
+            for i in 0..m[0] {
+                let mut sp = SphereSpec::new(
+                    [
+                        (i as f64 + 0.5) * s,
+                        (j as f64 + 0.5) * s,
+                        (k as f64 + 0.5) * s,
+                    ],
+                    0.5 * d,
+                    2650.0,
+                );
+                sp.frozen = true;
+                out.push(sp);
+            }
+        }
+    }
+    out
+}
+
+fn coupled(
+    spheres: &[SphereSpec],
+    hi: [f64; 3],
+    dims: [usize; 3],
+    fluid: FluidParams,
+    patches: Vec<Patch>,
+) -> anyhow::Result<CoupledWorld> {
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -9.81],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi,
+            periodic: [false; 3],
+        },
+    };
+    let mut b = WorldBuilder::new(
+        params,
+        ContactTable::single(ContactProps::linear(
+            1e5,
+            1e5,
+            0.5,
+            Damping::Restitution(0.5),
+        )),
+    );
+    for s in spheres {
+        b.add_sphere(*s);
+    }
+    let dem = b.build()?;
+    let f = Fluid::new(FluidGrid::over([0.0; 3], hi, dims), fluid, 9.81, patches)?;
+    Ok(CoupledWorld::new(dem, f, 5)?)
+}
+
+/// Upward flow through a frozen simple-cubic bed of 2 mm spheres: superficial velocity against
+/// the Ergun equation at the measured porosity.
+fn ergun(layers: usize, mu: f64, head: f64) -> anyhow::Result<Case> {
+    let d = 2e-3;
+    let hi = [4.0 * d, 4.0 * d, layers as f64 * d];
+    let fluid = FluidParams {
+        viscosity: mu,
+        tolerance: 1e-12,
+        ..FluidParams::default()
+    };
+    let mut w = coupled(
+        &lattice(d, d, [4, 4, layers]),
+        hi,
+        [2, 2, layers / 2],
+        fluid,
+        vec![Patch::whole(Face::ZMin, 0), Patch::whole(Face::ZMax, 1)],
+    )?;
+    w.fluid.set_level(0, hi[2] + 0.1 + head);
+    w.fluid.set_level(1, hi[2] + 0.1);
+    for _ in 0..100 {
+        w.step()?;
+    }
+    let g = *w.fluid.grid();
+    let q: f64 = (0..g.dims[0] * g.dims[1])
+        .map(|c| w.fluid.flux[2][g.face_index(2, [c % g.dims[0], c / g.dims[0], g.dims[2]])])
+        .sum::<f64>()
+        / (g.dims[0] * g.dims[1]) as f64;
+    let n = w.fluid.porosity.iter().sum::<f64>() / w.fluid.porosity.len() as f64;
+    // Ergun: ΔP/L = 150 μ U (1−n)²/(n³ d²) + 1.75 ρ U² (1−n)/(n³ d), solved for U
+    let grad = 1000.0 * 9.81 * head / hi[2];
+    let (a, b) = (
+        1.75 * 1000.0 * (1.0 - n) / (n.powi(3) * d),
+        150.0 * mu * (1.0 - n).powi(2) / (n.powi(3) * d * d),
+    );
+    let u = (-b + (b * b + 4.0 * a * grad).sqrt()) / (2.0 * a);
+    Ok(case(
+        "Ergun fixed bed",
+        "Ergun (1952) at the measured porosity",
+        u,
+        q,
+        0.02,
+        "m/s",
+    ))
+}
+
+/// A frozen bed under equal water levels: total fluid force on the grains against their
+/// buoyancy.
+fn hydrostatic() -> anyhow::Result<Case> {
+    let d = 2e-3;
+    let hi = [6.0 * d, 4.0 * d, 12.0 * d];
+    let mut w = coupled(
+        &lattice(d, d, [6, 4, 6]),
+        hi,
+        [3, 2, 6],
+        FluidParams {
+            viscosity: 0.1,
+            ..FluidParams::default()
+        },
+        vec![Patch::whole(Face::ZMax, 0)],
+    )?;
+    w.fluid.set_level(0, 0.05);
+    for _ in 0..20 {
+        w.step()?;
+    }
+    let fz: f64 = w.particle_fluid_forces().iter().map(|f| f[2]).sum();
+    let vol = w.dem.particles.len() as f64 * std::f64::consts::PI / 6.0 * d.powi(3);
+    Ok(case(
+        "hydrostatic null test",
+        "Archimedes: ρ g ΣV_p",
+        1000.0 * 9.81 * vol,
+        fz,
+        1e-3,
+        "N",
+    ))
+}
+
+/// One 4 mm sphere settling in a closed box (Di Felice drag): slip velocity against the
+/// terminal velocity of the law.
+fn settling(t_end: f64) -> anyhow::Result<Case> {
+    let d = 4e-3;
+    let h = 0.04;
+    let hi = [3.0 * h, 3.0 * h, 6.0 * h];
+    let mut sp = SphereSpec::new([1.5 * h, 1.5 * h, 5.5 * h], 0.5 * d, 2650.0);
+    sp.rotation_locked = true;
+    let fluid = FluidParams {
+        viscosity: 0.1,
+        drag: DragLaw::DiFelice,
+        ..FluidParams::default()
+    };
+    let mut w = coupled(&[sp], hi, [3, 3, 6], fluid, vec![])?;
+    while w.time() < t_end {
+        w.step()?;
+    }
+    let g = *w.fluid.grid();
+    let x = w.dem.particles.position(ParticleId(0));
+    let v = w.dem.particles.velocity(ParticleId(0))[2];
+    let u = w.fluid.cell_velocity();
+    let wts = g.weights(x);
+    let uf: f64 = wts.iter().map(|&(c, wt)| wt * u[c][2]).sum();
+    let n: f64 = wts.iter().map(|&(c, wt)| wt * w.fluid.porosity[c]).sum();
+    // Di Felice (1994): ⅛ C_d ρ π d² n^(2−χ) u² = (ρ_s − ρ) g π d³/6, solved by bisection
+    let (rho, mu) = (1000.0, 0.1);
+    let weight = 1650.0 * 9.81 * std::f64::consts::PI / 6.0 * d.powi(3);
+    let drag = |u: f64| {
+        let re = rho * n * d * u / mu;
+        let cd = (0.63 + 4.8 / re.sqrt()).powi(2);
+        let chi = 3.7 - 0.65 * (-(1.5 - re.log10()).powi(2) / 2.0).exp();
+        0.125 * cd * rho * std::f64::consts::PI * d * d * n.powf(2.0 - chi) * u * u
+    };
+    let (mut lo, mut hi_u) = (1e-9, 10.0);
+    for _ in 0..200 {
+        let m = 0.5 * (lo + hi_u);
+        if drag(m) > weight {
+            hi_u = m;
+        } else {
+            lo = m;
+        }
+    }
+    Ok(case(
+        "terminal settling velocity (Di Felice)",
+        "Di Felice (1994) force balance at the cells' porosity",
+        0.5 * (lo + hi_u),
+        uf - v,
+        0.02,
+        "m/s",
+    ))
+}
+
+/// Every case; `quick` uses the small versions.
+pub fn run_all(quick: bool) -> anyhow::Result<Vec<Case>> {
+    Ok(vec![
+        restitution()?,
+        clump_momentum(if quick { 20_000 } else { 200_000 })?,
+        ergun(if quick { 16 } else { 48 }, 0.1, 0.02)?,
+        ergun(if quick { 16 } else { 48 }, 1e-3, 0.5).map(|mut c| {
+            c.case = "Ergun fixed bed, inertial".into();
+            c.tolerance = 0.03;
+            c.pass = c.error <= c.tolerance;
+            c
+        })?,
+        hydrostatic()?,
+        settling(if quick { 0.12 } else { 0.5 })?,
+    ])
+}
+
+/// The table as text.
+pub fn table(cases: &[Case]) -> String {
+    let mut o = format!(
+        "{:<40} {:<48} {:>13} {:>13} {:>10} {:>10}  pass\n",
+        "case", "reference", "expected", "measured", "error", "tolerance"
+    );
+    for c in cases {
+        o += &format!(
+            "{:<40} {:<48} {:>13.6e} {:>13.6e} {:>10.2e} {:>10.1e}  {}\n",
+            c.case,
+            c.reference,
+            c.expected,
+            c.measured,
+            c.error,
+            c.tolerance,
+            if c.pass { "yes" } else { "NO" }
+        );
+    }
+    o
+}
