@@ -123,7 +123,15 @@ pub fn run(path: &Path, out: &Path, threads: usize, opts: levee::run::RunOptions
         let level = p
             .upstream_level_m
             .map(|h| format!(", upstream level {h:.2} m"))
-            .unwrap_or_default();
+            .unwrap_or_default()
+            + &p.mean_speed_m_s
+                .map(|v| {
+                    format!(
+                        ", mean grain speed {v:.2e} m/s, {:.0} % of the stage's time limit",
+                        100.0 * p.stage_fraction
+                    )
+                })
+                .unwrap_or_default();
         let msg = format!(
             "{}: t = {:.2} s prototype ({:.4} s model){level}",
             p.stage,

@@ -54,6 +54,10 @@ pub struct Progress<'a> {
     pub upstream_level_m: Option<f64>,
     /// Fraction of the rise done (0–1) in the last stage; 0 before.
     pub rise_fraction: f64,
+    /// Fraction of the current stage's time limit used (settling stages), else 0.
+    pub stage_fraction: f64,
+    /// Mean grain speed (model m/s) in the settling stages.
+    pub mean_speed_m_s: Option<f64>,
 }
 
 /// One probe sample, prototype units.
@@ -181,12 +185,30 @@ fn mean_speed(w: &World) -> f64 {
 
 /// Runs a DEM world until settled (mean grain and clump speed below `v`) or `t_max` (model s)
 /// more time, checking every `check` model seconds.
-fn settle(w: &mut World, v: f64, t_max: f64, check: f64) -> Result<()> {
+/// Reports progress after every check (`stage`, the model time offset of earlier worlds).
+fn settle(
+    w: &mut World,
+    v: f64,
+    t_max: f64,
+    check: f64,
+    progress: &mut dyn FnMut(&Progress),
+    stage: &str,
+    offset: f64,
+) -> Result<()> {
     let steps = ((check / w.dt()).ceil() as u64).max(1);
-    let t_end = w.time() + t_max;
+    let t0 = w.time();
+    let t_end = t0 + t_max;
     while w.time() < t_end {
         w.run(steps)?;
         let clump_v = w.clumps.iter().map(|c| c.vel.norm()).fold(0.0, f64::max);
+        progress(&Progress {
+            stage,
+            model_time_s: offset + w.time(),
+            upstream_level_m: None,
+            rise_fraction: 0.0,
+            stage_fraction: ((w.time() - t0) / t_max).min(1.0),
+            mean_speed_m_s: Some(mean_speed(w)),
+        });
         if mean_speed(w) < v && clump_v < v {
             break;
         }
@@ -468,17 +490,19 @@ pub fn run(
             model_time_s: model_now(&st),
             upstream_level_m: None,
             rise_fraction: 0.0,
+            stage_fraction: 0.0,
+            mean_speed_m_s: None,
         });
         match (name, &mut st.phase) {
             ("settle_1g", Phase::Dry(w)) => {
                 if !sp.soil.frozen {
-                    settle(w, v_settle, settle_t, check)?;
+                    settle(w, v_settle, settle_t, check, progress, name, st.time_offset)?;
                 }
             }
             ("settle_ng", Phase::Dry(w)) => {
                 w.set_gravity([0.0, 0.0, -n_g]);
                 if !sp.soil.frozen {
-                    settle(w, v_settle, settle_t, check)?;
+                    settle(w, v_settle, settle_t, check, progress, name, st.time_offset)?;
                 }
             }
             ("place_structure", Phase::Dry(w)) => {
@@ -487,7 +511,15 @@ pub fn run(
                     st.steps_offset += w.steps();
                     let (mut nw, gr) = place_structures(s, w, &st.specs)?;
                     st.ground = gr;
-                    settle(&mut nw, v_settle, settle_t, check)?;
+                    settle(
+                        &mut nw,
+                        v_settle,
+                        settle_t,
+                        check,
+                        progress,
+                        name,
+                        st.time_offset,
+                    )?;
                     if let Some(c) = nw.clumps.first() {
                         st.pose0 = (c.pos, c.orientation);
                     }
@@ -710,6 +742,8 @@ fn wet_stage(
                 } else {
                     0.0
                 },
+                stage_fraction: 0.0,
+                mean_speed_m_s: None,
             });
             st.samples.push(p);
             if st.failed || (name == "rise" && all_max) {
