@@ -36,7 +36,9 @@ pub struct Case {
 }
 
 fn case(name: &str, reference: &str, expected: f64, measured: f64, tol: f64, unit: &str) -> Case {
+    // a measurement that did not happen (NaN) fails
     let error = (measured - expected).abs() / expected.abs();
+    let error = if error.is_nan() { f64::INFINITY } else { error };
     Case {
         case: name.into(),
         reference: reference.into(),
@@ -333,6 +335,209 @@ fn settling(t_end: f64) -> anyhow::Result<Case> {
     ))
 }
 
+/// Head on a 2-D grid of square cells by SOR of the 5-point Laplacian, the top face at
+/// `top(i)` where given and no flux elsewhere: the independent reference of the seepage case.
+fn laplace_2d(nx: usize, nz: usize, top: impl Fn(usize) -> Option<f64>) -> Vec<f64> {
+    let mut h = vec![0.0; nx * nz];
+    for _ in 0..200_000 {
+        let mut change = 0.0f64;
+        for k in 0..nz {
+            for i in 0..nx {
+                let (mut sum, mut diag) = (0.0, 0.0);
+                let mut add = |v: f64, w: f64| {
+                    sum += w * v;
+                    diag += w;
+                };
+                if i > 0 {
+                    add(h[i - 1 + nx * k], 1.0);
+                }
+                if i + 1 < nx {
+                    add(h[i + 1 + nx * k], 1.0);
+                }
+                if k > 0 {
+                    add(h[i + nx * (k - 1)], 1.0);
+                }
+                if k + 1 < nz {
+                    add(h[i + nx * (k + 1)], 1.0);
+                } else if let Some(t) = top(i) {
+                    add(t, 2.0);
+                }
+                let c = i + nx * k;
+                let new = h[c] + 1.9 * (sum / diag - h[c]);
+                change = change.max((new - h[c]).abs());
+                h[c] = new;
+            }
+        }
+        if change < 1e-13 {
+            break;
+        }
+    }
+    h
+}
+
+/// Seepage under an impervious base (cells 5..15 of 24) on a frozen layer 8 cells deep: the
+/// seepage uplift (base integral of the head above the tailwater) against a 3× finer
+/// finite-difference Laplace solve.
+fn seepage_uplift() -> anyhow::Result<Case> {
+    let d = 2e-3;
+    let h = 2.0 * d;
+    let (nx, nz, b0, b1) = (24usize, 8usize, 5usize, 15usize);
+    let hi = [nx as f64 * h, h, nz as f64 * h];
+    let (x1, x2) = (b0 as f64 * h, b1 as f64 * h);
+    let patches = vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [x1, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [x2, f64::NEG_INFINITY],
+            hi: [f64::INFINITY; 2],
+            level: 1,
+        },
+    ];
+    let fluid = FluidParams {
+        viscosity: 0.1,
+        tolerance: 1e-12,
+        ..FluidParams::default()
+    };
+    let mut w = coupled(
+        &lattice(d, d, [2 * nx, 2, 2 * nz]),
+        hi,
+        [nx, 1, nz],
+        fluid,
+        patches,
+    )?;
+    let (hu, hd) = (hi[2] + 0.02, hi[2] + 0.01);
+    w.fluid.set_level(0, hu);
+    w.fluid.set_level(1, hd);
+    for _ in 0..30 {
+        w.step()?;
+    }
+    let r = 3usize;
+    let fine = laplace_2d(r * nx, r * nz, |i| {
+        let x = (i as f64 + 0.5) * h / r as f64;
+        if x < x1 {
+            Some(hu)
+        } else if x > x2 {
+            Some(hd)
+        } else {
+            None
+        }
+    });
+    let g = *w.fluid.grid();
+    let (mut up, mut up_ref) = (0.0, 0.0);
+    for i in b0..b1 {
+        up += (w.fluid.pressure[g.index([i, 0, nz - 1])] / (1000.0 * 9.81) - hd) * h;
+        up_ref += (fine[(r * i + 1) + r * nx * (r * nz - 2)] - hd) * h;
+    }
+    Ok(case(
+        "seepage uplift under an impervious base",
+        "finite-difference Laplace solve, 3x finer grid",
+        up_ref,
+        up,
+        0.02,
+        "m² of head",
+    ))
+}
+
+/// Heave of a settled periodic column of 144 grains under a slowly rising upward head: the
+/// gradient at which its contacts open against Terzaghi's i_c = (G_s − 1)(1 − n).
+fn heave() -> anyhow::Result<Case> {
+    use crate::physics::dem::particles::MaterialId;
+    use crate::physics::dem::walls::Wall;
+    let d = 4e-3;
+    let (per, sp) = (3usize, 1.25 * d);
+    let side = per as f64 * sp;
+    let height = 0.08;
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -9.81],
+        skin: None,
+        local_damping: 0.3,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [side, side, height],
+            periodic: [true, true, false],
+        },
+    };
+    let c = ContactProps::linear(5e3, 5e3, 0.5, Damping::Restitution(0.3));
+    let mut b = WorldBuilder::new(params, ContactTable::single(c));
+    b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], MaterialId(0)));
+    let mut solid = 0.0;
+    let mut k_rng = 99u64;
+    for k in 0..16 {
+        let shift = if k % 2 == 1 { 0.5 } else { 0.0 };
+        for j in 0..per {
+            for i in 0..per {
+                k_rng ^= k_rng << 13;
+                k_rng ^= k_rng >> 7;
+                k_rng ^= k_rng << 17;
+                let di = d * (0.85 + 0.3 * (k_rng % 10_000) as f64 / 10_000.0);
+                b.add_sphere(SphereSpec::new(
+                    [
+                        (i as f64 + 0.5 + shift) * sp,
+                        (j as f64 + 0.5 + shift) * sp,
+                        (k as f64 + 0.6) * sp,
+                    ],
+                    0.5 * di,
+                    2650.0,
+                ));
+                solid += std::f64::consts::PI / 6.0 * di.powi(3);
+            }
+        }
+    }
+    let dem = b.build()?;
+    let f = Fluid::new(
+        FluidGrid::over([0.0; 3], [side, side, height], [1, 1, 8]),
+        FluidParams {
+            viscosity: 0.02,
+            ..FluidParams::default()
+        },
+        9.81,
+        vec![Patch::whole(Face::ZMin, 0), Patch::whole(Face::ZMax, 1)],
+    )?;
+    let mut w = CoupledWorld::new(dem, f, 10)?;
+    let top_level = height + 0.05;
+    w.fluid.set_level(0, top_level);
+    w.fluid.set_level(1, top_level);
+    while w.time() < 0.8 {
+        w.step()?;
+    }
+    let top = |w: &CoupledWorld| {
+        let ps = &w.dem.particles;
+        let mut z: Vec<f64> = (0..ps.len()).map(|k| ps.shape[k].pos[2]).collect();
+        z.sort_by(f64::total_cmp);
+        z[z.len() - per * per..].iter().sum::<f64>() / (per * per) as f64
+    };
+    let settled_top = top(&w);
+    let contacts = w.dem.touching_pairs();
+    w.dem.set_local_damping(0.1);
+    let dh_c = 1.65 * solid / (side * side);
+    let t0 = w.time();
+    let mut open = None;
+    while w.time() < t0 + 2.0 && open.is_none() {
+        let dh = 0.85 * dh_c + 0.15 * dh_c * (w.time() - t0);
+        w.fluid.set_level(0, top_level + dh);
+        w.step()?;
+        if w.dem.touching_pairs() < contacts / 2 {
+            open = Some(dh);
+        }
+    }
+    let length = settled_top + 0.5 * d;
+    let n = 1.0 - solid / (side * side * length);
+    Ok(case(
+        "heave of a column",
+        "Terzaghi: i_c = (G_s - 1)(1 - n)",
+        1.65 * (1.0 - n),
+        open.unwrap_or(f64::NAN) / length,
+        0.10,
+        "–",
+    ))
+}
+
 /// Every case; `quick` uses the small versions.
 pub fn run_all(quick: bool) -> anyhow::Result<Vec<Case>> {
     Ok(vec![
@@ -347,6 +552,8 @@ pub fn run_all(quick: bool) -> anyhow::Result<Vec<Case>> {
         })?,
         hydrostatic()?,
         settling(if quick { 0.12 } else { 0.5 })?,
+        seepage_uplift()?,
+        heave()?,
     ])
 }
 
