@@ -96,14 +96,71 @@ fn tiny_levee_runs_and_writes_outputs() {
 
     let bytes = std::fs::read(dir.join("trajectory.mcap")).unwrap();
     let mut count = 0;
+    let mut events = Vec::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        assert_eq!(m.channel.topic, "/probes");
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-        assert!(v.get("head_m").is_some());
-        count += 1;
+        match m.channel.topic.as_str() {
+            "/probes" => {
+                assert!(v.get("head_m").is_some());
+                count += 1;
+            }
+            "/events" => events.push(v["kind"].as_str().unwrap().to_string()),
+            "/log" => assert!(v["message"].as_str().unwrap().contains("stage")),
+            other => panic!("unexpected channel {other}"),
+        }
     }
     assert_eq!(count, rows.len());
+    // one event per stage end, in order
+    let ends: Vec<&str> = events
+        .iter()
+        .filter_map(|e| e.strip_prefix("stage_end:"))
+        .collect();
+    assert_eq!(
+        ends,
+        [
+            "settle_1g",
+            "settle_ng",
+            "place_structure",
+            "seepage",
+            "rise"
+        ]
+    );
+    assert!(!dir.join("trajectory.mcap.partial").exists());
+
+    // `levee inspect` lists the channels with their counts, the metadata and the events, and
+    // refuses a file that is not MCAP
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["inspect", dir.join("trajectory.mcap").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    let probes_line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("/probes"))
+        .unwrap_or_default();
+    assert!(
+        probes_line.contains("levee.Probe (jsonschema)")
+            && probes_line.ends_with(&format!(" {count} messages")),
+        "{text}"
+    );
+    for want in [
+        "scenario:",
+        "scaling:",
+        "g_level = 10",
+        "build:",
+        "scenario.json",
+        "stage_end:rise",
+    ] {
+        assert!(text.contains(want), "{want:?} in {text}");
+    }
+    let bad = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["inspect", dir.join("probes.csv").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not an MCAP file"));
 
     // `levee plot` draws the figures from these outputs, PNG and SVG
     let out = Command::new(env!("CARGO_BIN_EXE_levee"))

@@ -59,6 +59,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Prints what a trajectory holds: channels, schemas, message counts, time range,
+    /// metadata, attachments and events.
+    Inspect {
+        /// An MCAP file.
+        file: std::path::PathBuf,
+    },
     /// Draws a run's figures (PNG and SVG) into DIR/plots.
     Plot {
         /// A run's output directory.
@@ -98,6 +104,8 @@ pub fn main() -> ExitCode {
                 stop_after,
                 from,
                 checkpoint_interval_s,
+                submitted: std::fs::read(&scenario).ok(),
+                threads,
             };
             return run::run(&scenario, &out, threads, opts);
         }
@@ -122,6 +130,7 @@ pub fn main() -> ExitCode {
                 }
             };
         }
+        Command::Inspect { file } => levee::run::inspect::inspect(&file).map(|r| print!("{r}")),
         Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
             for f in files {
                 println!("{}", f.display());

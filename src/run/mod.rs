@@ -22,6 +22,7 @@
 //! the first structure as placed).
 
 pub mod checkpoint;
+pub mod inspect;
 pub mod plot;
 pub mod verify;
 
@@ -260,12 +261,17 @@ fn place_structures(s: &Scenario, w: &World, specs: &[SphereSpec]) -> Result<(Wo
     Ok((b.build()?, ground))
 }
 
-/// The probe writer: CSV rows and MCAP messages as samples come.
+/// The probe writer: CSV rows and MCAP messages as samples come. The MCAP file is written to
+/// `trajectory.mcap.partial` and renamed to `trajectory.mcap` when finished, so a finished name
+/// always means a finished file.
 struct Sinks {
     csv: BufWriter<File>,
     mcap: mcap::Writer<BufWriter<File>>,
     channel: u16,
+    events: u16,
+    log: u16,
     seq: u32,
+    dir: std::path::PathBuf,
 }
 
 /// Column names of `probes.csv` with their units,
@@ -278,23 +284,88 @@ pub const PROFILE_POINTS: usize = 10;
 /// The probe message schema (JSON Schema), also kept in `api/schemas/probe.schema.json`.
 pub const PROBE_SCHEMA: &str = include_str!("../../api/schemas/probe.schema.json");
 
+/// The event message schema.
+pub const EVENT_SCHEMA: &str = include_str!("../../api/schemas/event.schema.json");
+
+/// MCAP log time of a prototype time (s): nanoseconds from the Unix epoch, so that a viewer's
+/// timeline reads in prototype seconds from 1970-01-01T00:00:00Z.
+fn log_time(t_s: f64) -> u64 {
+    (t_s.max(0.0) * 1e9) as u64
+}
+
 impl Sinks {
-    fn new(dir: &Path) -> Result<Self> {
+    fn new(dir: &Path, s: &Scenario, submitted: &[u8], threads: usize) -> Result<Self> {
         let mut csv = BufWriter::new(File::create(dir.join("probes.csv"))?);
         write!(csv, "{CSV_HEADER}")?;
         for k in 0..PROFILE_POINTS {
             write!(csv, ",uplift_p{k}_kpa")?;
         }
         writeln!(csv)?;
-        let f = BufWriter::new(File::create(dir.join("trajectory.mcap"))?);
-        let mut mcap = mcap::Writer::new(f)?;
+        let f = BufWriter::new(File::create(dir.join("trajectory.mcap.partial"))?);
+        let mut mcap = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .create(f)?;
         let schema = mcap.add_schema("levee.Probe", "jsonschema", PROBE_SCHEMA.as_bytes())?;
         let channel = mcap.add_channel(schema, "/probes", "json", &BTreeMap::new())?;
+        let es = mcap.add_schema("levee.Event", "jsonschema", EVENT_SCHEMA.as_bytes())?;
+        let events = mcap.add_channel(es, "/events", "json", &BTreeMap::new())?;
+        let log = mcap.add_channel(es, "/log", "json", &BTreeMap::new())?;
+        // metadata: the scenario as submitted, the scaling table, the build
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: "scenario".into(),
+            metadata: BTreeMap::from([("json".to_string(), text(submitted))]),
+        })?;
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: "scaling".into(),
+            metadata: s
+                .scaling
+                .table()
+                .into_iter()
+                .map(|f| {
+                    (
+                        f.quantity.to_string(),
+                        format!("{}", f.model_over_prototype),
+                    )
+                })
+                .chain([("g_level".to_string(), format!("{}", s.scaling.n))])
+                .collect(),
+        })?;
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: "build".into(),
+            metadata: BTreeMap::from([
+                (
+                    "levee_version".to_string(),
+                    env!("CARGO_PKG_VERSION").to_string(),
+                ),
+                ("threads".to_string(), threads.to_string()),
+                ("seed".to_string(), s.spec.seed.to_string()),
+                ("dem_dt_s".to_string(), format!("{}", s.dem_dt_s)),
+                (
+                    "fluid_dt_s".to_string(),
+                    format!("{}", s.dem_dt_s * s.spec.dem.fluid_substeps as f64),
+                ),
+                (
+                    "fluid_substeps".to_string(),
+                    s.spec.dem.fluid_substeps.to_string(),
+                ),
+            ]),
+        })?;
+        mcap.attach(&mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: "scenario.json".into(),
+            media_type: "application/json".into(),
+            data: std::borrow::Cow::Borrowed(submitted),
+        })?;
         Ok(Sinks {
             csv,
             mcap,
             channel,
+            events,
+            log,
             seq: 0,
+            dir: dir.to_path_buf(),
         })
     }
 
@@ -328,23 +399,47 @@ impl Sinks {
             }
         }
         writeln!(self.csv)?;
-        let t = (p.time_s * 1e9) as u64;
+        let t = log_time(p.time_s);
+        self.message(self.channel, t, &serde_json::to_vec(p)?)
+    }
+
+    fn message(&mut self, channel: u16, t: u64, data: &[u8]) -> Result<()> {
         self.mcap.write_to_known_channel(
             &mcap::records::MessageHeader {
-                channel_id: self.channel,
+                channel_id: channel,
                 sequence: self.seq,
                 log_time: t,
                 publish_time: t,
             },
-            &serde_json::to_vec(p)?,
+            data,
         )?;
         self.seq += 1;
         Ok(())
     }
 
+    fn event(&mut self, e: &Event) -> Result<()> {
+        self.message(self.events, log_time(e.time_s), &serde_json::to_vec(e)?)
+    }
+
+    fn log(&mut self, t_s: f64, text: &str) -> Result<()> {
+        let e = Event {
+            kind: "log".into(),
+            time_s: t_s,
+            head_m: None,
+        };
+        let mut v = serde_json::to_value(&e)?;
+        v["message"] = text.into();
+        self.message(self.log, log_time(t_s), &serde_json::to_vec(&v)?)
+    }
+
     fn finish(mut self) -> Result<()> {
         self.csv.flush()?;
         self.mcap.finish()?;
+        drop(self.mcap);
+        std::fs::rename(
+            self.dir.join("trajectory.mcap.partial"),
+            self.dir.join("trajectory.mcap"),
+        )?;
         Ok(())
     }
 }
@@ -401,6 +496,11 @@ pub struct RunOptions {
     pub from: Option<std::path::PathBuf>,
     /// Wall seconds between checkpoints within a stage (0: at stage ends only).
     pub checkpoint_interval_s: f64,
+    /// The scenario document as submitted (kept in the trajectory's metadata); the parsed
+    /// document re-serialised when absent.
+    pub submitted: Option<Vec<u8>>,
+    /// Worker threads (recorded in the metadata).
+    pub threads: usize,
 }
 
 /// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
@@ -468,10 +568,25 @@ pub fn run(
     let check = t_model(sp.probes.interval_s).max(100.0 * s.dem_dt_s);
     let settle_t = t_model(sp.stages.settle_max_time_s);
     let v_settle = sp.stages.settle_velocity_m_s;
-    let mut sinks = Sinks::new(dir)?;
-    for p in &st.samples {
-        sinks.write(p)?;
+    let submitted = match &opts.submitted {
+        Some(b) => b.clone(),
+        None => serde_json::to_vec_pretty(&s.spec)?,
+    };
+    let mut sinks = Sinks::new(dir, s, &submitted, opts.threads.max(1))?;
+    // on a resume the files are rewritten from the kept samples and events
+    {
+        let mut events = st.summary.events.iter().peekable();
+        for p in &st.samples {
+            while let Some(e) = events.next_if(|e| e.time_s <= p.time_s) {
+                sinks.event(e)?;
+            }
+            sinks.write(p)?;
+        }
+        for e in events {
+            sinks.event(e)?;
+        }
     }
+    let mut events_written = st.summary.events.len();
     let mut stage_start = Instant::now();
     let mut last_checkpoint = Instant::now();
     let model_now = |st: &RunState| {
@@ -572,6 +687,18 @@ pub fn run(
             head_m: None,
         });
         stage_start = Instant::now();
+        for e in &st.summary.events[events_written..] {
+            sinks.event(e)?;
+        }
+        events_written = st.summary.events.len();
+        sinks.log(
+            t_end * s.scaling.n,
+            &format!(
+                "stage {name} ended at {:.3} s prototype after {:.1} s of wall time",
+                t_end * s.scaling.n,
+                st.summary.stages.last().map_or(0.0, |x| x.wall_s)
+            ),
+        )?;
         st.stage += 1;
         if st.failed {
             st.stage = STAGES.len();
@@ -612,6 +739,9 @@ pub fn run(
     summary.final_state_hash = format!("{hash:016x}");
     summary.completed = st.stage >= STAGES.len();
     summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+    for e in &st.summary.events[events_written..] {
+        sinks.event(e)?;
+    }
     sinks.finish()?;
     let f = File::create(dir.join("summary.json"))?;
     serde_json::to_writer_pretty(f, &summary)?;
