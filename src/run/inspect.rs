@@ -72,7 +72,8 @@ pub fn inspect(path: &Path) -> Result<String> {
         let _ = writeln!(o, "  {}:", md.name);
         for (k, v) in &md.metadata {
             let v = if v.len() > 80 {
-                format!("{}… ({} bytes)", &v[..v.floor_char_boundary(77)], v.len())
+                let head: String = v.chars().take(77).collect();
+                format!("{head}… ({} bytes)", v.len())
             } else {
                 v.clone()
             };
