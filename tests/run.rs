@@ -322,3 +322,130 @@ fn verify_quick_passes() {
         assert_eq!(c["pass"], true, "{c}");
     }
 }
+
+/// `levee recover`: a trajectory cut at 30 %, 60 % and 90 % of its length is rewritten into a
+/// valid MCAP holding exactly the messages of the chunks that are whole before the cut (counted
+/// from the intact file's chunk index), with its metadata and attachment.
+#[test]
+fn recover_truncated_trajectories() {
+    let dir = std::env::temp_dir().join(format!("levee-recover-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    run_levee(&["run", &scenario, "--out", dir.to_str().unwrap()]);
+    let full = std::fs::read(dir.join("trajectory.mcap")).unwrap();
+    let summary = mcap::Summary::read(&full).unwrap().unwrap();
+    assert!(summary.chunk_indexes.len() >= 3, "several chunks");
+    for frac in [0.3, 0.6, 0.9] {
+        let cut = (full.len() as f64 * frac) as usize;
+        let cut_file = dir.join(format!("cut{frac}.mcap"));
+        std::fs::write(&cut_file, &full[..cut]).unwrap();
+        let expected: usize = summary
+            .chunk_indexes
+            .iter()
+            .filter(|c| (c.chunk_start_offset + c.chunk_length) as usize <= cut)
+            .map(|c| summary.stream_chunk(&full, c).unwrap().count())
+            .sum();
+        let out_file = dir.join(format!("rec{frac}.mcap"));
+        let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+            .args([
+                "recover",
+                cut_file.to_str().unwrap(),
+                "-o",
+                out_file.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let rec = std::fs::read(&out_file).unwrap();
+        let rs = mcap::Summary::read(&rec)
+            .unwrap()
+            .expect("a valid file with a summary");
+        let got = mcap::MessageStream::new(&rec).unwrap().count();
+        assert_eq!(got, expected, "cut at {frac}");
+        assert_eq!(rs.metadata_indexes.len(), 3);
+        assert_eq!(rs.attachment_indexes.len(), 1);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A run killed with SIGKILL in the middle of its rise leaves `trajectory.mcap.partial` (and no
+/// `trajectory.mcap`); `levee recover` turns it into a valid file with the probe samples and
+/// stage events flushed before the kill.
+#[test]
+fn killed_run_is_recoverable() {
+    let dir = std::env::temp_dir().join(format!("levee-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // the tiny levee with a rise long enough to be killed in
+    let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+    v["water_levels"]["upstream"]["rise_rate_pa_s"] = 100.into();
+    v["water_levels"]["upstream"]["max_m"] = 1.2.into();
+    let long = dir.join("long.json");
+    std::fs::write(&long, serde_json::to_vec(&v).unwrap()).unwrap();
+    let out = dir.join("out");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args([
+            "run",
+            long.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // wait until the first 64 probe samples of the wet stages have been flushed
+    let partial = out.join("trajectory.mcap.partial");
+    let t0 = std::time::Instant::now();
+    loop {
+        let rows = std::fs::read_to_string(out.join("probes.csv"))
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        if rows > 70 {
+            break;
+        }
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "the run did not get far enough"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before the kill"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(partial.exists() && !out.join("trajectory.mcap").exists());
+    let rec = dir.join("recovered.mcap");
+    let o = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args([
+            "recover",
+            partial.to_str().unwrap(),
+            "-o",
+            rec.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = std::fs::read(&rec).unwrap();
+    let mut probes = 0;
+    let mut stage_ends = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/probes" {
+            probes += 1;
+        }
+        if m.channel.topic == "/events" && String::from_utf8_lossy(&m.data).contains("stage_end") {
+            stage_ends += 1;
+        }
+    }
+    assert!(probes >= 64, "{probes} probe samples recovered");
+    assert!(stage_ends >= 4, "{stage_ends} stage ends recovered");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -65,6 +65,14 @@ enum Command {
         /// An MCAP file.
         file: std::path::PathBuf,
     },
+    /// Rewrites every complete record of a truncated trajectory into a valid MCAP file.
+    Recover {
+        /// The damaged MCAP file.
+        file: std::path::PathBuf,
+        /// Where to write the recovered file.
+        #[arg(short = 'o', long = "out")]
+        out: std::path::PathBuf,
+    },
     /// Draws a run's figures (PNG and SVG) into DIR/plots.
     Plot {
         /// A run's output directory.
@@ -131,6 +139,20 @@ pub fn main() -> ExitCode {
             };
         }
         Command::Inspect { file } => levee::run::inspect::inspect(&file).map(|r| print!("{r}")),
+        Command::Recover { file, out } => levee::run::recover::recover(&file, &out).map(|r| {
+            println!(
+                "{}: {} messages, {} metadata records, {} attachments{}",
+                out.display(),
+                r.messages,
+                r.metadata,
+                r.attachments,
+                if r.truncated {
+                    " (the input was truncated)"
+                } else {
+                    ""
+                }
+            );
+        }),
         Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
             for f in files {
                 println!("{}", f.display());

@@ -17,7 +17,12 @@ pub fn inspect(path: &Path) -> Result<String> {
         );
     }
     let summary = mcap::Summary::read(&bytes)
-        .with_context(|| format!("{}: unreadable summary", path.display()))?
+        .with_context(|| {
+            format!(
+                "{}: unreadable summary: it may be truncated; `levee recover` rewrites it",
+                path.display()
+            )
+        })?
         .with_context(|| {
             format!(
                 "{} has no summary section: it may be truncated; `levee recover` rewrites it",

@@ -24,6 +24,7 @@
 pub mod checkpoint;
 pub mod inspect;
 pub mod plot;
+pub mod recover;
 pub mod verify;
 
 use std::collections::BTreeMap;
@@ -271,6 +272,7 @@ struct Sinks {
     events: u16,
     log: u16,
     seq: u32,
+    samples: u64,
     dir: std::path::PathBuf,
 }
 
@@ -365,6 +367,7 @@ impl Sinks {
             events,
             log,
             seq: 0,
+            samples: 0,
             dir: dir.to_path_buf(),
         })
     }
@@ -400,7 +403,19 @@ impl Sinks {
         }
         writeln!(self.csv)?;
         let t = log_time(p.time_s);
-        self.message(self.channel, t, &serde_json::to_vec(p)?)
+        self.message(self.channel, t, &serde_json::to_vec(p)?)?;
+        self.samples += 1;
+        if self.samples % 64 == 0 {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Ends the current chunk and flushes both files (a killed run keeps what came before).
+    fn flush(&mut self) -> Result<()> {
+        self.mcap.flush()?;
+        self.csv.flush()?;
+        Ok(())
     }
 
     fn message(&mut self, channel: u16, t: u64, data: &[u8]) -> Result<()> {
@@ -699,6 +714,7 @@ pub fn run(
                 st.summary.stages.last().map_or(0.0, |x| x.wall_s)
             ),
         )?;
+        sinks.flush()?;
         st.stage += 1;
         if st.failed {
             st.stage = STAGES.len();
