@@ -405,7 +405,7 @@ impl Sinks {
         let t = log_time(p.time_s);
         self.message(self.channel, t, &serde_json::to_vec(p)?)?;
         self.samples += 1;
-        if self.samples % 64 == 0 {
+        if self.samples.is_multiple_of(64) {
             self.flush()?;
         }
         Ok(())
