@@ -97,8 +97,33 @@ fn tiny_levee_runs_and_writes_outputs() {
     let bytes = std::fs::read(dir.join("trajectory.mcap")).unwrap();
     let mut count = 0;
     let mut events = Vec::new();
+    let mut clouds = 0;
+    let mut poses = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
+        match m.channel.topic.as_str() {
+            "/particles" => {
+                use foxglove::Decode;
+                let pc = foxglove::messages::PointCloud::decode(&m.data[..]).unwrap();
+                assert_eq!(
+                    m.channel.schema.as_ref().unwrap().name,
+                    "foxglove.PointCloud"
+                );
+                assert_eq!(pc.point_stride, 20);
+                let names: Vec<&str> = pc.fields.iter().map(|f| f.name.as_str()).collect();
+                assert_eq!(names, ["x", "y", "z", "radius", "speed"]);
+                // one point per grain
+                assert_eq!(pc.data.len(), 100 * 20);
+                clouds += 1;
+                continue;
+            }
+            "/tf" => {
+                poses += 1;
+                continue;
+            }
+            "/structure" => continue,
+            _ => {}
+        }
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         match m.channel.topic.as_str() {
             "/probes" => {
@@ -111,6 +136,9 @@ fn tiny_levee_runs_and_writes_outputs() {
         }
     }
     assert_eq!(count, rows.len());
+    // a particle frame at every stage end and at the frame interval; a pose per probe sample
+    assert!(clouds >= 5, "{clouds} particle frames");
+    assert_eq!(poses, count);
     // one event per stage end, in order
     let ends: Vec<&str> = events
         .iter()

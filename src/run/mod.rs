@@ -271,6 +271,12 @@ struct Sinks {
     channel: u16,
     events: u16,
     log: u16,
+    /// foxglove.PointCloud of the grains, foxglove.FrameTransform of the structure and a
+    /// foxglove.SceneUpdate with its box (protobuf, the well-known schemas).
+    particles: u16,
+    pose: u16,
+    scene: u16,
+    scene_sent: bool,
     seq: u32,
     samples: u64,
     dir: std::path::PathBuf,
@@ -288,6 +294,12 @@ pub const PROBE_SCHEMA: &str = include_str!("../../api/schemas/probe.schema.json
 
 /// The event message schema.
 pub const EVENT_SCHEMA: &str = include_str!("../../api/schemas/event.schema.json");
+
+/// The protobuf timestamp of a prototype time (s).
+fn timestamp(t_s: f64) -> foxglove::messages::Timestamp {
+    let ns = log_time(t_s);
+    foxglove::messages::Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
 
 /// MCAP log time of a prototype time (s): nanoseconds from the Unix epoch, so that a viewer's
 /// timeline reads in prototype seconds from 1970-01-01T00:00:00Z.
@@ -312,6 +324,27 @@ impl Sinks {
         let es = mcap.add_schema("levee.Event", "jsonschema", EVENT_SCHEMA.as_bytes())?;
         let events = mcap.add_channel(es, "/events", "json", &BTreeMap::new())?;
         let log = mcap.add_channel(es, "/log", "json", &BTreeMap::new())?;
+        let proto = |mcap: &mut mcap::Writer<_>, schema: Option<foxglove::Schema>, topic: &str| {
+            let sc = schema.expect("well-known schemas have one");
+            let id = mcap.add_schema(&sc.name, &sc.encoding, &sc.data)?;
+            mcap.add_channel(id, topic, "protobuf", &BTreeMap::new())
+        };
+        use foxglove::Encode;
+        let particles = proto(
+            &mut mcap,
+            foxglove::messages::PointCloud::get_schema(),
+            "/particles",
+        )?;
+        let pose = proto(
+            &mut mcap,
+            foxglove::messages::FrameTransform::get_schema(),
+            "/tf",
+        )?;
+        let scene = proto(
+            &mut mcap,
+            foxglove::messages::SceneUpdate::get_schema(),
+            "/structure",
+        )?;
         // metadata: the scenario as submitted, the scaling table, the build
         let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
         mcap.write_metadata(&mcap::records::Metadata {
@@ -366,6 +399,10 @@ impl Sinks {
             channel,
             events,
             log,
+            particles,
+            pose,
+            scene,
+            scene_sent: false,
             seq: 0,
             samples: 0,
             dir: dir.to_path_buf(),
@@ -432,6 +469,133 @@ impl Sinks {
         Ok(())
     }
 
+    /// A particle frame: one point per grain (x, y, z, radius in prototype m, speed in m/s as
+    /// float32), in the `world` frame.
+    fn particles(&mut self, t_s: f64, w: &World, n: f64) -> Result<()> {
+        use foxglove::Encode;
+        use foxglove::messages::packed_element_field::NumericType;
+        use foxglove::messages::{PackedElementField, PointCloud};
+        let ps = &w.particles;
+        let mut data = Vec::with_capacity(ps.len() * 20);
+        for k in 0..ps.len() {
+            if ps.clump[k] != crate::physics::dem::particles::NO_CLUMP {
+                continue;
+            }
+            let s = ps.shape[k];
+            let v = ps.motion[k].vel;
+            let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            for x in [
+                s.pos[0] * n,
+                s.pos[1] * n,
+                s.pos[2] * n,
+                s.radius * n,
+                speed,
+            ] {
+                data.extend_from_slice(&(x as f32).to_le_bytes());
+            }
+        }
+        let field = |name: &str, i: u32| PackedElementField {
+            name: name.into(),
+            offset: 4 * i,
+            r#type: NumericType::Float32 as i32,
+        };
+        let msg = PointCloud {
+            timestamp: Some(timestamp(t_s)),
+            frame_id: "world".into(),
+            pose: None,
+            point_stride: 20,
+            fields: vec![
+                field("x", 0),
+                field("y", 1),
+                field("z", 2),
+                field("radius", 3),
+                field("speed", 4),
+            ],
+            data: data.into(),
+        };
+        let mut buf = Vec::new();
+        msg.encode(&mut buf)?;
+        self.message(self.particles, log_time(t_s), &buf)
+    }
+
+    /// The structure's pose (`world` → `structure`) and, once, its box in its own frame.
+    fn structure(&mut self, t_s: f64, cw: &CoupledWorld, n: f64) -> Result<()> {
+        use foxglove::Encode;
+        use foxglove::messages::{
+            Color, CubePrimitive, FrameTransform, Pose, Quaternion, SceneEntity, SceneUpdate,
+            Vector3 as V,
+        };
+        let Some(c) = cw.dem.clumps.first() else {
+            return Ok(());
+        };
+        let q = c.orientation.quaternion();
+        let tf = FrameTransform {
+            timestamp: Some(timestamp(t_s)),
+            parent_frame_id: "world".into(),
+            child_frame_id: "structure".into(),
+            translation: Some(V {
+                x: c.pos.x * n,
+                y: c.pos.y * n,
+                z: c.pos.z * n,
+            }),
+            rotation: Some(Quaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            }),
+        };
+        let mut buf = Vec::new();
+        tf.encode(&mut buf)?;
+        self.message(self.pose, log_time(t_s), &buf)?;
+        if !self.scene_sent {
+            self.scene_sent = true;
+            let b = cw.body_boxes()[0];
+            let mid = (b.lo + b.hi) * 0.5 * n;
+            let size = (b.hi - b.lo) * n;
+            let update = SceneUpdate {
+                deletions: vec![],
+                entities: vec![SceneEntity {
+                    timestamp: Some(timestamp(t_s)),
+                    frame_id: "structure".into(),
+                    id: "structure".into(),
+                    frame_locked: true,
+                    cubes: vec![CubePrimitive {
+                        pose: Some(Pose {
+                            position: Some(V {
+                                x: mid.x,
+                                y: mid.y,
+                                z: mid.z,
+                            }),
+                            orientation: Some(Quaternion {
+                                x: 0.0,
+                                y: 0.0,
+                                z: 0.0,
+                                w: 1.0,
+                            }),
+                        }),
+                        size: Some(V {
+                            x: size.x,
+                            y: size.y,
+                            z: size.z,
+                        }),
+                        color: Some(Color {
+                            r: 0.6,
+                            g: 0.6,
+                            b: 0.65,
+                            a: 0.8,
+                        }),
+                    }],
+                    ..Default::default()
+                }],
+            };
+            let mut buf = Vec::new();
+            update.encode(&mut buf)?;
+            self.message(self.scene, log_time(t_s), &buf)?;
+        }
+        Ok(())
+    }
+
     fn event(&mut self, e: &Event) -> Result<()> {
         self.message(self.events, log_time(e.time_s), &serde_json::to_vec(e)?)
     }
@@ -491,6 +655,8 @@ pub(crate) struct RunState {
     pose0: (Vector3<f64>, UnitQuaternion<f64>),
     seepage_end: Option<f64>,
     next_probe: f64,
+    /// Model time of the next particle frame.
+    next_frame: f64,
     rise_start: Option<f64>,
     first_settlement: bool,
     failed: bool,
@@ -558,6 +724,7 @@ pub fn run(
                 pose0: (Vector3::zeros(), UnitQuaternion::identity()),
                 seepage_end: None,
                 next_probe: 0.0,
+                next_frame: 0.0,
                 rise_start: None,
                 first_settlement: false,
                 failed: false,
@@ -672,6 +839,7 @@ pub fn run(
                     // the first sample after the first fluid step (before it the pressure
                     // field is unset)
                     st.next_probe = cw.time() + 0.5 * cw.fluid_dt();
+                    st.next_frame = st.next_probe;
                     st.phase = Phase::Wet(Box::new(cw));
                 }
                 let done = wet_stage(
@@ -702,6 +870,12 @@ pub fn run(
             head_m: None,
         });
         stage_start = Instant::now();
+        // a particle frame at every stage end
+        match &st.phase {
+            Phase::Dry(w) => sinks.particles(t_end * s.scaling.n, w, s.scaling.n)?,
+            Phase::Wet(c) => sinks.particles(t_end * s.scaling.n, &c.dem, s.scaling.n)?,
+            Phase::Moving => {}
+        }
         for e in &st.summary.events[events_written..] {
             sinks.event(e)?;
         }
@@ -879,6 +1053,11 @@ fn wet_stage(
                 }
             }
             sinks.write(&p)?;
+            sinks.structure(p.time_s, cw, s.scaling.n)?;
+            if now >= st.next_frame - 1e-12 {
+                st.next_frame += s.scaling.time_to_model(sp.output.particles_interval_s);
+                sinks.particles(p.time_s, &cw.dem, s.scaling.n)?;
+            }
             progress(&Progress {
                 stage: name,
                 model_time_s: now + st.time_offset,
