@@ -157,6 +157,9 @@ pub struct Summary {
     pub final_state_hash: String,
     /// Whether every stage ran (false when stopped after a stage).
     pub completed: bool,
+    /// Simulation-thread time spent handing output to the writer thread in this invocation
+    /// (s): encoding particle frames and poses, queueing messages (probe sampling excluded).
+    pub output_s: f64,
 }
 
 /// A stage's wall time.
@@ -276,7 +279,6 @@ struct Sinks {
     particles: u16,
     pose: u16,
     scene: u16,
-    scene_sent: bool,
     seq: u32,
     samples: u64,
     dir: std::path::PathBuf,
@@ -402,7 +404,6 @@ impl Sinks {
             particles,
             pose,
             scene,
-            scene_sent: false,
             seq: 0,
             samples: 0,
             dir: dir.to_path_buf(),
@@ -471,7 +472,7 @@ impl Sinks {
 
     /// A particle frame: one point per grain (x, y, z, radius in prototype m, speed in m/s as
     /// float32), in the `world` frame.
-    fn particles(&mut self, t_s: f64, w: &World, n: f64) -> Result<()> {
+    fn encode_particles(t_s: f64, w: &World, n: f64) -> Result<Vec<u8>> {
         use foxglove::Encode;
         use foxglove::messages::packed_element_field::NumericType;
         use foxglove::messages::{PackedElementField, PointCloud};
@@ -515,18 +516,23 @@ impl Sinks {
         };
         let mut buf = Vec::new();
         msg.encode(&mut buf)?;
-        self.message(self.particles, log_time(t_s), &buf)
+        Ok(buf)
     }
 
     /// The structure's pose (`world` → `structure`) and, once, its box in its own frame.
-    fn structure(&mut self, t_s: f64, cw: &CoupledWorld, n: f64) -> Result<()> {
+    fn encode_structure(
+        t_s: f64,
+        cw: &CoupledWorld,
+        n: f64,
+        with_scene: bool,
+    ) -> Result<Option<EncodedStructure>> {
         use foxglove::Encode;
         use foxglove::messages::{
             Color, CubePrimitive, FrameTransform, Pose, Quaternion, SceneEntity, SceneUpdate,
             Vector3 as V,
         };
         let Some(c) = cw.dem.clumps.first() else {
-            return Ok(());
+            return Ok(None);
         };
         let q = c.orientation.quaternion();
         let tf = FrameTransform {
@@ -547,9 +553,8 @@ impl Sinks {
         };
         let mut buf = Vec::new();
         tf.encode(&mut buf)?;
-        self.message(self.pose, log_time(t_s), &buf)?;
-        if !self.scene_sent {
-            self.scene_sent = true;
+        let mut scene = None;
+        if with_scene {
             let b = cw.body_boxes()[0];
             let mid = (b.lo + b.hi) * 0.5 * n;
             let size = (b.hi - b.lo) * n;
@@ -589,11 +594,11 @@ impl Sinks {
                     ..Default::default()
                 }],
             };
-            let mut buf = Vec::new();
-            update.encode(&mut buf)?;
-            self.message(self.scene, log_time(t_s), &buf)?;
+            let mut sbuf = Vec::new();
+            update.encode(&mut sbuf)?;
+            scene = Some(sbuf);
         }
-        Ok(())
+        Ok(Some((buf, scene)))
     }
 
     fn event(&mut self, e: &Event) -> Result<()> {
@@ -620,6 +625,129 @@ impl Sinks {
             self.dir.join("trajectory.mcap"),
         )?;
         Ok(())
+    }
+}
+
+/// An encoded FrameTransform and, the first time, the SceneUpdate with the box.
+type EncodedStructure = (Vec<u8>, Option<Vec<u8>>);
+
+/// What the simulation thread sends to the trajectory writer.
+enum Msg {
+    Probe(Box<ProbeSample>),
+    Event(Event),
+    Log(f64, String),
+    Particles(u64, Vec<u8>),
+    Pose(u64, Vec<u8>),
+    Scene(u64, Vec<u8>),
+    Flush,
+}
+
+/// The simulation thread's side of the outputs: messages go through a bounded channel to a
+/// writer thread that owns the files, so a slow disk delays the writer (and, once the channel
+/// is full, the simulation), never the file's integrity. `busy` is the simulation thread's time
+/// spent on output (sampling aside).
+struct SinkHandle {
+    tx: Option<std::sync::mpsc::SyncSender<Msg>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+    scene_sent: bool,
+    busy: std::time::Duration,
+}
+
+impl SinkHandle {
+    fn new(dir: &Path, s: &Scenario, submitted: &[u8], threads: usize) -> Result<Self> {
+        let mut sinks = Sinks::new(dir, s, submitted, threads)?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(64);
+        let thread = std::thread::Builder::new()
+            .name("levee-writer".into())
+            .spawn(move || -> Result<()> {
+                let mut first_error: Option<anyhow::Error> = None;
+                for m in rx {
+                    if first_error.is_some() {
+                        continue; // keep draining so that the simulation never blocks
+                    }
+                    let r = match m {
+                        Msg::Probe(p) => sinks.write(&p),
+                        Msg::Event(e) => sinks.event(&e),
+                        Msg::Log(t, text) => sinks.log(t, &text),
+                        Msg::Particles(t, d) => sinks.message(sinks.particles, t, &d),
+                        Msg::Pose(t, d) => sinks.message(sinks.pose, t, &d),
+                        Msg::Scene(t, d) => sinks.message(sinks.scene, t, &d),
+                        Msg::Flush => sinks.flush(),
+                    };
+                    if let Err(e) = r {
+                        first_error = Some(e);
+                    }
+                }
+                match first_error {
+                    Some(e) => Err(e),
+                    None => sinks.finish(),
+                }
+            })?;
+        Ok(SinkHandle {
+            tx: Some(tx),
+            thread: Some(thread),
+            scene_sent: false,
+            busy: std::time::Duration::ZERO,
+        })
+    }
+
+    fn send(&mut self, m: Msg) -> Result<()> {
+        let t = Instant::now();
+        let r = self
+            .tx
+            .as_ref()
+            .expect("open until finish")
+            .send(m)
+            .map_err(|_| anyhow::anyhow!("the trajectory writer stopped"));
+        self.busy += t.elapsed();
+        r
+    }
+
+    fn write(&mut self, p: &ProbeSample) -> Result<()> {
+        self.send(Msg::Probe(Box::new(p.clone())))
+    }
+
+    fn event(&mut self, e: &Event) -> Result<()> {
+        self.send(Msg::Event(e.clone()))
+    }
+
+    fn log(&mut self, t_s: f64, text: &str) -> Result<()> {
+        self.send(Msg::Log(t_s, text.to_string()))
+    }
+
+    fn particles(&mut self, t_s: f64, w: &World, n: f64) -> Result<()> {
+        let t = Instant::now();
+        let d = Sinks::encode_particles(t_s, w, n)?;
+        self.busy += t.elapsed();
+        self.send(Msg::Particles(log_time(t_s), d))
+    }
+
+    fn structure(&mut self, t_s: f64, cw: &CoupledWorld, n: f64) -> Result<()> {
+        let t = Instant::now();
+        let enc = Sinks::encode_structure(t_s, cw, n, !self.scene_sent)?;
+        self.busy += t.elapsed();
+        if let Some((pose, scene)) = enc {
+            self.send(Msg::Pose(log_time(t_s), pose))?;
+            if let Some(sc) = scene {
+                self.scene_sent = true;
+                self.send(Msg::Scene(log_time(t_s), sc))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        self.send(Msg::Flush)
+    }
+
+    /// Closes the channel and waits for the writer to finish the files.
+    fn finish(mut self) -> Result<()> {
+        drop(self.tx.take());
+        self.thread
+            .take()
+            .expect("joined once")
+            .join()
+            .map_err(|_| anyhow::anyhow!("the trajectory writer panicked"))?
     }
 }
 
@@ -754,7 +882,7 @@ pub fn run(
         Some(b) => b.clone(),
         None => serde_json::to_vec_pretty(&s.spec)?,
     };
-    let mut sinks = Sinks::new(dir, s, &submitted, opts.threads.max(1))?;
+    let mut sinks = SinkHandle::new(dir, s, &submitted, opts.threads.max(1))?;
     // on a resume the files are rewritten from the kept samples and events
     {
         let mut events = st.summary.events.iter().peekable();
@@ -932,6 +1060,7 @@ pub fn run(
     for e in &st.summary.events[events_written..] {
         sinks.event(e)?;
     }
+    summary.output_s = sinks.busy.as_secs_f64();
     sinks.finish()?;
     let f = File::create(dir.join("summary.json"))?;
     serde_json::to_writer_pretty(f, &summary)?;
@@ -945,7 +1074,7 @@ fn wet_stage(
     s: &Scenario,
     st: &mut RunState,
     name: &str,
-    sinks: &mut Sinks,
+    sinks: &mut SinkHandle,
     progress: &mut dyn FnMut(&Progress),
     opts: &RunOptions,
     dir: &Path,
