@@ -160,6 +160,8 @@ pub struct Summary {
     /// Simulation-thread time spent handing output to the writer thread in this invocation
     /// (s): encoding particle frames and poses, queueing messages (probe sampling excluded).
     pub output_s: f64,
+    /// Simulation-thread time spent computing the probe samples (s).
+    pub sampling_s: f64,
 }
 
 /// A stage's wall time.
@@ -1138,6 +1140,7 @@ fn wet_stage(
         }
         if now >= st.next_probe - 1e-12 {
             st.next_probe += interval;
+            let t_sample = Instant::now();
             let p = probe(
                 cw,
                 s,
@@ -1149,6 +1152,7 @@ fn wet_stage(
                 st.pose0,
                 gs,
             );
+            st.summary.sampling_s += t_sample.elapsed().as_secs_f64();
             if name == "rise" {
                 if let Some(fs) = p.safety_factor
                     && st.min_fs.is_none_or(|(m, _)| fs < m)
