@@ -222,6 +222,24 @@ pub fn settle_world(init: &SettleInit, g: f64, dt: f64, skin: f64) -> Result<Wor
     b.build()
 }
 
+/// The top face held at level 0 left of `x` and at level 1 right of it.
+fn two_levels(x: f64) -> Vec<Patch> {
+    vec![
+        Patch {
+            face: Face::ZMax,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [x, f64::INFINITY],
+            level: 0,
+        },
+        Patch {
+            face: Face::ZMax,
+            lo: [x, f64::NEG_INFINITY],
+            hi: [f64::INFINITY; 2],
+            level: 1,
+        },
+    ]
+}
+
 /// The coupled benchmark: the settle scene in pore water (viscosity `mu`, Pa·s) on a fluid grid
 /// of `dims` cells over the whole box (the reference paper's grid is 44 × 3 × 8), one fluid
 /// step every `substeps` DEM steps. The top face is held at two water levels 10 mm apart (the
@@ -238,21 +256,7 @@ pub fn coupled_world(
     let dem = settle_world(init, g, dt, skin)?;
     let hi = [init.length, SETTLE_DEPTH, SETTLE_HEIGHT];
     let grid = FluidGrid::over([0.0; 3], hi, dims);
-    let half = 0.5 * init.length;
-    let patches = vec![
-        Patch {
-            face: Face::ZMax,
-            lo: [f64::NEG_INFINITY; 2],
-            hi: [half, f64::INFINITY],
-            level: 0,
-        },
-        Patch {
-            face: Face::ZMax,
-            lo: [half, f64::NEG_INFINITY],
-            hi: [f64::INFINITY; 2],
-            level: 1,
-        },
-    ];
+    let patches = two_levels(0.5 * init.length);
     let params = FluidParams {
         viscosity: mu,
         ..FluidParams::default()
@@ -270,21 +274,7 @@ pub fn coupled_world(
 pub fn fluid_scene(dims: [usize; 3], g: f64, mu: f64) -> Result<Fluid, PhysicsError> {
     let hi = [SETTLE_LENGTH, SETTLE_DEPTH, SETTLE_HEIGHT];
     let grid = FluidGrid::over([0.0; 3], hi, dims);
-    let half = 0.5 * SETTLE_LENGTH;
-    let patches = vec![
-        Patch {
-            face: Face::ZMax,
-            lo: [f64::NEG_INFINITY; 2],
-            hi: [half, f64::INFINITY],
-            level: 0,
-        },
-        Patch {
-            face: Face::ZMax,
-            lo: [half, f64::NEG_INFINITY],
-            hi: [f64::INFINITY; 2],
-            level: 1,
-        },
-    ];
+    let patches = two_levels(0.5 * SETTLE_LENGTH);
     let params = FluidParams {
         viscosity: mu,
         ..FluidParams::default()
