@@ -273,6 +273,16 @@ fn resume_and_start_from_a_saved_stage() {
         std::fs::read(format!("{a}/probes.csv")).unwrap(),
         std::fs::read(format!("{b}/probes.csv")).unwrap()
     );
+    // the resumed trajectory holds the frames of both parts, as the uninterrupted one does
+    let counts = |d: &str| {
+        let bytes = std::fs::read(format!("{d}/trajectory.mcap")).unwrap();
+        let mut c = std::collections::BTreeMap::<String, usize>::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            *c.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+        }
+        c
+    };
+    assert_eq!(counts(a), counts(b));
 
     // a parameter study: the same deposit, a rise twice as fast
     let mut v: serde_json::Value =

@@ -630,6 +630,41 @@ impl Sinks {
     }
 }
 
+/// The particle frames, poses, scene updates and log lines, up to log time `cutoff`, of the
+/// trajectory of the run that wrote checkpoint `ck` (in `RUN/checkpoints/`): the newer of
+/// `RUN/trajectory.mcap` and the `.partial` one of a run that was killed. Whatever cannot be
+/// read is skipped.
+fn earlier_frames(ck: &Path, cutoff: u64) -> Vec<(String, u64, Vec<u8>)> {
+    let Some(run_dir) = ck.parent().and_then(|p| p.parent()) else {
+        return Vec::new();
+    };
+    // the newer of the finished and the partial file
+    let file = ["trajectory.mcap.partial", "trajectory.mcap"]
+        .iter()
+        .map(|n| run_dir.join(n))
+        .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+        .max_by_key(|(t, _)| *t)
+        .map(|(_, p)| p);
+    let Some(bytes) = file.and_then(|f| std::fs::read(f).ok()) else {
+        return Vec::new();
+    };
+    let Ok(stream) =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+    else {
+        return Vec::new();
+    };
+    stream
+        .map_while(|m| m.ok())
+        .filter(|m| {
+            matches!(
+                m.channel.topic.as_str(),
+                "/particles" | "/tf" | "/structure" | "/log"
+            ) && m.log_time <= cutoff
+        })
+        .map(|m| (m.channel.topic.clone(), m.log_time, m.data.into_owned()))
+        .collect()
+}
+
 /// An encoded FrameTransform and, the first time, the SceneUpdate with the box.
 type EncodedStructure = (Vec<u8>, Option<Vec<u8>>);
 
@@ -641,6 +676,8 @@ enum Msg {
     Particles(u64, Vec<u8>),
     Pose(u64, Vec<u8>),
     Scene(u64, Vec<u8>),
+    /// A log line copied from an earlier trajectory.
+    LogRaw(u64, Vec<u8>),
     Flush,
 }
 
@@ -674,6 +711,7 @@ impl SinkHandle {
                         Msg::Particles(t, d) => sinks.message(sinks.particles, t, &d),
                         Msg::Pose(t, d) => sinks.message(sinks.pose, t, &d),
                         Msg::Scene(t, d) => sinks.message(sinks.scene, t, &d),
+                        Msg::LogRaw(t, d) => sinks.message(sinks.log, t, &d),
                         Msg::Flush => sinks.flush(),
                     };
                     if let Err(e) = r {
@@ -876,10 +914,27 @@ pub fn run(
             }
         }
     };
+    let model_now = |st: &RunState| {
+        st.time_offset
+            + match &st.phase {
+                Phase::Dry(w) => w.time(),
+                Phase::Wet(c) => c.time(),
+                Phase::Moving => 0.0,
+            }
+    };
     let wall_before = st.summary.wall_time_s;
     let check = t_model(sp.probes.interval_s).max(100.0 * s.dem_dt_s);
     let settle_t = t_model(sp.stages.settle_max_time_s);
     let v_settle = sp.stages.settle_velocity_m_s;
+    // On a resume (or a start from another run's saved stage) the earlier particle frames and
+    // poses come from that run's trajectory, finished or partial, read before it is replaced.
+    let earlier_frames: Vec<(String, u64, Vec<u8>)> = match &opts.from {
+        Some(ck) => {
+            let cutoff = log_time(model_now(&st) * s.scaling.n);
+            earlier_frames(ck, cutoff)
+        }
+        None => Vec::new(),
+    };
     let submitted = match &opts.submitted {
         Some(b) => b.clone(),
         None => serde_json::to_vec_pretty(&s.spec)?,
@@ -897,18 +952,21 @@ pub fn run(
         for e in events {
             sinks.event(e)?;
         }
+        for (topic, t, data) in earlier_frames {
+            match topic.as_str() {
+                "/particles" => sinks.send(Msg::Particles(t, data))?,
+                "/tf" => sinks.send(Msg::Pose(t, data))?,
+                "/log" => sinks.send(Msg::LogRaw(t, data))?,
+                _ => {
+                    sinks.scene_sent = true;
+                    sinks.send(Msg::Scene(t, data))?;
+                }
+            }
+        }
     }
     let mut events_written = st.summary.events.len();
     let mut stage_start = Instant::now();
     let mut last_checkpoint = Instant::now();
-    let model_now = |st: &RunState| {
-        st.time_offset
-            + match &st.phase {
-                Phase::Dry(w) => w.time(),
-                Phase::Wet(c) => c.time(),
-                Phase::Moving => 0.0,
-            }
-    };
 
     while st.stage < STAGES.len() {
         let name = STAGES[st.stage];
