@@ -99,6 +99,7 @@ fn tiny_levee_runs_and_writes_outputs() {
     let mut events = Vec::new();
     let mut clouds = 0;
     let mut poses = 0;
+    let mut grids = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         match m.channel.topic.as_str() {
@@ -122,6 +123,16 @@ fn tiny_levee_runs_and_writes_outputs() {
                 continue;
             }
             "/structure" => continue,
+            "/fluid" => {
+                use foxglove::Decode;
+                let g = foxglove::messages::Grid::decode(&m.data[..]).unwrap();
+                // the 6 × 3 section of the 6 × 1 × 3 grid, four float32 fields per cell
+                assert_eq!(g.column_count, 6);
+                assert_eq!(g.cell_stride, 16);
+                assert_eq!(g.data.len(), 6 * 3 * 16);
+                grids += 1;
+                continue;
+            }
             _ => {}
         }
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
@@ -139,6 +150,8 @@ fn tiny_levee_runs_and_writes_outputs() {
     // a particle frame at every stage end and at the frame interval; a pose per probe sample
     assert!(clouds >= 5, "{clouds} particle frames");
     assert_eq!(poses, count);
+    // a fluid section at the wet stages' ends and at the frame interval
+    assert!(grids >= 2, "{grids} fluid sections");
     // one event per stage end, in order
     let ends: Vec<&str> = events
         .iter()

@@ -281,6 +281,8 @@ struct Sinks {
     particles: u16,
     pose: u16,
     scene: u16,
+    /// foxglove.Grid: a vertical section of the fluid fields.
+    grid: u16,
     seq: u32,
     samples: u64,
     dir: std::path::PathBuf,
@@ -349,6 +351,7 @@ impl Sinks {
             foxglove::messages::SceneUpdate::get_schema(),
             "/structure",
         )?;
+        let grid = proto(&mut mcap, foxglove::messages::Grid::get_schema(), "/fluid")?;
         // metadata: the scenario as submitted, the scaling table, the build
         let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
         mcap.write_metadata(&mcap::records::Metadata {
@@ -406,6 +409,7 @@ impl Sinks {
             particles,
             pose,
             scene,
+            grid,
             seq: 0,
             samples: 0,
             dir: dir.to_path_buf(),
@@ -513,6 +517,85 @@ impl Sinks {
                 field("z", 2),
                 field("radius", 3),
                 field("speed", 4),
+            ],
+            data: data.into(),
+        };
+        let mut buf = Vec::new();
+        msg.encode(&mut buf)?;
+        Ok(buf)
+    }
+
+    /// A vertical section (x–z) of the fluid through the middle of the width, as a
+    /// foxglove.Grid in the `world` frame: pore pressure (kPa), hydraulic head (m above the
+    /// floor), porosity and superficial velocity magnitude (m/s), float32 per cell, prototype
+    /// lengths. Cells under the structure hold NaN.
+    fn encode_fluid(t_s: f64, cw: &CoupledWorld, n: f64) -> Result<Vec<u8>> {
+        use foxglove::Encode;
+        use foxglove::messages::packed_element_field::NumericType;
+        use foxglove::messages::{
+            Grid, PackedElementField, Pose, Quaternion, Vector2, Vector3 as V,
+        };
+        let f = &cw.fluid;
+        let g = *f.grid();
+        let rho_g = f.params().density * f.gravity();
+        let j = g.dims[1] / 2;
+        let u = f.cell_velocity();
+        let mut data = Vec::with_capacity(g.dims[0] * g.dims[2] * 16);
+        for k in 0..g.dims[2] {
+            for i in 0..g.dims[0] {
+                let c = g.index([i, j, k]);
+                let z = g.centre([i, j, k])[2];
+                let vals = if f.active()[c] {
+                    let q: f64 = (0..3).map(|a| (u[c][a] * f.porosity[c]).powi(2)).sum();
+                    [
+                        (f.pressure[c] - rho_g * z) / 1000.0,
+                        f.pressure[c] / rho_g * n,
+                        f.porosity[c],
+                        q.sqrt(),
+                    ]
+                } else {
+                    [f64::NAN; 4]
+                };
+                for v in vals {
+                    data.extend_from_slice(&(v as f32).to_le_bytes());
+                }
+            }
+        }
+        let field = |name: &str, i: u32| PackedElementField {
+            name: name.into(),
+            offset: 4 * i,
+            r#type: NumericType::Float32 as i32,
+        };
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let msg = Grid {
+            timestamp: Some(timestamp(t_s)),
+            frame_id: "world".into(),
+            // the grid's x–y plane turned onto the world's x–z plane (+90° about x)
+            pose: Some(Pose {
+                position: Some(V {
+                    x: g.lo[0] * n,
+                    y: (g.lo[1] + (j as f64 + 0.5) * g.cell[1]) * n,
+                    z: g.lo[2] * n,
+                }),
+                orientation: Some(Quaternion {
+                    x: h,
+                    y: 0.0,
+                    z: 0.0,
+                    w: h,
+                }),
+            }),
+            column_count: g.dims[0] as u32,
+            cell_size: Some(Vector2 {
+                x: g.cell[0] * n,
+                y: g.cell[2] * n,
+            }),
+            row_stride: (g.dims[0] * 16) as u32,
+            cell_stride: 16,
+            fields: vec![
+                field("pore_pressure_kpa", 0),
+                field("head_m", 1),
+                field("porosity", 2),
+                field("velocity_m_s", 3),
             ],
             data: data.into(),
         };
@@ -658,7 +741,7 @@ fn earlier_frames(ck: &Path, cutoff: u64) -> Vec<(String, u64, Vec<u8>)> {
         .filter(|m| {
             matches!(
                 m.channel.topic.as_str(),
-                "/particles" | "/tf" | "/structure" | "/log"
+                "/particles" | "/tf" | "/structure" | "/log" | "/fluid"
             ) && m.log_time <= cutoff
         })
         .map(|m| (m.channel.topic.clone(), m.log_time, m.data.into_owned()))
@@ -676,6 +759,7 @@ enum Msg {
     Particles(u64, Vec<u8>),
     Pose(u64, Vec<u8>),
     Scene(u64, Vec<u8>),
+    Fluid(u64, Vec<u8>),
     /// A log line copied from an earlier trajectory.
     LogRaw(u64, Vec<u8>),
     Flush,
@@ -712,6 +796,7 @@ impl SinkHandle {
                         Msg::Pose(t, d) => sinks.message(sinks.pose, t, &d),
                         Msg::Scene(t, d) => sinks.message(sinks.scene, t, &d),
                         Msg::LogRaw(t, d) => sinks.message(sinks.log, t, &d),
+                        Msg::Fluid(t, d) => sinks.message(sinks.grid, t, &d),
                         Msg::Flush => sinks.flush(),
                     };
                     if let Err(e) = r {
@@ -774,6 +859,13 @@ impl SinkHandle {
             }
         }
         Ok(())
+    }
+
+    fn fluid(&mut self, t_s: f64, cw: &CoupledWorld, n: f64) -> Result<()> {
+        let t = Instant::now();
+        let d = Sinks::encode_fluid(t_s, cw, n)?;
+        self.busy += t.elapsed();
+        self.send(Msg::Fluid(log_time(t_s), d))
     }
 
     fn flush(&mut self) -> Result<()> {
@@ -957,6 +1049,7 @@ pub fn run(
                 "/particles" => sinks.send(Msg::Particles(t, data))?,
                 "/tf" => sinks.send(Msg::Pose(t, data))?,
                 "/log" => sinks.send(Msg::LogRaw(t, data))?,
+                "/fluid" => sinks.send(Msg::Fluid(t, data))?,
                 _ => {
                     sinks.scene_sent = true;
                     sinks.send(Msg::Scene(t, data))?;
@@ -1061,7 +1154,10 @@ pub fn run(
         // a particle frame at every stage end
         match &st.phase {
             Phase::Dry(w) => sinks.particles(t_end * s.scaling.n, w, s.scaling.n)?,
-            Phase::Wet(c) => sinks.particles(t_end * s.scaling.n, &c.dem, s.scaling.n)?,
+            Phase::Wet(c) => {
+                sinks.particles(t_end * s.scaling.n, &c.dem, s.scaling.n)?;
+                sinks.fluid(t_end * s.scaling.n, c, s.scaling.n)?;
+            }
             Phase::Moving => {}
         }
         for e in &st.summary.events[events_written..] {
@@ -1248,6 +1344,7 @@ fn wet_stage(
             if now >= st.next_frame - 1e-12 {
                 st.next_frame += s.scaling.time_to_model(sp.output.particles_interval_s);
                 sinks.particles(p.time_s, &cw.dem, s.scaling.n)?;
+                sinks.fluid(p.time_s, cw, s.scaling.n)?;
             }
             progress(&Progress {
                 stage: name,

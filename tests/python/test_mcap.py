@@ -40,6 +40,7 @@ def test_trajectory_reads_with_the_pypi_reader():
                 "/particles": "foxglove.PointCloud",
                 "/tf": "foxglove.FrameTransform",
                 "/structure": "foxglove.SceneUpdate",
+                "/fluid": "foxglove.Grid",
             }
             counts = {}
             clouds = 0
@@ -62,6 +63,19 @@ def test_trajectory_reads_with_the_pypi_reader():
             assert counts["/probes"] == len(rows)
             assert counts["/tf"] == len(rows)
             assert counts["/structure"] == 1
+            f.seek(0)
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            grids = 0
+            for schema, channel, message, grid in reader.iter_decoded_messages(topics=["/fluid"]):
+                assert [fl.name for fl in grid.fields] == [
+                    "pore_pressure_kpa",
+                    "head_m",
+                    "porosity",
+                    "velocity_m_s",
+                ]
+                assert grid.column_count == 6 and len(grid.data) == 6 * 3 * grid.cell_stride
+                grids += 1
+            assert grids >= 2
             assert clouds >= 5
             metadata = {m.name: m.metadata for m in reader.iter_metadata()}
             assert set(metadata) >= {"scenario", "scaling", "build"}
