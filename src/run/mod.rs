@@ -208,15 +208,16 @@ fn settle(
     while w.time() < t_end {
         w.run(steps)?;
         let clump_v = w.clumps.iter().map(|c| c.vel.norm()).fold(0.0, f64::max);
+        let speed = mean_speed(w);
         progress(&Progress {
             stage,
             model_time_s: offset + w.time(),
             upstream_level_m: None,
             rise_fraction: 0.0,
             stage_fraction: ((w.time() - t0) / t_max).min(1.0),
-            mean_speed_m_s: Some(mean_speed(w)),
+            mean_speed_m_s: Some(speed),
         });
-        if mean_speed(w) < v && clump_v < v {
+        if speed < v && clump_v < v {
             break;
         }
     }

@@ -498,6 +498,13 @@ impl Fluid {
         self.params.density * self.gravity * self.levels[level].max(z)
     }
 
+    /// The boundary pressure of the open (water-level) box face normal to `a` on the `up`per or
+    /// lower side of cell `c`.
+    fn dirichlet(&self, a: usize, up: bool, c: [usize; 3]) -> f64 {
+        let lv = self.level_at(a, up, c).expect("an open boundary face");
+        self.boundary_pressure(lv, face_z(&self.grid, c, a, up))
+    }
+
     /// Water level index of the boundary face normal to `a` at the `up`per or lower end,
     /// through cell `c`.
     fn level_at(&self, a: usize, up: bool, c: [usize; 3]) -> Option<usize> {
@@ -531,10 +538,7 @@ impl Fluid {
                             }
                         }
                         None => match self.level_at(a, up, c) {
-                            Some(lv) => {
-                                let z = face_z(g, c, a, up);
-                                (self.boundary_pressure(lv, z) - self.pressure[cl]) / (0.5 * h)
-                            }
+                            Some(_) => (self.dirichlet(a, up, c) - self.pressure[cl]) / (0.5 * h),
                             None => 0.0,
                         },
                     };
@@ -713,8 +717,7 @@ impl Fluid {
                                 self.rhs[u] += area * ra;
                             }
                             (None, Some(c)) => {
-                                let lv = self.level_at(a, false, c).expect("open boundary face");
-                                let pb = self.boundary_pressure(lv, face_z(&g, c, a, false));
+                                let pb = self.dirichlet(a, false, c);
                                 let cl = g.index(c);
                                 let kf = area * ia / (0.5 * h);
                                 self.matrix.diag[cl] += kf;
@@ -722,8 +725,7 @@ impl Fluid {
                                 any_dirichlet = true;
                             }
                             (Some(c), None) => {
-                                let lv = self.level_at(a, true, c).expect("open boundary face");
-                                let pb = self.boundary_pressure(lv, face_z(&g, c, a, true));
+                                let pb = self.dirichlet(a, true, c);
                                 let cl = g.index(c);
                                 let kf = area * ia / (0.5 * h);
                                 self.matrix.diag[cl] += kf;
@@ -799,15 +801,13 @@ impl Fluid {
                                     / h
                             }
                             (None, Some(c)) => {
-                                let lv = self.level_at(a, false, c).expect("open boundary face");
-                                let pb = self.boundary_pressure(lv, face_z(&g, c, a, false));
+                                let pb = self.dirichlet(a, false, c);
                                 let q = ra - ia * (self.pressure[g.index(c)] - pb) / (0.5 * h);
                                 outflow -= area * q;
                                 q
                             }
                             (Some(c), None) => {
-                                let lv = self.level_at(a, true, c).expect("open boundary face");
-                                let pb = self.boundary_pressure(lv, face_z(&g, c, a, true));
+                                let pb = self.dirichlet(a, true, c);
                                 let q = ra - ia * (pb - self.pressure[g.index(c)]) / (0.5 * h);
                                 outflow += area * q;
                                 q
