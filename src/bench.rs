@@ -20,7 +20,7 @@ use crate::physics::coupling::CoupledWorld;
 use crate::physics::dem::contact::{ContactProps, Damping};
 use crate::physics::dem::particles::MaterialId;
 use crate::physics::dem::walls::Wall;
-use crate::physics::fluid::{Face, Fluid, FluidGrid, FluidParams, Patch};
+use crate::physics::fluid::{Fluid, FluidGrid, FluidParams, Patch};
 use crate::physics::params::{ContactTable, DemParams, Domain};
 use crate::physics::world::{SphereSpec, World, WorldBuilder};
 
@@ -225,18 +225,8 @@ pub fn settle_world(init: &SettleInit, g: f64, dt: f64, skin: f64) -> Result<Wor
 /// The top face held at level 0 left of `x` and at level 1 right of it.
 fn two_levels(x: f64) -> Vec<Patch> {
     vec![
-        Patch {
-            face: Face::ZMax,
-            lo: [f64::NEG_INFINITY; 2],
-            hi: [x, f64::INFINITY],
-            level: 0,
-        },
-        Patch {
-            face: Face::ZMax,
-            lo: [x, f64::NEG_INFINITY],
-            hi: [f64::INFINITY; 2],
-            level: 1,
-        },
+        Patch::top_x(f64::NEG_INFINITY, x, 0),
+        Patch::top_x(x, f64::INFINITY, 1),
     ]
 }
 

@@ -385,18 +385,8 @@ fn seepage_uplift() -> anyhow::Result<Case> {
     let hi = [nx as f64 * h, h, nz as f64 * h];
     let (x1, x2) = (b0 as f64 * h, b1 as f64 * h);
     let patches = vec![
-        Patch {
-            face: Face::ZMax,
-            lo: [f64::NEG_INFINITY; 2],
-            hi: [x1, f64::INFINITY],
-            level: 0,
-        },
-        Patch {
-            face: Face::ZMax,
-            lo: [x2, f64::NEG_INFINITY],
-            hi: [f64::INFINITY; 2],
-            level: 1,
-        },
+        Patch::top_x(f64::NEG_INFINITY, x1, 0),
+        Patch::top_x(x2, f64::INFINITY, 1),
     ];
     let fluid = FluidParams {
         viscosity: 0.1,

@@ -236,6 +236,17 @@ pub struct Patch {
 }
 
 impl Patch {
+    /// The top face over `x_lo ≤ x ≤ x_hi` (m), across the whole width, at water level
+    /// `level` (a reach of a river bank either side of a structure).
+    pub fn top_x(x_lo: f64, x_hi: f64, level: usize) -> Self {
+        Patch {
+            face: Face::ZMax,
+            lo: [x_lo, f64::NEG_INFINITY],
+            hi: [x_hi, f64::INFINITY],
+            level,
+        }
+    }
+
     /// The whole of `face` at water level `level`.
     pub fn whole(face: Face, level: usize) -> Self {
         Patch {
