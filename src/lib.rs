@@ -13,3 +13,4 @@ pub mod bench;
 pub mod physics;
 pub mod run;
 pub mod scenario;
+pub mod service;

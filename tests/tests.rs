@@ -9,3 +9,4 @@ mod fluid;
 mod layers;
 mod run;
 mod scenario;
+mod service;

@@ -2,6 +2,7 @@
 
 mod bench;
 mod run;
+mod serve;
 
 use std::process::ExitCode;
 
@@ -18,6 +19,12 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Runs the service: the OGC API - Processes over HTTP, live streams, the dashboard and
+    /// the workers.
+    Serve(serve::ServeArgs),
+    /// API keys for the service.
+    #[command(subcommand)]
+    Apikey(serve::ApiKeyCommand),
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -93,6 +100,8 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Bench(b) => bench::run(b),
+        Command::Serve(a) => serve::serve(a),
+        Command::Apikey(c) => serve::apikey(c),
         Command::Validate { scenario } => return run::validate(&scenario),
         Command::Run {
             scenario,
@@ -114,6 +123,7 @@ pub fn main() -> ExitCode {
                 checkpoint_interval_s,
                 submitted: std::fs::read(&scenario).ok(),
                 threads,
+                ..Default::default()
             };
             return run::run(&scenario, &out, threads, opts);
         }

@@ -7,26 +7,8 @@ use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use levee::run::Progress;
+use levee::scenario::presets::PRESETS;
 use levee::scenario::{Limits, Scenario};
-
-/// The presets: the paper's simulation, a small one for trying things, and verification set-ups.
-pub const PRESETS: [(&str, &str, &str); 3] = [
-    (
-        "el-shamy",
-        "the paper's simulation (Table 1: 22,303 grains, 100 g, 100 Pa/s, tailwater 1.0 m)",
-        include_str!("../../api/examples/el-shamy.json"),
-    ),
-    (
-        "quick-levee",
-        "the same story with about 1,600 coarser grains",
-        include_str!("../../api/examples/quick-levee.json"),
-    ),
-    (
-        "ergun-column",
-        "verification: upward flow through a frozen bed (Ergun)",
-        include_str!("../../api/examples/ergun-column.json"),
-    ),
-];
 
 /// `levee preset NAME` / `--list`.
 pub fn preset(name: Option<&str>, list: bool) -> ExitCode {

@@ -62,6 +62,67 @@ pub struct Progress<'a> {
     pub mean_speed_m_s: Option<f64>,
 }
 
+/// Steps between two looks at a stop request while settling.
+const STOP_CHECK_STEPS: u64 = 500;
+
+/// A request to stop a run early (a dismissed job, a server shutting down), shared with whoever
+/// may ask. The run looks at it every fluid step and every few hundred DEM steps; when it sees it
+/// the wet stages save `latest.ckpt`, the trajectory is closed with what it holds, and the run
+/// returns [`Stopped`].
+#[derive(Clone, Debug, Default)]
+pub struct Stop(Option<std::sync::Arc<std::sync::atomic::AtomicBool>>);
+
+impl Stop {
+    /// A stop that can be requested through `flag`.
+    pub fn new(flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Self {
+        Stop(Some(flag))
+    }
+
+    /// Whether a stop was requested.
+    pub fn requested(&self) -> bool {
+        self.0
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+/// The error a run returns when it stopped on request.
+#[derive(Debug, thiserror::Error)]
+#[error("the run was stopped on request at {model_time_s:.4} s of model time (stage {stage})")]
+pub struct Stopped {
+    /// The stage it was in.
+    pub stage: String,
+    /// Model time (s).
+    pub model_time_s: f64,
+}
+
+/// How a stage ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Flow {
+    Done,
+    Stopped,
+}
+
+/// What a live observer sees, as it happens.
+#[derive(Clone, Copy, Debug)]
+pub enum Live<'a> {
+    /// A probe sample.
+    Probe(&'a ProbeSample),
+    /// An event.
+    Event(&'a Event),
+}
+
+/// A live observer of a run's probes and events (a service's stream). It is called on the
+/// simulation thread and must not block.
+#[derive(Clone)]
+pub struct LiveTap(pub std::sync::Arc<dyn Fn(Live<'_>) + Send + Sync>);
+
+impl std::fmt::Debug for LiveTap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("LiveTap")
+    }
+}
+
 /// One probe sample, prototype units.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct ProbeSample {
@@ -193,6 +254,7 @@ fn mean_speed(w: &World) -> f64 {
 /// Runs a DEM world until settled (mean grain and clump speed below `v`) or `t_max` (model s)
 /// more time, checking every `check` model seconds.
 /// Reports progress after every check (`stage`, the model time offset of earlier worlds).
+#[allow(clippy::too_many_arguments)]
 fn settle(
     w: &mut World,
     v: f64,
@@ -201,12 +263,22 @@ fn settle(
     progress: &mut dyn FnMut(&Progress),
     stage: &str,
     offset: f64,
-) -> Result<()> {
+    stop: &Stop,
+) -> Result<Flow> {
     let steps = ((check / w.dt()).ceil() as u64).max(1);
     let t0 = w.time();
     let t_end = t0 + t_max;
     while w.time() < t_end {
-        w.run(steps)?;
+        // in pieces, so that a stop request is seen within a few hundred steps
+        let mut left = steps;
+        while left > 0 {
+            if stop.requested() {
+                return Ok(Flow::Stopped);
+            }
+            let k = left.min(STOP_CHECK_STEPS);
+            w.run(k)?;
+            left -= k;
+        }
         let clump_v = w.clumps.iter().map(|c| c.vel.norm()).fold(0.0, f64::max);
         let speed = mean_speed(w);
         progress(&Progress {
@@ -221,7 +293,7 @@ fn settle(
             break;
         }
     }
-    Ok(())
+    Ok(Flow::Done)
 }
 
 /// Rebuilds `w` with its grains where they are now and the scenario's structures placed on
@@ -775,10 +847,17 @@ struct SinkHandle {
     thread: Option<std::thread::JoinHandle<Result<()>>>,
     scene_sent: bool,
     busy: std::time::Duration,
+    live: Option<LiveTap>,
 }
 
 impl SinkHandle {
-    fn new(dir: &Path, s: &Scenario, submitted: &[u8], threads: usize) -> Result<Self> {
+    fn new(
+        dir: &Path,
+        s: &Scenario,
+        submitted: &[u8],
+        threads: usize,
+        live: Option<LiveTap>,
+    ) -> Result<Self> {
         let mut sinks = Sinks::new(dir, s, submitted, threads)?;
         let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(64);
         let thread = std::thread::Builder::new()
@@ -814,6 +893,7 @@ impl SinkHandle {
             thread: Some(thread),
             scene_sent: false,
             busy: std::time::Duration::ZERO,
+            live,
         })
     }
 
@@ -830,10 +910,16 @@ impl SinkHandle {
     }
 
     fn write(&mut self, p: &ProbeSample) -> Result<()> {
+        if let Some(l) = &self.live {
+            (l.0)(Live::Probe(p));
+        }
         self.send(Msg::Probe(Box::new(p.clone())))
     }
 
     fn event(&mut self, e: &Event) -> Result<()> {
+        if let Some(l) = &self.live {
+            (l.0)(Live::Event(e));
+        }
         self.send(Msg::Event(e.clone()))
     }
 
@@ -943,6 +1029,10 @@ pub struct RunOptions {
     pub submitted: Option<Vec<u8>>,
     /// Worker threads (recorded in the metadata).
     pub threads: usize,
+    /// A stop request to watch.
+    pub stop: Stop,
+    /// A live observer of the probes and events.
+    pub live: Option<LiveTap>,
 }
 
 /// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
@@ -1032,7 +1122,7 @@ pub fn run(
         Some(b) => b.clone(),
         None => serde_json::to_vec_pretty(&s.spec)?,
     };
-    let mut sinks = SinkHandle::new(dir, s, &submitted, opts.threads.max(1))?;
+    let mut sinks = SinkHandle::new(dir, s, &submitted, opts.threads.max(1), opts.live.clone())?;
     // on a resume the files are rewritten from the kept samples and events
     {
         let mut events = st.summary.events.iter().peekable();
@@ -1072,16 +1162,35 @@ pub fn run(
             stage_fraction: 0.0,
             mean_speed_m_s: None,
         });
+        let mut flow = Flow::Done;
         match (name, &mut st.phase) {
             ("settle_1g", Phase::Dry(w)) => {
                 if !sp.soil.frozen {
-                    settle(w, v_settle, settle_t, check, progress, name, st.time_offset)?;
+                    flow = settle(
+                        w,
+                        v_settle,
+                        settle_t,
+                        check,
+                        progress,
+                        name,
+                        st.time_offset,
+                        &opts.stop,
+                    )?;
                 }
             }
             ("settle_ng", Phase::Dry(w)) => {
                 w.set_gravity([0.0, 0.0, -n_g]);
                 if !sp.soil.frozen {
-                    settle(w, v_settle, settle_t, check, progress, name, st.time_offset)?;
+                    flow = settle(
+                        w,
+                        v_settle,
+                        settle_t,
+                        check,
+                        progress,
+                        name,
+                        st.time_offset,
+                        &opts.stop,
+                    )?;
                 }
             }
             ("place_structure", Phase::Dry(w)) => {
@@ -1090,7 +1199,7 @@ pub fn run(
                     st.steps_offset += w.steps();
                     let (mut nw, gr) = place_structures(s, w, &st.specs)?;
                     st.ground = gr;
-                    settle(
+                    flow = settle(
                         &mut nw,
                         v_settle,
                         settle_t,
@@ -1098,6 +1207,7 @@ pub fn run(
                         progress,
                         name,
                         st.time_offset,
+                        &opts.stop,
                     )?;
                     if let Some(c) = nw.clumps.first() {
                         st.pose0 = (c.pos, c.orientation);
@@ -1124,7 +1234,7 @@ pub fn run(
                     st.next_frame = st.next_probe;
                     st.phase = Phase::Wet(Box::new(cw));
                 }
-                let done = wet_stage(
+                flow = wet_stage(
                     s,
                     &mut st,
                     name,
@@ -1134,11 +1244,27 @@ pub fn run(
                     dir,
                     &mut last_checkpoint,
                 )?;
-                if !done {
-                    continue;
+                if flow == Flow::Stopped {
+                    // the wet stages resume exactly from here; a settling stage starts again
+                    // from the last stage end's checkpoint
+                    st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+                    checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
                 }
             }
             (other, _) => anyhow::bail!("stage {other} cannot follow the saved state"),
+        }
+        if flow == Flow::Stopped {
+            let t = model_now(&st);
+            sinks.log(
+                t * s.scaling.n,
+                &format!("stopped on request in stage {name}"),
+            )?;
+            sinks.finish()?;
+            return Err(Stopped {
+                stage: name.into(),
+                model_time_s: t,
+            }
+            .into());
         }
         let t_end = model_now(&st);
         st.summary.stages.push(StageTime {
@@ -1224,8 +1350,8 @@ pub fn run(
     Ok(summary)
 }
 
-/// Runs the seepage or rise stage of a wet run until its end (true) or until a wall-time
-/// checkpoint is due (false: the caller comes back).
+/// Runs the seepage or rise stage of a wet run until its end or a stop request, saving
+/// `latest.ckpt` at the wall-time interval.
 #[allow(clippy::too_many_arguments)]
 fn wet_stage(
     s: &Scenario,
@@ -1236,7 +1362,7 @@ fn wet_stage(
     opts: &RunOptions,
     dir: &Path,
     last_checkpoint: &mut Instant,
-) -> Result<bool> {
+) -> Result<Flow> {
     let sp = &s.spec;
     let l = |x: f64| s.scaling.length_to_model(x);
     let interval = s.scaling.time_to_model(sp.probes.interval_s);
@@ -1268,7 +1394,7 @@ fn wet_stage(
             st.rise_start = Some(now);
             st.summary.initial_critical_gradient_toe =
                 st.samples.last().map(|p| p.critical_gradient_toe);
-            return Ok(true);
+            return Ok(Flow::Done);
         }
         let t_rise_proto = st.rise_start.map_or(0.0, |t0| (now - t0) * s.scaling.n);
         let mut all_max = true;
@@ -1361,7 +1487,7 @@ fn wet_stage(
             });
             st.samples.push(p);
             if st.failed || (name == "rise" && all_max) {
-                return Ok(true);
+                return Ok(Flow::Done);
             }
             if opts.checkpoint_interval_s > 0.0
                 && last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_interval_s
@@ -1369,6 +1495,9 @@ fn wet_stage(
                 *last_checkpoint = Instant::now();
                 checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &*st)?;
             }
+        }
+        if opts.stop.requested() {
+            return Ok(Flow::Stopped);
         }
         let Phase::Wet(cw) = &mut st.phase else {
             unreachable!()

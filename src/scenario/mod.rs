@@ -14,6 +14,7 @@
 //! the pore fluid are the model's (grains are not scaled, DESIGN §2.4). [`scaling`] converts.
 
 pub mod build;
+pub mod presets;
 pub mod scaling;
 pub mod spec;
 

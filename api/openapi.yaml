@@ -1,0 +1,470 @@
+openapi: 3.0.3
+info:
+  title: levee
+  version: 0.1.0
+  description: |
+    Coupled DEM / pore-fluid simulation of flood-induced failure of levees and hydraulic
+    structures, as OGC API - Processes - Part 1: Core 1.0 (OGC 18-062r2) with the conformance
+    classes core, ogc-process-description, json, oas30, job-list and dismiss, plus levee's
+    extensions: a live stream per job, the trajectory (MCAP), the probe series, plots, health and
+    metrics. Writes need an API key (`Authorization: Bearer KEY`) when the server binds a
+    non-loopback address.
+  license:
+    name: see the repository
+servers:
+  - url: /
+tags:
+  - name: Capabilities
+  - name: Processes
+  - name: Jobs
+  - name: Extensions
+paths:
+  /:
+    get:
+      tags: [Capabilities]
+      summary: Landing page
+      operationId: getLandingPage
+      responses:
+        '200':
+          description: Links to the API definition, conformance, processes and jobs.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/landingPage' }
+  /conformance:
+    get:
+      tags: [Capabilities]
+      summary: Conformance classes
+      operationId: getConformanceClasses
+      responses:
+        '200':
+          description: The conformance classes this server implements.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/confClasses' }
+  /api:
+    get:
+      tags: [Capabilities]
+      summary: This API definition
+      operationId: getApiDefinition
+      responses:
+        '200':
+          description: The OpenAPI 3.0 document.
+          content:
+            application/vnd.oai.openapi+json;version=3.0:
+              schema: { type: object }
+  /processes:
+    get:
+      tags: [Processes]
+      summary: Processes
+      operationId: getProcesses
+      responses:
+        '200':
+          description: The processes (levee-failure, echo).
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/processList' }
+  /processes/{processID}:
+    get:
+      tags: [Processes]
+      summary: Process description
+      operationId: getProcessDescription
+      parameters:
+        - $ref: '#/components/parameters/processID'
+      responses:
+        '200':
+          description: The process with its inputs and outputs.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/process' }
+        '404': { $ref: '#/components/responses/NotFound' }
+  /processes/{processID}/execution:
+    post:
+      tags: [Processes]
+      summary: Execute a process
+      description: |
+        `levee-failure` runs asynchronously: 201 with the job's statusInfo and its Location.
+        `echo` answers at once (200 with its outputs) unless `Prefer: respond-async` is sent.
+      operationId: execute
+      parameters:
+        - $ref: '#/components/parameters/processID'
+        - $ref: '#/components/parameters/apiKey'
+        - name: Prefer
+          in: header
+          required: false
+          schema: { type: string }
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/execute' }
+      responses:
+        '200':
+          description: Outputs of a synchronous execution (echo).
+          content:
+            application/json:
+              schema: { type: object }
+        '201':
+          description: The job was created.
+          headers:
+            Location:
+              schema: { type: string }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/statusInfo' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '413': { $ref: '#/components/responses/TooLarge' }
+        '429': { $ref: '#/components/responses/TooMany' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+  /jobs:
+    get:
+      tags: [Jobs]
+      summary: Jobs, newest first
+      operationId: getJobs
+      parameters:
+        - name: status
+          in: query
+          required: false
+          description: Comma-separated statuses.
+          schema: { type: string }
+        - name: processID
+          in: query
+          required: false
+          schema: { type: string }
+        - name: type
+          in: query
+          required: false
+          schema: { type: string, enum: [process] }
+        - name: limit
+          in: query
+          required: false
+          schema: { type: integer, minimum: 1, maximum: 1000, default: 10 }
+        - name: offset
+          in: query
+          required: false
+          schema: { type: integer, minimum: 0, default: 0 }
+      responses:
+        '200':
+          description: A page of jobs with next/prev links.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/jobList' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+  /jobs/{jobID}:
+    get:
+      tags: [Jobs]
+      summary: A job's status
+      operationId: getStatus
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+      responses:
+        '200':
+          description: statusInfo
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/statusInfo' }
+        '404': { $ref: '#/components/responses/NotFound' }
+    delete:
+      tags: [Jobs]
+      summary: Dismiss a job
+      description: A queued job is dismissed at once, a running one stops within 2 seconds, a finished one's results are removed.
+      operationId: dismiss
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - $ref: '#/components/parameters/apiKey'
+      responses:
+        '200':
+          description: statusInfo with status dismissed
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/statusInfo' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+  /jobs/{jobID}/results:
+    get:
+      tags: [Jobs]
+      summary: A job's results
+      operationId: getResult
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+      responses:
+        '200':
+          description: The summary inline and links to the trajectory, probes and plots.
+          content:
+            application/json:
+              schema: { type: object }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '410': { $ref: '#/components/responses/Gone' }
+        '500': { $ref: '#/components/responses/JobFailed' }
+  /jobs/{jobID}/stream:
+    get:
+      tags: [Extensions]
+      summary: Live stream (WebSocket)
+      description: |
+        Upgrade to a WebSocket of JSON text messages with a `type`: `status` first, the frames
+        so far, then `probe`, `event`, `status` and `lagged` as they come; a final `status`
+        before close.
+      operationId: getStream
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - $ref: '#/components/parameters/apiKey'
+      responses:
+        '101':
+          description: Switching to the WebSocket protocol.
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
+  /jobs/{jobID}/trajectory.mcap:
+    get:
+      tags: [Extensions]
+      summary: The trajectory (MCAP), with Range requests
+      operationId: getTrajectory
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+      responses:
+        '200':
+          description: The MCAP file (the partial file while the job runs).
+          content:
+            application/x-mcap:
+              schema: { type: string, format: binary }
+        '206':
+          description: A range of it.
+          content:
+            application/x-mcap:
+              schema: { type: string, format: binary }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '416':
+          description: Range not satisfiable.
+  /jobs/{jobID}/probes:
+    get:
+      tags: [Extensions]
+      summary: The probe series
+      operationId: getProbes
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - name: f
+          in: query
+          required: false
+          schema: { type: string, enum: [json, csv] }
+      responses:
+        '200':
+          description: Columns of the probe series (prototype units).
+          content:
+            application/json:
+              schema: { type: object }
+            text/csv:
+              schema: { type: string }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
+  /jobs/{jobID}/plots/{file}:
+    get:
+      tags: [Extensions]
+      summary: A plot of a finished job
+      operationId: getPlot
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - name: file
+          in: path
+          required: true
+          schema: { type: string }
+      responses:
+        '200':
+          description: The figure.
+          content:
+            image/png:
+              schema: { type: string, format: binary }
+            image/svg+xml:
+              schema: { type: string }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
+  /healthz:
+    get:
+      tags: [Extensions]
+      summary: Liveness
+      operationId: getHealth
+      responses:
+        '200':
+          description: The process answers.
+          content:
+            application/json:
+              schema: { type: object }
+  /readyz:
+    get:
+      tags: [Extensions]
+      summary: Readiness (database reachable, workers alive)
+      operationId: getReady
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema: { type: object }
+        '503':
+          description: Not ready.
+          content:
+            application/json:
+              schema: { type: object }
+  /metrics:
+    get:
+      tags: [Extensions]
+      summary: Prometheus metrics
+      operationId: getMetrics
+      responses:
+        '200':
+          description: OpenMetrics text.
+          content:
+            application/openmetrics-text:
+              schema: { type: string }
+components:
+  parameters:
+    processID:
+      name: processID
+      in: path
+      required: true
+      schema: { type: string }
+    jobID:
+      name: jobID
+      in: path
+      required: true
+      schema: { type: string }
+    apiKey:
+      name: api_key
+      in: query
+      required: false
+      description: The API key, for clients that cannot set headers (browsers' WebSockets).
+      schema: { type: string }
+  responses:
+    BadRequest:
+      description: Invalid request; every problem is listed with its JSON pointer.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    Unauthorized:
+      description: An API key is needed or unknown.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    NotFound:
+      description: No such process, job or resource.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    Gone:
+      description: The job was dismissed.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    TooLarge:
+      description: The request body is over the limit.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    TooMany:
+      description: The API key has as many jobs as it may.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    Unavailable:
+      description: The server is shutting down.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+    JobFailed:
+      description: The job failed; the detail says why.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
+  schemas:
+    link:
+      type: object
+      required: [href]
+      properties:
+        href: { type: string }
+        rel: { type: string }
+        type: { type: string }
+        title: { type: string }
+    landingPage:
+      type: object
+      required: [links]
+      properties:
+        title: { type: string }
+        description: { type: string }
+        links: { type: array, items: { $ref: '#/components/schemas/link' } }
+    confClasses:
+      type: object
+      required: [conformsTo]
+      properties:
+        conformsTo: { type: array, items: { type: string } }
+    processSummary:
+      type: object
+      required: [id, version]
+      properties:
+        id: { type: string }
+        title: { type: string }
+        description: { type: string }
+        version: { type: string }
+        jobControlOptions: { type: array, items: { type: string, enum: [sync-execute, async-execute, dismiss] } }
+        outputTransmission: { type: array, items: { type: string, enum: [value, reference] } }
+        links: { type: array, items: { $ref: '#/components/schemas/link' } }
+    process:
+      allOf:
+        - $ref: '#/components/schemas/processSummary'
+        - type: object
+          properties:
+            inputs: { type: object, additionalProperties: { type: object } }
+            outputs: { type: object, additionalProperties: { type: object } }
+    processList:
+      type: object
+      required: [processes, links]
+      properties:
+        processes: { type: array, items: { $ref: '#/components/schemas/processSummary' } }
+        links: { type: array, items: { $ref: '#/components/schemas/link' } }
+    execute:
+      type: object
+      properties:
+        inputs:
+          type: object
+          description: 'For levee-failure, `scenario`: the scenario document, or {"value": document}.'
+          additionalProperties: true
+        outputs: { type: object }
+        response: { type: string, enum: [document, raw] }
+        subscriber: { type: object }
+    statusInfo:
+      type: object
+      required: [jobID, status, type]
+      properties:
+        processID: { type: string }
+        type: { type: string, enum: [process] }
+        jobID: { type: string }
+        status: { type: string, enum: [accepted, running, successful, failed, dismissed] }
+        message: { type: string }
+        progress: { type: integer, minimum: 0, maximum: 100 }
+        created: { type: string, format: date-time }
+        started: { type: string, format: date-time }
+        finished: { type: string, format: date-time }
+        updated: { type: string, format: date-time }
+        links: { type: array, items: { $ref: '#/components/schemas/link' } }
+    jobList:
+      type: object
+      required: [jobs, links]
+      properties:
+        jobs: { type: array, items: { $ref: '#/components/schemas/statusInfo' } }
+        numberMatched: { type: integer }
+        links: { type: array, items: { $ref: '#/components/schemas/link' } }
+    exception:
+      type: object
+      required: [type]
+      properties:
+        type: { type: string }
+        title: { type: string }
+        status: { type: integer }
+        detail: { type: string }
+        instance: { type: string }
+        problems:
+          type: array
+          items:
+            type: object
+            required: [pointer, reason]
+            properties:
+              pointer: { type: string }
+              reason: { type: string }

@@ -1,0 +1,300 @@
+//! The simulation service (DESIGN §3.2–3.5): OGC API – Processes – Part 1: Core over HTTP, live
+//! WebSocket streams, the job store and the worker pool.
+//!
+//! Simulations never run on tokio's threads: each claimed job gets its own OS thread with its
+//! own rayon pool ([`worker`]), and talks back through a stop flag, a progress slot read by the
+//! job's heartbeat, and its live feed ([`live`]).
+
+pub mod api;
+pub mod live;
+pub mod metrics;
+pub mod store;
+pub mod worker;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use sha2::{Digest, Sha256};
+use uuid::Uuid;
+
+use self::live::Hub;
+use self::store::{JobStore, SqlStore};
+
+/// How `levee serve` runs.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// Address to listen on.
+    pub bind: SocketAddr,
+    /// Data directory: the SQLite file and one folder per job.
+    pub data_dir: PathBuf,
+    /// Database URL; SQLite in the data directory when absent.
+    pub database: Option<String>,
+    /// Worker slots in this process (0: the API alone).
+    pub workers: usize,
+    /// rayon threads per simulation.
+    pub threads_per_job: usize,
+    /// Origins allowed by CORS (`*` for any; none when empty).
+    pub cors_origins: Vec<String>,
+    /// Largest request body (bytes).
+    pub body_limit_bytes: usize,
+    /// Worker lease; renewed every second by the job's heartbeat.
+    pub lease: Duration,
+    /// Whether writes need an API key: by default only when binding a non-loopback address.
+    pub require_api_keys: Option<bool>,
+    /// Attempts a job gets before the reaper fails it.
+    pub max_attempts: i64,
+}
+
+impl Config {
+    /// The defaults of `levee serve`.
+    pub fn new(bind: SocketAddr, data_dir: PathBuf) -> Self {
+        Config {
+            bind,
+            data_dir,
+            database: None,
+            workers: 1,
+            threads_per_job: 1,
+            cors_origins: Vec::new(),
+            body_limit_bytes: 8 << 20,
+            lease: Duration::from_secs(30),
+            require_api_keys: None,
+            max_attempts: 3,
+        }
+    }
+
+    /// The database URL: the given one or SQLite in the data directory.
+    pub fn database_url(&self) -> String {
+        match &self.database {
+            Some(u) => u.clone(),
+            None => format!("sqlite://{}", self.data_dir.join("levee.sqlite").display()),
+        }
+    }
+
+    /// Whether writes need a key.
+    pub fn keys_required(&self) -> bool {
+        self.require_api_keys
+            .unwrap_or(!self.bind.ip().is_loopback())
+    }
+}
+
+/// Why a running job was asked to stop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum StopReason {
+    /// Not asked.
+    None = 0,
+    /// A client dismissed it.
+    Dismissed = 1,
+    /// The server is shutting down (the job goes back to the queue).
+    Shutdown = 2,
+    /// The worker lost its lease (another worker owns the job now).
+    LostLease = 3,
+}
+
+/// A job running in this process.
+pub struct RunningJob {
+    /// The flag the simulation watches.
+    pub stop: Arc<AtomicBool>,
+    reason: AtomicU8,
+}
+
+impl RunningJob {
+    fn new() -> Self {
+        RunningJob {
+            stop: Arc::new(AtomicBool::new(false)),
+            reason: AtomicU8::new(StopReason::None as u8),
+        }
+    }
+
+    /// Asks the simulation to stop (the first reason given wins).
+    pub fn request_stop(&self, why: StopReason) {
+        let _ = self.reason.compare_exchange(
+            StopReason::None as u8,
+            why as u8,
+            Ordering::SeqCst,
+            Ordering::SeqCst,
+        );
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
+    /// Why it was asked to stop.
+    pub fn reason(&self) -> StopReason {
+        match self.reason.load(Ordering::SeqCst) {
+            1 => StopReason::Dismissed,
+            2 => StopReason::Shutdown,
+            3 => StopReason::LostLease,
+            _ => StopReason::None,
+        }
+    }
+}
+
+/// The state shared by the routes and the workers.
+pub struct Service {
+    /// The job store.
+    pub store: Arc<dyn JobStore>,
+    /// Live feeds.
+    pub hub: Hub,
+    /// Configuration.
+    pub cfg: Config,
+    /// Jobs running in this process.
+    pub running: Mutex<HashMap<Uuid, Arc<RunningJob>>>,
+    /// Set on shutdown: workers stop claiming and running jobs stop at a checkpoint.
+    pub shutting_down: AtomicBool,
+    /// Prometheus metrics.
+    pub metrics: metrics::Metrics,
+    /// Worker loops alive.
+    pub workers_alive: AtomicUsize,
+    /// This process's worker id prefix.
+    pub node: String,
+}
+
+impl Service {
+    /// Opens the store (creating the data directory) and makes the state.
+    pub async fn open(cfg: Config) -> Result<Arc<Service>> {
+        std::fs::create_dir_all(cfg.data_dir.join("jobs"))
+            .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
+        let store = SqlStore::open(&cfg.database_url()).await?;
+        let node = format!(
+            "{}-{}",
+            std::env::var("HOSTNAME").unwrap_or_else(|_| "levee".into()),
+            std::process::id()
+        );
+        Ok(Arc::new(Service {
+            store,
+            hub: Hub::default(),
+            cfg,
+            running: Mutex::new(HashMap::new()),
+            shutting_down: AtomicBool::new(false),
+            metrics: metrics::Metrics::new(),
+            workers_alive: AtomicUsize::new(0),
+            node,
+        }))
+    }
+
+    /// The folder of a job's outputs.
+    pub fn job_dir(&self, id: Uuid) -> PathBuf {
+        self.cfg.data_dir.join("jobs").join(id.to_string())
+    }
+
+    /// Asks every running job of this process to stop at a checkpoint.
+    pub fn stop_all(&self, why: StopReason) {
+        for j in self
+            .running
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+        {
+            j.request_stop(why);
+        }
+    }
+}
+
+/// The SHA-256 (hex) under which an API key is stored.
+pub fn key_hash(key: &str) -> String {
+    let d = Sha256::digest(key.as_bytes());
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A new random API key (`lv_` and 32 hex digits from two v4 UUIDs' random bits).
+pub fn new_key() -> String {
+    format!(
+        "lv_{}{}",
+        Uuid::new_v4().simple(),
+        &Uuid::new_v4().simple().to_string()[..8]
+    )
+}
+
+/// Runs the server until SIGTERM or Ctrl-C: binds, starts the workers, serves, and on the
+/// signal stops taking jobs, checkpoints the running ones (they go back to the queue and
+/// resume on the next start), closes the WebSockets with a reason, and returns.
+pub async fn serve(cfg: Config) -> Result<()> {
+    let svc = Service::open(cfg).await?;
+    let listener = tokio::net::TcpListener::bind(svc.cfg.bind)
+        .await
+        .with_context(|| format!("binding {}", svc.cfg.bind))?;
+    let addr = listener.local_addr()?;
+    eprintln!(
+        "levee {} serving on http://{addr}/ (dashboard: http://{addr}/dashboard); database {}, {} worker(s) × {} thread(s); data in {}",
+        env!("CARGO_PKG_VERSION"),
+        store::redact(&svc.cfg.database_url()),
+        svc.cfg.workers,
+        svc.cfg.threads_per_job,
+        svc.cfg.data_dir.display(),
+    );
+    run_until(svc, listener, shutdown_signal()).await
+}
+
+/// Serves on `listener` until `signal` completes, then shuts down as [`serve`] describes.
+pub async fn run_until(
+    svc: Arc<Service>,
+    listener: tokio::net::TcpListener,
+    signal: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let workers = worker::start(svc.clone());
+    let (closing_tx, closing_rx) = tokio::sync::watch::channel(false);
+    let app = api::router(svc.clone(), closing_rx);
+    let svc2 = svc.clone();
+    let graceful = async move {
+        signal.await;
+        eprintln!("levee: shutting down: no new jobs; running jobs checkpoint and requeue");
+        svc2.shutting_down.store(true, Ordering::SeqCst);
+        svc2.stop_all(StopReason::Shutdown);
+        let _ = closing_tx.send(true);
+    };
+    axum::serve(listener, app)
+        .with_graceful_shutdown(graceful)
+        .await?;
+    // the workers end when their jobs have checkpointed
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
+    for w in workers {
+        let _ = tokio::time::timeout_at(deadline, w).await;
+    }
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// `levee apikey create`: stores a new key's hash and returns the key (shown once).
+pub async fn create_api_key(
+    data_dir: &Path,
+    database: Option<String>,
+    name: &str,
+    max_concurrent_jobs: i64,
+) -> Result<String> {
+    let mut cfg = Config::new(
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        data_dir.to_path_buf(),
+    );
+    cfg.database = database;
+    std::fs::create_dir_all(data_dir)?;
+    let store = SqlStore::open(&cfg.database_url()).await?;
+    let key = new_key();
+    store
+        .add_api_key(name, &key_hash(&key), max_concurrent_jobs)
+        .await?;
+    Ok(key)
+}

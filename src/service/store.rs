@@ -1,0 +1,706 @@
+//! The job store (DESIGN §3.5): jobs, their leases and the API keys, in SQLite (the embedded
+//! default) or PostgreSQL.
+//!
+//! Claiming takes the oldest accepted job, sets it running under a lease that the worker renews
+//! with a heartbeat, and bumps its attempt number. Every later write by the worker names that
+//! attempt and only lands while the job is still running under it (fencing): a worker that lost
+//! its lease (it stalled, the reaper requeued the job, another worker took it) can no longer
+//! change the job. The reaper requeues running jobs whose lease expired, up to their maximum
+//! number of attempts, after which the job fails.
+//!
+//! Both dialects run the same statements through sqlx's `Any` driver (SQLite reads `$1`
+//! parameters too), with their own migrations (`migrations/sqlite`, `migrations/postgres`, the
+//! same versions). Where they differ: PostgreSQL claims with `FOR UPDATE SKIP LOCKED` (SQLite
+//! has one writer at a time, so its claim statement is atomic as it is) and wakes workers on
+//! every node with `NOTIFY levee_jobs`; SQLite wakes the workers of its own process. Both also
+//! poll, so a lost wake-up costs at most the poll interval.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use async_trait::async_trait;
+use serde::Serialize;
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::{AnyPool, Row};
+use tokio::sync::Notify;
+use uuid::Uuid;
+
+/// A job's status (OGC API – Processes `statusCode`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    /// Queued.
+    Accepted,
+    /// Claimed by a worker.
+    Running,
+    /// Finished with results.
+    Successful,
+    /// Finished with an error.
+    Failed,
+    /// Dismissed by a client.
+    Dismissed,
+}
+
+impl Status {
+    /// All statuses.
+    pub const ALL: [Status; 5] = [
+        Status::Accepted,
+        Status::Running,
+        Status::Successful,
+        Status::Failed,
+        Status::Dismissed,
+    ];
+
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Accepted => "accepted",
+            Status::Running => "running",
+            Status::Successful => "successful",
+            Status::Failed => "failed",
+            Status::Dismissed => "dismissed",
+        }
+    }
+
+    /// Parses a wire name.
+    pub fn parse(s: &str) -> Option<Status> {
+        Status::ALL.into_iter().find(|x| x.as_str() == s)
+    }
+
+    /// Whether the job is over.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            Status::Successful | Status::Failed | Status::Dismissed
+        )
+    }
+}
+
+/// A job as stored.
+#[derive(Clone, Debug)]
+pub struct Job {
+    /// Job id.
+    pub id: Uuid,
+    /// Process id (`levee-failure`, `echo`).
+    pub process_id: String,
+    /// Status.
+    pub status: Status,
+    /// Progress, 0–100.
+    pub progress: i64,
+    /// Human-readable state (stage, upstream level).
+    pub message: String,
+    /// The execute request's inputs (JSON).
+    pub inputs: String,
+    /// The API key that submitted it.
+    pub api_key_id: Option<String>,
+    /// Times, milliseconds since the Unix epoch.
+    pub created_ms: i64,
+    /// Set when first claimed.
+    pub started_ms: Option<i64>,
+    /// Set when it ended.
+    pub finished_ms: Option<i64>,
+    /// Last change.
+    pub updated_ms: i64,
+    /// Attempt number (0 before the first claim): the fencing token.
+    pub attempt: i64,
+    /// Attempts allowed before the reaper fails the job.
+    pub max_attempts: i64,
+    /// The worker holding the lease.
+    pub worker: Option<String>,
+    /// When the lease expires.
+    pub lease_until_ms: Option<i64>,
+    /// A client asked to dismiss it while it ran.
+    pub dismiss_requested: bool,
+    /// The results document (JSON) of a successful job.
+    pub results: Option<String>,
+    /// Why it failed.
+    pub error: Option<String>,
+}
+
+/// A job to create.
+#[derive(Clone, Debug)]
+pub struct NewJob {
+    /// Process id.
+    pub process_id: String,
+    /// The inputs (JSON).
+    pub inputs: String,
+    /// Submitting key.
+    pub api_key_id: Option<String>,
+    /// Attempts allowed.
+    pub max_attempts: i64,
+    /// For a process that ran at once (synchronous `echo` submitted asynchronously): the job
+    /// is stored already successful with these results.
+    pub done_results: Option<String>,
+}
+
+/// Which jobs to list.
+#[derive(Clone, Debug, Default)]
+pub struct JobFilter {
+    /// Only these statuses (all when empty).
+    pub statuses: Vec<Status>,
+    /// Only this process.
+    pub process_id: Option<String>,
+    /// Page size.
+    pub limit: i64,
+    /// Jobs to skip (newest first).
+    pub offset: i64,
+}
+
+/// What a heartbeat learns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Heartbeat {
+    /// The worker still holds the job under its attempt.
+    pub owned: bool,
+    /// A client asked to dismiss the job.
+    pub dismiss_requested: bool,
+}
+
+/// How a worker's attempt ended.
+#[derive(Clone, Debug)]
+pub enum Outcome {
+    /// Results document (JSON).
+    Successful(String),
+    /// Error message.
+    Failed(String),
+    /// Back to the queue (the worker is shutting down; the job resumes from its checkpoint).
+    Requeue,
+    /// The dismissal it was asked for is done.
+    Dismissed,
+}
+
+/// An API key as stored (the key itself is never stored, only its SHA-256).
+#[derive(Clone, Debug)]
+pub struct ApiKey {
+    /// Key id.
+    pub id: String,
+    /// Who it is for.
+    pub name: String,
+    /// Accepted and running jobs allowed at once.
+    pub max_concurrent_jobs: i64,
+}
+
+/// The job store.
+#[async_trait]
+pub trait JobStore: Send + Sync {
+    /// The dialect's name (`sqlite`, `postgres`).
+    fn dialect(&self) -> &'static str;
+    /// Whether the database answers.
+    async fn ping(&self) -> Result<()>;
+    /// Queues a job.
+    async fn create(&self, new: NewJob) -> Result<Job>;
+    /// One job.
+    async fn get(&self, id: Uuid) -> Result<Option<Job>>;
+    /// A page of jobs, newest first, and the number matching.
+    async fn list(&self, filter: &JobFilter) -> Result<(Vec<Job>, i64)>;
+    /// Claims the oldest accepted job for `worker` with a lease of `lease`.
+    async fn claim(&self, worker: &str, lease: Duration) -> Result<Option<Job>>;
+    /// Renews the lease and records progress, fenced by `attempt`.
+    async fn heartbeat(
+        &self,
+        id: Uuid,
+        attempt: i64,
+        lease: Duration,
+        progress: i64,
+        message: &str,
+    ) -> Result<Heartbeat>;
+    /// Ends an attempt, fenced by `attempt`; false when the worker no longer owned the job.
+    async fn finish(&self, id: Uuid, attempt: i64, outcome: Outcome) -> Result<bool>;
+    /// Dismisses a job: a queued or finished one at once, a running one is marked and its
+    /// worker stops it. None when there is no such job.
+    async fn dismiss(&self, id: Uuid) -> Result<Option<Job>>;
+    /// Requeues (or, past their attempts, fails) running jobs whose lease expired.
+    async fn reap(&self) -> Result<u64>;
+    /// Jobs per status.
+    async fn counts(&self) -> Result<Vec<(Status, i64)>>;
+    /// Waits until a job may be waiting, or `timeout`.
+    async fn wait_for_work(&self, timeout: Duration);
+    /// Stores a new API key's hash.
+    async fn add_api_key(&self, name: &str, hash: &str, max_concurrent_jobs: i64)
+    -> Result<ApiKey>;
+    /// The key with this hash.
+    async fn api_key(&self, hash: &str) -> Result<Option<ApiKey>>;
+    /// Accepted and running jobs of a key.
+    async fn active_jobs(&self, api_key_id: &str) -> Result<i64>;
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// SQL dialect of a store.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dialect {
+    /// SQLite, one file, WAL.
+    Sqlite,
+    /// PostgreSQL.
+    Postgres,
+}
+
+/// The store on SQLite or PostgreSQL.
+pub struct SqlStore {
+    pool: AnyPool,
+    dialect: Dialect,
+    wake: Arc<Notify>,
+    url: String,
+}
+
+const JOB_COLUMNS: &str = "id, process_id, status, progress, message, inputs, api_key_id, \
+     created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, \
+     lease_until_ms, dismiss_requested, results, error";
+
+/// The PostgreSQL notification channel that wakes workers.
+const CHANNEL: &str = "levee_jobs";
+
+impl SqlStore {
+    /// Opens (creating a SQLite file if needed) and migrates the database at `url`
+    /// (`sqlite://PATH` or `postgres://…`).
+    pub async fn open(url: &str) -> Result<Arc<SqlStore>> {
+        sqlx::any::install_default_drivers();
+        let dialect = if url.starts_with("sqlite:") {
+            Dialect::Sqlite
+        } else if url.starts_with("postgres:") || url.starts_with("postgresql:") {
+            Dialect::Postgres
+        } else {
+            anyhow::bail!("unsupported database URL {url:?}: use sqlite://PATH or postgres://…");
+        };
+        let connect_url = match dialect {
+            Dialect::Sqlite if !url.contains('?') => format!("{url}?mode=rwc"),
+            _ => url.to_string(),
+        };
+        let opts = AnyPoolOptions::new()
+            .max_connections(match dialect {
+                Dialect::Sqlite => 4,
+                Dialect::Postgres => 8,
+            })
+            .acquire_timeout(Duration::from_secs(10));
+        let opts = if dialect == Dialect::Sqlite {
+            opts.after_connect(|conn, _| {
+                Box::pin(async move {
+                    sqlx::raw_sql("PRAGMA journal_mode = WAL; PRAGMA busy_timeout = 10000; PRAGMA synchronous = NORMAL;")
+                        .execute(conn)
+                        .await?;
+                    Ok(())
+                })
+            })
+        } else {
+            opts
+        };
+        let pool = opts
+            .connect(&connect_url)
+            .await
+            .with_context(|| format!("connecting to {}", redact(url)))?;
+        match dialect {
+            Dialect::Sqlite => sqlx::migrate!("migrations/sqlite").run(&pool).await,
+            Dialect::Postgres => sqlx::migrate!("migrations/postgres").run(&pool).await,
+        }
+        .context("migrating the database")?;
+        let store = Arc::new(SqlStore {
+            pool,
+            dialect,
+            wake: Arc::new(Notify::new()),
+            url: url.to_string(),
+        });
+        if dialect == Dialect::Postgres {
+            store.listen();
+        }
+        Ok(store)
+    }
+
+    /// Forwards `NOTIFY levee_jobs` from other nodes to this process's workers, reconnecting
+    /// when the connection drops.
+    fn listen(&self) {
+        let wake = self.wake.clone();
+        let url = self.url.clone();
+        tokio::spawn(async move {
+            loop {
+                match sqlx::postgres::PgListener::connect(&url).await {
+                    Ok(mut l) => {
+                        if l.listen(CHANNEL).await.is_ok() {
+                            while l.recv().await.is_ok() {
+                                wake.notify_waiters();
+                            }
+                        }
+                    }
+                    Err(e) => warn(&format!("job notifications: {e}")),
+                }
+                tokio::time::sleep(Duration::from_secs(2)).await;
+            }
+        });
+    }
+
+    async fn announce(&self) {
+        self.wake.notify_waiters();
+        if self.dialect == Dialect::Postgres {
+            let _ = sqlx::query("SELECT pg_notify('levee_jobs', '')")
+                .execute(&self.pool)
+                .await;
+        }
+    }
+
+    async fn one(&self, sql: &'static str, id: Uuid) -> Result<Option<Job>> {
+        let row = sqlx::query(sql)
+            .bind(id.to_string())
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| job_of(&r)).transpose()
+    }
+}
+
+/// A URL without its password.
+pub fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(a), Some(b)) if b > a => {
+            let cred = &url[a + 3..b];
+            match cred.find(':') {
+                Some(c) => format!("{}{}:***{}", &url[..a + 3], &cred[..c], &url[b..]),
+                None => url.to_string(),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
+fn warn(msg: &str) {
+    eprintln!("levee: warning: {msg}");
+}
+
+fn job_of(r: &AnyRow) -> Result<Job> {
+    let id: String = r.try_get("id")?;
+    let status: String = r.try_get("status")?;
+    Ok(Job {
+        id: Uuid::parse_str(&id).context("a job id in the store")?,
+        process_id: r.try_get("process_id")?,
+        status: Status::parse(&status)
+            .with_context(|| format!("status {status:?} in the store"))?,
+        progress: r.try_get("progress")?,
+        message: r.try_get("message")?,
+        inputs: r.try_get("inputs")?,
+        api_key_id: r.try_get("api_key_id")?,
+        created_ms: r.try_get("created_ms")?,
+        started_ms: r.try_get("started_ms")?,
+        finished_ms: r.try_get("finished_ms")?,
+        updated_ms: r.try_get("updated_ms")?,
+        attempt: r.try_get("attempt")?,
+        max_attempts: r.try_get("max_attempts")?,
+        worker: r.try_get("worker")?,
+        lease_until_ms: r.try_get("lease_until_ms")?,
+        dismiss_requested: r.try_get::<i64, _>("dismiss_requested")? != 0,
+        results: r.try_get("results")?,
+        error: r.try_get("error")?,
+    })
+}
+
+macro_rules! sql_job {
+    ($head:literal) => {
+        concat!(
+            $head,
+            " RETURNING id, process_id, status, progress, message, inputs, api_key_id, \
+             created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, \
+             lease_until_ms, dismiss_requested, results, error"
+        )
+    };
+}
+
+#[async_trait]
+impl JobStore for SqlStore {
+    fn dialect(&self) -> &'static str {
+        match self.dialect {
+            Dialect::Sqlite => "sqlite",
+            Dialect::Postgres => "postgres",
+        }
+    }
+
+    async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    async fn create(&self, new: NewJob) -> Result<Job> {
+        let now = now_ms();
+        let id = Uuid::now_v7();
+        let done = new.done_results.is_some();
+        let row = sqlx::query(sql_job!(
+            "INSERT INTO jobs (id, process_id, status, progress, message, inputs, api_key_id, \
+             created_ms, started_ms, finished_ms, updated_ms, max_attempts, results) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9, $8, $10, $11)"
+        ))
+        .bind(id.to_string())
+        .bind(new.process_id)
+        .bind(if done { "successful" } else { "accepted" })
+        .bind(if done { 100i64 } else { 0 })
+        .bind(if done { "done" } else { "queued" })
+        .bind(new.inputs)
+        .bind(new.api_key_id)
+        .bind(now)
+        .bind(done.then_some(now))
+        .bind(new.max_attempts)
+        .bind(new.done_results)
+        .fetch_one(&self.pool)
+        .await?;
+        let job = job_of(&row)?;
+        if !done {
+            self.announce().await;
+        }
+        Ok(job)
+    }
+
+    async fn get(&self, id: Uuid) -> Result<Option<Job>> {
+        self.one(
+            "SELECT id, process_id, status, progress, message, inputs, api_key_id, created_ms, \
+             started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, lease_until_ms, \
+             dismiss_requested, results, error FROM jobs WHERE id = $1",
+            id,
+        )
+        .await
+    }
+
+    async fn list(&self, f: &JobFilter) -> Result<(Vec<Job>, i64)> {
+        // the status filter as a bit set keeps the statement static
+        let mask: i64 = if f.statuses.is_empty() {
+            31
+        } else {
+            f.statuses
+                .iter()
+                .map(|s| 1i64 << Status::ALL.iter().position(|x| x == s).unwrap_or(0))
+                .fold(0, |a, b| a | b)
+        };
+        let status_bit = "(CASE status WHEN 'accepted' THEN 1 WHEN 'running' THEN 2 \
+             WHEN 'successful' THEN 4 WHEN 'failed' THEN 8 ELSE 16 END)";
+        let filter = format!("(({status_bit} & $1) <> 0) AND ($2 = '' OR process_id = $2)");
+        let sql = format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE {filter} \
+             ORDER BY created_ms DESC, id DESC LIMIT $3 OFFSET $4"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(mask)
+            .bind(f.process_id.clone().unwrap_or_default())
+            .bind(f.limit)
+            .bind(f.offset)
+            .fetch_all(&self.pool)
+            .await?;
+        let count_sql = format!("SELECT COUNT(*) AS n FROM jobs WHERE {filter}");
+        let n: i64 = sqlx::query(sqlx::AssertSqlSafe(count_sql))
+            .bind(mask)
+            .bind(f.process_id.clone().unwrap_or_default())
+            .fetch_one(&self.pool)
+            .await?
+            .try_get("n")?;
+        let jobs = rows.iter().map(job_of).collect::<Result<Vec<_>>>()?;
+        Ok((jobs, n))
+    }
+
+    async fn claim(&self, worker: &str, lease: Duration) -> Result<Option<Job>> {
+        let now = now_ms();
+        let sql = match self.dialect {
+            Dialect::Sqlite => sql_job!(
+                "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker = $1, \
+                 lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
+                 message = 'starting' \
+                 WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
+                 ORDER BY created_ms, id LIMIT 1)"
+            ),
+            Dialect::Postgres => sql_job!(
+                "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker = $1, \
+                 lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
+                 message = 'starting' \
+                 WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
+                 ORDER BY created_ms, id LIMIT 1 FOR UPDATE SKIP LOCKED)"
+            ),
+        };
+        let row = sqlx::query(sql)
+            .bind(worker.to_string())
+            .bind(now + lease.as_millis() as i64)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| job_of(&r)).transpose()
+    }
+
+    async fn heartbeat(
+        &self,
+        id: Uuid,
+        attempt: i64,
+        lease: Duration,
+        progress: i64,
+        message: &str,
+    ) -> Result<Heartbeat> {
+        let now = now_ms();
+        let row = sqlx::query(
+            "UPDATE jobs SET lease_until_ms = $1, progress = $2, message = $3, updated_ms = $4 \
+             WHERE id = $5 AND attempt = $6 AND status = 'running' RETURNING dismiss_requested",
+        )
+        .bind(now + lease.as_millis() as i64)
+        .bind(progress)
+        .bind(message.to_string())
+        .bind(now)
+        .bind(id.to_string())
+        .bind(attempt)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(match row {
+            Some(r) => Heartbeat {
+                owned: true,
+                dismiss_requested: r.try_get::<i64, _>("dismiss_requested")? != 0,
+            },
+            None => Heartbeat {
+                owned: false,
+                dismiss_requested: false,
+            },
+        })
+    }
+
+    async fn finish(&self, id: Uuid, attempt: i64, outcome: Outcome) -> Result<bool> {
+        let now = now_ms();
+        let q = match &outcome {
+            Outcome::Successful(results) => sqlx::query(
+                "UPDATE jobs SET status = 'successful', progress = 100, message = 'done', \
+                 results = $1, finished_ms = $2, updated_ms = $2, worker = NULL, \
+                 lease_until_ms = NULL WHERE id = $3 AND attempt = $4 AND status = 'running'",
+            )
+            .bind(results.clone()),
+            Outcome::Failed(err) => sqlx::query(
+                "UPDATE jobs SET status = 'failed', message = 'failed', error = $1, \
+                 finished_ms = $2, updated_ms = $2, worker = NULL, lease_until_ms = NULL \
+                 WHERE id = $3 AND attempt = $4 AND status = 'running'",
+            )
+            .bind(err.clone()),
+            Outcome::Requeue => sqlx::query(
+                "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, \
+                 worker = NULL, lease_until_ms = NULL \
+                 WHERE id = $3 AND attempt = $4 AND status = 'running'",
+            )
+            .bind("requeued at a worker's shutdown; resumes from its checkpoint".to_string()),
+            Outcome::Dismissed => sqlx::query(
+                "UPDATE jobs SET message = $1, updated_ms = $2, worker = NULL, \
+                 lease_until_ms = NULL WHERE id = $3 AND attempt = $4 AND status = 'dismissed'",
+            )
+            .bind("dismissed; stopped".to_string()),
+        };
+        let r = q
+            .bind(now)
+            .bind(id.to_string())
+            .bind(attempt)
+            .execute(&self.pool)
+            .await?;
+        if matches!(outcome, Outcome::Requeue) {
+            self.announce().await;
+        }
+        Ok(r.rows_affected() == 1)
+    }
+
+    async fn dismiss(&self, id: Uuid) -> Result<Option<Job>> {
+        let now = now_ms();
+        let row = sqlx::query(sql_job!(
+            "UPDATE jobs SET dismiss_requested = CASE WHEN status = 'running' THEN 1 ELSE \
+             dismiss_requested END, status = 'dismissed', message = 'dismissed', \
+             finished_ms = COALESCE(finished_ms, $1), updated_ms = $1 WHERE id = $2"
+        ))
+        .bind(now)
+        .bind(id.to_string())
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| job_of(&r)).transpose()
+    }
+
+    async fn reap(&self) -> Result<u64> {
+        let now = now_ms();
+        let failed = sqlx::query(
+            "UPDATE jobs SET status = 'failed', message = 'failed', \
+             error = 'the job was given up after its last attempt''s worker stopped answering', \
+             finished_ms = $1, updated_ms = $1, worker = NULL, lease_until_ms = NULL \
+             WHERE status = 'running' AND lease_until_ms < $1 AND attempt >= max_attempts",
+        )
+        .bind(now)
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        let requeued = sqlx::query(
+            "UPDATE jobs SET status = 'accepted', \
+             message = 'requeued after its worker stopped answering', updated_ms = $1, \
+             worker = NULL, lease_until_ms = NULL \
+             WHERE status = 'running' AND lease_until_ms < $1",
+        )
+        .bind(now)
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        if requeued > 0 {
+            self.announce().await;
+        }
+        Ok(failed + requeued)
+    }
+
+    async fn counts(&self) -> Result<Vec<(Status, i64)>> {
+        let rows = sqlx::query("SELECT status, COUNT(*) AS n FROM jobs GROUP BY status")
+            .fetch_all(&self.pool)
+            .await?;
+        let mut out: Vec<(Status, i64)> = Status::ALL.iter().map(|s| (*s, 0)).collect();
+        for r in rows {
+            let s: String = r.try_get("status")?;
+            let n: i64 = r.try_get("n")?;
+            if let Some(e) = out.iter_mut().find(|e| e.0.as_str() == s) {
+                e.1 = n;
+            }
+        }
+        Ok(out)
+    }
+
+    async fn wait_for_work(&self, timeout: Duration) {
+        let _ = tokio::time::timeout(timeout, self.wake.notified()).await;
+    }
+
+    async fn add_api_key(
+        &self,
+        name: &str,
+        hash: &str,
+        max_concurrent_jobs: i64,
+    ) -> Result<ApiKey> {
+        let id = Uuid::now_v7().to_string();
+        sqlx::query(
+            "INSERT INTO api_keys (id, name, hash, max_concurrent_jobs, created_ms) \
+             VALUES ($1, $2, $3, $4, $5)",
+        )
+        .bind(id.clone())
+        .bind(name.to_string())
+        .bind(hash.to_string())
+        .bind(max_concurrent_jobs)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(ApiKey {
+            id,
+            name: name.to_string(),
+            max_concurrent_jobs,
+        })
+    }
+
+    async fn api_key(&self, hash: &str) -> Result<Option<ApiKey>> {
+        let row = sqlx::query("SELECT id, name, max_concurrent_jobs FROM api_keys WHERE hash = $1")
+            .bind(hash.to_string())
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| -> Result<ApiKey> {
+            Ok(ApiKey {
+                id: r.try_get("id")?,
+                name: r.try_get("name")?,
+                max_concurrent_jobs: r.try_get("max_concurrent_jobs")?,
+            })
+        })
+        .transpose()
+    }
+
+    async fn active_jobs(&self, api_key_id: &str) -> Result<i64> {
+        Ok(sqlx::query(
+            "SELECT COUNT(*) AS n FROM jobs WHERE api_key_id = $1 \
+             AND status IN ('accepted', 'running')",
+        )
+        .bind(api_key_id.to_string())
+        .fetch_one(&self.pool)
+        .await?
+        .try_get("n")?)
+    }
+}

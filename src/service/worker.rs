@@ -1,0 +1,322 @@
+//! The worker pool: loops that claim jobs from the store and run each simulation on its own OS
+//! thread with its own rayon pool, renewing the lease every second. The heartbeat also records
+//! progress and carries stop requests (a dismissal made on another node, a lost lease).
+//!
+//! A retried job (its worker died, or the server shut down) resumes from the job folder's
+//! `checkpoints/latest.ckpt` when there is one.
+
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use serde_json::json;
+use tokio::task::JoinHandle;
+
+use super::store::{Job, Outcome, Status};
+use super::{RunningJob, Service, StopReason};
+use crate::run::{self, Live, LiveTap, Progress, RunOptions, Stop, Stopped};
+use crate::scenario::{Limits, Scenario};
+
+/// How often a worker with nothing to do looks at the queue (besides wake-ups).
+const POLL: Duration = Duration::from_secs(2);
+/// How often a running job renews its lease.
+const HEARTBEAT: Duration = Duration::from_millis(500);
+
+/// Starts the configured number of worker loops.
+pub fn start(svc: Arc<Service>) -> Vec<JoinHandle<()>> {
+    (0..svc.cfg.workers)
+        .map(|k| {
+            let svc = svc.clone();
+            tokio::spawn(async move {
+                svc.workers_alive.fetch_add(1, Ordering::SeqCst);
+                worker_loop(&svc, k).await;
+                svc.workers_alive.fetch_sub(1, Ordering::SeqCst);
+            })
+        })
+        .collect()
+}
+
+async fn worker_loop(svc: &Arc<Service>, k: usize) {
+    let name = format!("{}/{k}", svc.node);
+    while !svc.shutting_down.load(Ordering::SeqCst) {
+        if let Err(e) = svc.store.reap().await {
+            eprintln!("levee: worker {name}: reaping expired leases: {e:#}");
+        }
+        match svc.store.claim(&name, svc.cfg.lease).await {
+            Ok(Some(job)) => {
+                let wait = (job.started_ms.unwrap_or(job.created_ms) - job.created_ms).max(0);
+                if job.attempt == 1 {
+                    svc.metrics.queue_wait.observe(wait as f64 / 1e3);
+                }
+                run_job(svc, job).await;
+            }
+            Ok(None) => svc.store.wait_for_work(POLL).await,
+            Err(e) => {
+                eprintln!("levee: worker {name}: claiming a job: {e:#}");
+                tokio::time::sleep(POLL).await;
+            }
+        }
+    }
+}
+
+/// The progress slot a simulation writes and the heartbeat reads: percent and message.
+type Slot = Arc<Mutex<(i64, String)>>;
+
+/// Percent done of a run from its progress report.
+fn percent(p: &Progress) -> i64 {
+    let (lo, hi, f) = match p.stage {
+        "settle_1g" => (0.0, 10.0, p.stage_fraction),
+        "settle_ng" => (10.0, 15.0, p.stage_fraction),
+        "place_structure" => (15.0, 20.0, p.stage_fraction),
+        "seepage" => (20.0, 25.0, 0.0),
+        _ => (25.0, 99.0, p.rise_fraction),
+    };
+    (lo + (hi - lo) * f.clamp(0.0, 1.0)).floor() as i64
+}
+
+fn message(p: &Progress) -> String {
+    match p.upstream_level_m {
+        Some(h) => format!(
+            "{}: upstream level {h:.2} m, model time {:.3} s",
+            p.stage, p.model_time_s
+        ),
+        None => format!("{}: model time {:.3} s", p.stage, p.model_time_s),
+    }
+}
+
+/// The statusInfo-like frame of the live stream.
+pub fn status_frame(job: &Job, status: Status, progress: i64, message: &str) -> String {
+    json!({
+        "type": "status",
+        "jobID": job.id.to_string(),
+        "processID": job.process_id,
+        "status": status.as_str(),
+        "progress": progress,
+        "message": message,
+    })
+    .to_string()
+}
+
+async fn run_job(svc: &Arc<Service>, job: Job) {
+    let started = Instant::now();
+    let id = job.id;
+    let rj = Arc::new(RunningJob::new());
+    svc.running
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .insert(id, rj.clone());
+    if svc.shutting_down.load(Ordering::SeqCst) {
+        rj.request_stop(StopReason::Shutdown);
+    }
+    let feed = svc.hub.open(id);
+    feed.publish(status_frame(
+        &job,
+        Status::Running,
+        job.progress,
+        "starting",
+    ));
+    let slot: Slot = Arc::new(Mutex::new((job.progress, "starting".into())));
+    let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary>>();
+    let dir = svc.job_dir(id);
+    let threads = svc.cfg.threads_per_job.max(1);
+    let inputs = job.inputs.clone();
+    let stop = Stop::new(rj.stop.clone());
+    let feed2 = feed.clone();
+    let tap = LiveTap(Arc::new(move |l: Live<'_>| {
+        let v = match l {
+            Live::Probe(p) => {
+                let mut v = serde_json::to_value(p).unwrap_or_default();
+                v["type"] = "probe".into();
+                v
+            }
+            Live::Event(e) => {
+                let mut v = serde_json::to_value(e).unwrap_or_default();
+                v["type"] = "event".into();
+                v
+            }
+        };
+        feed2.publish(v.to_string());
+    }));
+    let slot2 = slot.clone();
+    let spawned = std::thread::Builder::new()
+        .name(format!("levee-job-{}", &id.to_string()[..8]))
+        .spawn(move || {
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                simulate(&dir, &inputs, threads, stop, tap, &slot2)
+            }))
+            .unwrap_or_else(|p| {
+                let what = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "unknown".into());
+                Err(anyhow::anyhow!("the simulation panicked: {what}"))
+            });
+            let _ = tx.send(r);
+        });
+    let result = match spawned {
+        Err(e) => Err(anyhow::anyhow!(
+            "could not start the simulation thread: {e}"
+        )),
+        Ok(_) => {
+            let mut beat = tokio::time::interval(HEARTBEAT);
+            let mut last = (-1i64, String::new());
+            loop {
+                tokio::select! {
+                    r = &mut rx => break r.unwrap_or_else(|_| Err(anyhow::anyhow!("the simulation thread ended without a result"))),
+                    _ = beat.tick() => {
+                        let (p, m) = slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                        match svc.store.heartbeat(id, job.attempt, svc.cfg.lease, p, &m).await {
+                            Ok(hb) => {
+                                if !hb.owned {
+                                    rj.request_stop(if hb.dismiss_requested { StopReason::Dismissed } else { StopReason::LostLease });
+                                    // a dismissal shows as a lost lease (the job is no longer running)
+                                    if let Ok(Some(j)) = svc.store.get(id).await && j.status == Status::Dismissed {
+                                        rj.request_stop(StopReason::Dismissed);
+                                    }
+                                }
+                                if hb.dismiss_requested {
+                                    rj.request_stop(StopReason::Dismissed);
+                                }
+                            }
+                            Err(e) => eprintln!("levee: job {id}: heartbeat: {e:#}"),
+                        }
+                        if (p, &m) != (last.0, &last.1) {
+                            feed.publish(status_frame(&job, Status::Running, p, &m));
+                            last = (p, m);
+                        }
+                    }
+                }
+            }
+        }
+    };
+    svc.metrics
+        .run_time
+        .observe(started.elapsed().as_secs_f64());
+    let (outcome, status, msg) = match result {
+        Ok(summary) => {
+            let doc = results_document(&job, &summary, &svc.job_dir(id));
+            (
+                Outcome::Successful(doc),
+                Status::Successful,
+                "done".to_string(),
+            )
+        }
+        Err(e) if e.downcast_ref::<Stopped>().is_some() => match rj.reason() {
+            StopReason::Shutdown => (
+                Outcome::Requeue,
+                Status::Accepted,
+                "requeued at shutdown; resumes from its checkpoint".to_string(),
+            ),
+            StopReason::LostLease => (
+                Outcome::Requeue,
+                Status::Running,
+                "another worker owns the job now".to_string(),
+            ),
+            _ => (
+                Outcome::Dismissed,
+                Status::Dismissed,
+                "dismissed".to_string(),
+            ),
+        },
+        Err(e) => {
+            let m = format!("{e:#}");
+            (Outcome::Failed(m.clone()), Status::Failed, m)
+        }
+    };
+    let lost = rj.reason() == StopReason::LostLease;
+    if !lost {
+        match svc.store.finish(id, job.attempt, outcome).await {
+            Ok(true) => {}
+            Ok(false) => eprintln!(
+                "levee: job {id}: attempt {} no longer owned the job; its outcome was dropped",
+                job.attempt
+            ),
+            Err(e) => eprintln!("levee: job {id}: recording the outcome: {e:#}"),
+        }
+    }
+    svc.running
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .remove(&id);
+    let progress = if status == Status::Successful {
+        100
+    } else {
+        slot.lock().unwrap_or_else(|e| e.into_inner()).0
+    };
+    if status.is_final() {
+        feed.close(status_frame(&job, status, progress, &msg));
+        svc.hub.retire(id);
+    } else {
+        feed.publish(status_frame(&job, status, progress, &msg));
+    }
+}
+
+/// Runs a `levee-failure` job's scenario (blocking; on the job's own thread).
+fn simulate(
+    dir: &std::path::Path,
+    inputs: &str,
+    threads: usize,
+    stop: Stop,
+    live: LiveTap,
+    slot: &Slot,
+) -> Result<run::Summary> {
+    let doc: serde_json::Value = serde_json::from_str(inputs).context("the stored inputs")?;
+    let bytes = serde_json::to_vec_pretty(&doc["scenario"])?;
+    let s = Scenario::parse(&bytes, &Limits::default()).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|k| format!("levee-sim-{k}"))
+        .build()?;
+    let ckpt = dir.join("checkpoints").join("latest.ckpt");
+    let opts = RunOptions {
+        from: ckpt.exists().then_some(ckpt),
+        checkpoint_interval_s: 60.0,
+        submitted: Some(bytes),
+        threads,
+        stop,
+        live: Some(live),
+        ..RunOptions::default()
+    };
+    let mut on_progress = |p: &Progress| {
+        *slot.lock().unwrap_or_else(|e| e.into_inner()) = (percent(p), message(p));
+    };
+    let summary = pool.install(|| run::run(&s, dir, &opts, &mut on_progress))?;
+    // the figures are a convenience: a run without probes (a dry scenario) has none
+    if let Err(e) = run::plot::plot(dir) {
+        eprintln!("levee: {}: no plots: {e:#}", dir.display());
+    }
+    Ok(summary)
+}
+
+/// The results document of a successful `levee-failure` job: the summary inline and links
+/// (relative to the server; the results route makes them absolute).
+fn results_document(job: &Job, summary: &run::Summary, dir: &std::path::Path) -> String {
+    let base = format!("/jobs/{}", job.id);
+    let mut doc = json!({
+        "summary": summary,
+        "trajectory": { "href": format!("{base}/trajectory.mcap"), "type": "application/x-mcap", "title": "full trajectory (MCAP)" },
+        "probes": { "href": format!("{base}/probes"), "type": "application/json", "title": "probe series" },
+        "probes_csv": { "href": format!("{base}/probes?f=csv"), "type": "text/csv", "title": "probe series (CSV)" },
+    });
+    if let Ok(rd) = std::fs::read_dir(dir.join("plots")) {
+        let mut names: Vec<String> = rd
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".png") || n.ends_with(".svg"))
+            .collect();
+        names.sort();
+        for n in names {
+            let (stem, ext) = n.rsplit_once('.').unwrap_or((&n, ""));
+            let ty = if ext == "png" {
+                "image/png"
+            } else {
+                "image/svg+xml"
+            };
+            doc[format!("plot_{stem}_{ext}")] =
+                json!({ "href": format!("{base}/plots/{n}"), "type": ty, "title": stem });
+        }
+    }
+    doc.to_string()
+}

@@ -1,0 +1,558 @@
+//! The service (issue 6): the OGC API story on SQLite and on the real PostgreSQL, bad input,
+//! dismissal, the live stream, the OpenAPI document against the routes, and the migrations.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use futures_util::StreamExt;
+use levee::service::{Config, Service, run_until};
+use serde_json::{Value, json};
+
+struct Server {
+    base: String,
+    svc: Arc<Service>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl Server {
+    async fn start(dir: &Path, database: Option<String>, workers: usize) -> Server {
+        let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.to_path_buf());
+        cfg.database = database;
+        cfg.workers = workers;
+        cfg.body_limit_bytes = 1 << 20;
+        let svc = Service::open(cfg).await.unwrap();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let handle = tokio::spawn(run_until(svc.clone(), listener, async {
+            let _ = rx.await;
+        }));
+        Server {
+            base,
+            svc,
+            stop: Some(tx),
+            handle,
+        }
+    }
+
+    async fn shutdown(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(Duration::from_secs(10), self.handle)
+            .await
+            .expect("the server stops within 10 s")
+            .unwrap()
+            .unwrap();
+    }
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("levee-svc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tiny() -> Value {
+    let p = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+/// The tiny levee with a rise that would take hours: a job that runs until stopped.
+fn endless() -> Value {
+    let mut s = tiny();
+    s["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(0.5);
+    s
+}
+
+async fn get(c: &reqwest::Client, url: &str) -> (u16, Value) {
+    let r = c.get(url).send().await.unwrap();
+    let code = r.status().as_u16();
+    (code, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn submit(c: &reqwest::Client, base: &str, scenario: &Value) -> (u16, Value) {
+    let r = c
+        .post(format!("{base}/processes/levee-failure/execution"))
+        .json(&json!({ "inputs": { "scenario": scenario } }))
+        .send()
+        .await
+        .unwrap();
+    let code = r.status().as_u16();
+    (code, r.json().await.unwrap())
+}
+
+async fn wait_status(
+    c: &reqwest::Client,
+    base: &str,
+    id: &str,
+    want: &str,
+    limit: Duration,
+) -> Value {
+    let t = Instant::now();
+    loop {
+        let (_, j) = get(c, &format!("{base}/jobs/{id}")).await;
+        if j["status"] == want {
+            return j;
+        }
+        assert!(
+            t.elapsed() < limit,
+            "job {id} did not become {want} within {limit:?}: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// A fresh PostgreSQL database for one test, from `LEVEE_TEST_PG_URL` (None without it).
+async fn pg_database() -> Option<(String, String)> {
+    let url = std::env::var("LEVEE_TEST_PG_URL").ok()?;
+    use sqlx::Executor;
+    let pool = sqlx::postgres::PgPool::connect(&url).await.unwrap();
+    let name = format!("levee_t_{}", uuid::Uuid::now_v7().simple());
+    pool.execute(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .await
+        .unwrap();
+    let base = url.rsplit_once('/').unwrap().0;
+    Some((format!("{base}/{name}"), name))
+}
+
+async fn pg_drop(name: &str) {
+    let url = std::env::var("LEVEE_TEST_PG_URL").unwrap();
+    use sqlx::Executor;
+    let pool = sqlx::postgres::PgPool::connect(&url).await.unwrap();
+    let _ = pool
+        .execute(sqlx::AssertSqlSafe(format!(
+            "DROP DATABASE IF EXISTS {name} WITH (FORCE)"
+        )))
+        .await;
+}
+
+/// The whole OGC API story on one store: landing page, conformance, processes, a description
+/// with the scenario schema, execution (201 and Location), the live stream from submission to
+/// the final status (every probe sample as a frame, the same count as the probe CSV's rows),
+/// the results with the summary and working links (the trajectory with a Range request, the
+/// probes as JSON and CSV, a plot), a late subscriber who gets the same frames, the job list
+/// filtered and paged, echo, and the metrics counting it all.
+async fn story(database: Option<String>, tag: &str) {
+    let dir = scratch(tag);
+    let srv = Server::start(&dir, database, 1).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+
+    let (code, landing) = get(&c, &format!("{b}/")).await;
+    assert_eq!(code, 200);
+    let rels: Vec<&str> = landing["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["rel"].as_str().unwrap())
+        .collect();
+    for r in [
+        "service-desc",
+        "http://www.opengis.net/def/rel/ogc/1.0/conformance",
+        "http://www.opengis.net/def/rel/ogc/1.0/processes",
+        "http://www.opengis.net/def/rel/ogc/1.0/job-list",
+    ] {
+        assert!(rels.contains(&r), "landing page links {r}: {rels:?}");
+    }
+    let (_, conf) = get(&c, &format!("{b}/conformance")).await;
+    assert_eq!(conf["conformsTo"].as_array().unwrap().len(), 6);
+    let (_, procs) = get(&c, &format!("{b}/processes")).await;
+    let ids: Vec<&str> = procs["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, ["levee-failure", "echo"]);
+    let (_, desc) = get(&c, &format!("{b}/processes/levee-failure")).await;
+    assert_eq!(
+        desc["jobControlOptions"],
+        json!(["async-execute", "dismiss"])
+    );
+    assert!(desc["inputs"]["scenario"]["schema"]["properties"]["centrifuge"].is_object());
+    let (code, e) = get(&c, &format!("{b}/processes/nope")).await;
+    assert_eq!(code, 404);
+    assert!(e["type"].as_str().unwrap().ends_with("no-such-process"));
+
+    let r = c
+        .post(format!("{b}/processes/levee-failure/execution"))
+        .json(&json!({ "inputs": { "scenario": tiny() } }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let location = r.headers()["location"].to_str().unwrap().to_string();
+    let info: Value = r.json().await.unwrap();
+    let id = info["jobID"].as_str().unwrap().to_string();
+    assert_eq!(location, format!("{b}/jobs/{id}"));
+    assert!(["accepted", "running"].contains(&info["status"].as_str().unwrap()));
+    let (code, e) = get(&c, &format!("{b}/jobs/{id}/results")).await;
+    assert_eq!(code, 404, "{e}");
+    assert!(e["type"].as_str().unwrap().ends_with("result-not-ready"));
+
+    // the live stream, from just after submission to the end
+    let ws_url = format!("{}/jobs/{id}/stream", b.replace("http://", "ws://"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
+    let mut frames: Vec<Value> = Vec::new();
+    let t = Instant::now();
+    while let Some(m) = tokio::time::timeout(Duration::from_secs(120), ws.next())
+        .await
+        .expect("the stream goes on until the job ends")
+    {
+        match m.unwrap() {
+            tokio_tungstenite::tungstenite::Message::Text(t) => {
+                frames.push(serde_json::from_str(&t).unwrap())
+            }
+            tokio_tungstenite::tungstenite::Message::Close(_) => break,
+            _ => {}
+        }
+    }
+    eprintln!(
+        "{tag}: the tiny job ran in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    assert_eq!(frames[0]["type"], "status", "the first frame is the status");
+    let last = frames.last().unwrap();
+    assert_eq!(last["type"], "status");
+    assert_eq!(last["status"], "successful", "{last}");
+    assert_eq!(last["progress"], 100);
+    let probe_frames = frames.iter().filter(|f| f["type"] == "probe").count();
+    let events: Vec<&str> = frames
+        .iter()
+        .filter(|f| f["type"] == "event")
+        .map(|f| f["kind"].as_str().unwrap())
+        .collect();
+    assert!(events.contains(&"stage_end:rise"), "{events:?}");
+    let progress: Vec<i64> = frames
+        .iter()
+        .filter(|f| f["type"] == "status")
+        .map(|f| f["progress"].as_i64().unwrap())
+        .collect();
+    assert!(
+        progress.windows(2).all(|w| w[0] <= w[1]),
+        "progress never goes back: {progress:?}"
+    );
+
+    let j = wait_status(&c, b, &id, "successful", Duration::from_secs(10)).await;
+    assert!(j["finished"].is_string() && j["started"].is_string());
+    let (code, res) = get(&c, &format!("{b}/jobs/{id}/results")).await;
+    assert_eq!(code, 200);
+    assert_eq!(res["summary"]["particles"], 100);
+    assert_eq!(res["summary"]["completed"], true);
+
+    let csv = c
+        .get(res["probes_csv"]["href"].as_str().unwrap())
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let rows = csv.lines().count() - 1;
+    assert!(rows > 5);
+    assert_eq!(probe_frames, rows, "one probe frame per probe sample");
+    let (_, pj) = get(&c, res["probes"]["href"].as_str().unwrap()).await;
+    assert_eq!(pj["series"]["head_m"].as_array().unwrap().len(), rows);
+
+    let traj = res["trajectory"]["href"].as_str().unwrap();
+    let full = c.get(traj).send().await.unwrap().bytes().await.unwrap();
+    assert_eq!(&full[..8], b"\x89MCAP0\r\n", "an MCAP file");
+    let part = c
+        .get(traj)
+        .header("range", "bytes=0-7")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(part.status().as_u16(), 206);
+    assert_eq!(part.bytes().await.unwrap().len(), 8);
+    let plot = res
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.ends_with("_png"))
+        .map(|(_, v)| v["href"].as_str().unwrap().to_string())
+        .expect("a plot link");
+    let png = c.get(&plot).send().await.unwrap().bytes().await.unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    // a late subscriber gets the same frames
+    let (mut ws, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
+    let mut late = 0;
+    while let Some(Ok(m)) = ws.next().await {
+        if let tokio_tungstenite::tungstenite::Message::Text(t) = m {
+            let v: Value = serde_json::from_str(&t).unwrap();
+            late += usize::from(v["type"] == "probe");
+        }
+    }
+    assert_eq!(late, probe_frames);
+
+    // echo, synchronous and asynchronous
+    let r = c
+        .post(format!("{b}/processes/echo/execution"))
+        .json(&json!({ "inputs": { "stringInput": "Value2", "doubleInput": 3.5 } }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let out: Value = r.json().await.unwrap();
+    assert_eq!(out, json!({ "stringInput": "Value2", "doubleInput": 3.5 }));
+    let r = c
+        .post(format!("{b}/processes/echo/execution"))
+        .header("prefer", "respond-async")
+        .json(&json!({ "inputs": { "arrayInput": [1, 2, 3] } }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let echo_id = r.json::<Value>().await.unwrap()["jobID"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (_, er) = get(&c, &format!("{b}/jobs/{echo_id}/results")).await;
+    assert_eq!(er["arrayInput"], json!([1, 2, 3]));
+
+    // the list: filters and pages
+    let (_, all) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(all["numberMatched"], 2);
+    let (_, page) = get(&c, &format!("{b}/jobs?limit=1")).await;
+    assert_eq!(page["jobs"].as_array().unwrap().len(), 1);
+    assert_eq!(page["jobs"][0]["jobID"], echo_id.as_str(), "newest first");
+    let next = page["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["rel"] == "next")
+        .expect("a next link")["href"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (_, p2) = get(&c, &next).await;
+    assert_eq!(p2["jobs"][0]["jobID"], id.as_str());
+    let (_, f) = get(
+        &c,
+        &format!("{b}/jobs?status=successful&processID=levee-failure"),
+    )
+    .await;
+    assert_eq!(f["numberMatched"], 1);
+    let (_, none) = get(&c, &format!("{b}/jobs?status=running")).await;
+    assert_eq!(none["numberMatched"], 0);
+
+    let m = c
+        .get(format!("{b}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(m.contains("levee_jobs{status=\"successful\"} 2"), "{m}");
+    assert!(m.contains("route=\"/jobs/{jobID}\""));
+    let (code, ready) = get(&c, &format!("{b}/readyz")).await;
+    assert_eq!(code, 200, "{ready}");
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn service_story_on_sqlite() {
+    story(None, "story-sqlite").await;
+}
+
+/// The same story on the real PostgreSQL (skipped without `LEVEE_TEST_PG_URL`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn service_story_on_postgres() {
+    let Some((url, name)) = pg_database().await else {
+        eprintln!("LEVEE_TEST_PG_URL is not set: the PostgreSQL story is skipped");
+        return;
+    };
+    story(Some(url), "story-pg").await;
+    pg_drop(&name).await;
+}
+
+/// Bad requests get 400 (or 413) with an OGC exception that names every bad field; nothing
+/// is queued and the server goes on serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn service_rejects_bad_input_and_queues_nothing() {
+    let dir = scratch("bad");
+    let srv = Server::start(&dir, None, 0).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let url = format!("{b}/processes/levee-failure/execution");
+
+    let r = c
+        .post(&url)
+        .header("content-type", "application/json")
+        .body("{\"inputs\": {")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["detail"].as_str().unwrap().contains("not valid JSON"),
+        "{e}"
+    );
+
+    // three problems at once: an unknown field, a wrong type, a value out of range
+    let mut s = tiny();
+    s["colour"] = json!("blue");
+    s["seed"] = json!("one");
+    s["centrifuge"]["g_level"] = json!(-5);
+    let (code, e) = submit(&c, b, &s).await;
+    assert_eq!(code, 400, "{e}");
+    let pointers: Vec<&str> = e["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["pointer"].as_str().unwrap())
+        .collect();
+    for p in [
+        "/inputs/scenario",
+        "/inputs/scenario/seed",
+        "/inputs/scenario/centrifuge/g_level",
+    ] {
+        assert!(pointers.contains(&p), "{p} named: {pointers:?}");
+    }
+    assert!(
+        e["problems"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p["reason"].as_str().unwrap().contains("colour"))
+    );
+
+    let r = c
+        .post(&url)
+        .json(&json!({ "inputs": { "scenario": tiny(), "extra": 1 }, "mode": "sync" }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let e: Value = r.json().await.unwrap();
+    let pointers: Vec<&str> = e["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["pointer"].as_str().unwrap())
+        .collect();
+    assert_eq!(pointers, ["/mode", "/inputs/extra"]);
+
+    let big = format!(
+        "{{\"inputs\": {{\"scenario\": \"{}\"}}}}",
+        "x".repeat(2 << 20)
+    );
+    let r = c
+        .post(&url)
+        .header("content-type", "application/json")
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 413);
+    let e: Value = r.json().await.unwrap();
+    assert!(e["type"].as_str().unwrap().contains("payload-too-large"));
+
+    let (code, _) = get(&c, &format!("{b}/jobs/not-a-job")).await;
+    assert_eq!(code, 404);
+    let (code, _) = get(&c, &format!("{b}/jobs?limit=0")).await;
+    assert_eq!(code, 400);
+    let (code, _) = get(&c, &format!("{b}/jobs?status=finished")).await;
+    assert_eq!(code, 400);
+
+    let (code, list) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(code, 200, "still serving");
+    assert_eq!(list["numberMatched"], 0, "nothing was queued");
+    srv.shutdown().await;
+}
+
+/// `DELETE /jobs/{id}`: a queued job is dismissed at once; a running one stops within 2 s
+/// (its simulation thread ends) and stays dismissed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn service_dismisses_queued_and_running_jobs() {
+    let dir = scratch("dismiss");
+    let srv = Server::start(&dir, None, 1).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (_, running) = submit(&c, b, &endless()).await;
+    let (_, queued) = submit(&c, b, &endless()).await;
+    let (rid, qid) = (
+        running["jobID"].as_str().unwrap(),
+        queued["jobID"].as_str().unwrap(),
+    );
+    wait_status(&c, b, rid, "running", Duration::from_secs(10)).await;
+    let r = c.delete(format!("{b}/jobs/{qid}")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "dismissed");
+
+    // let it get into its stages, then dismiss it
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let t = Instant::now();
+    let r = c.delete(format!("{b}/jobs/{rid}")).send().await.unwrap();
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "dismissed");
+    loop {
+        if srv.svc.running.lock().unwrap().is_empty() {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(2),
+            "the running job stops within 2 s"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    eprintln!(
+        "stopped {:.3} s after the DELETE",
+        t.elapsed().as_secs_f64()
+    );
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    for id in [rid, qid] {
+        let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+        assert_eq!(j["status"], "dismissed", "{j}");
+    }
+    let (code, e) = get(&c, &format!("{b}/jobs/{rid}/results")).await;
+    assert_eq!(code, 410, "{e}");
+    srv.shutdown().await;
+}
+
+/// The OpenAPI document and the router agree: every documented path and method is a route,
+/// and every route is documented.
+#[test]
+fn openapi_document_matches_the_routes() {
+    let doc: Value = serde_yaml_ng::from_str(levee::service::api::OPENAPI_YAML).unwrap();
+    assert_eq!(
+        doc["openapi"].as_str().unwrap().split('.').next(),
+        Some("3")
+    );
+    let mut documented: Vec<(String, String)> = Vec::new();
+    for (path, ops) in doc["paths"].as_object().unwrap() {
+        for m in ops.as_object().unwrap().keys() {
+            if ["get", "post", "put", "delete", "patch"].contains(&m.as_str()) {
+                documented.push((m.clone(), path.clone()));
+            }
+        }
+    }
+    let mut routes: Vec<(String, String)> = levee::service::api::ROUTES
+        .iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect();
+    documented.sort();
+    routes.sort();
+    assert_eq!(documented, routes);
+}
+
+/// Both dialects' migrations have the same versions and names.
+#[test]
+fn migrations_have_matching_versions() {
+    let list = |d: &str| -> Vec<String> {
+        let mut v: Vec<String> =
+            std::fs::read_dir(format!("{}/migrations/{d}", env!("CARGO_MANIFEST_DIR")))
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (list("sqlite"), list("postgres"));
+    assert!(!a.is_empty());
+    assert_eq!(a, b);
+}
