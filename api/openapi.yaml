@@ -30,6 +30,17 @@ paths:
           content:
             application/json:
               schema: { $ref: '#/components/schemas/landingPage' }
+  /dashboard:
+    get:
+      tags: [Capabilities]
+      summary: The dashboard (HTML)
+      operationId: getDashboard
+      responses:
+        '200':
+          description: 'The page: jobs, submission, live plots and a side view of the particles.'
+          content:
+            text/html:
+              schema: { type: string }
   /conformance:
     get:
       tags: [Capabilities]

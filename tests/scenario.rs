@@ -31,17 +31,44 @@ fn examples_are_valid() {
     }
     let s = Scenario::parse(&example("el-shamy"), &Limits::default()).unwrap();
     assert_eq!(s.particles, 22_303);
-    let m = 2650.0 * std::f64::consts::PI / 6.0 * 0.0017f64.powi(3);
+    // the step's limit is that of the smallest grain the build makes
+    let grains = levee::scenario::build::grains(&s);
+    assert_eq!(grains.len(), 22_303);
+    let d_s = grains
+        .iter()
+        .map(|g| 2.0 * g.radius)
+        .fold(f64::MAX, f64::min);
+    assert!((0.0017..0.0085).contains(&d_s));
+    let m = 2650.0 * std::f64::consts::PI / 6.0 * d_s.powi(3);
     let ln_e = 0.5f64.ln();
     let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
     let limit = 2.0 * (0.5 * m / 1e5).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
     assert!((s.dem_dt_limit_s / limit - 1.0).abs() < 1e-9);
     assert!((s.dem_dt_s / (0.15 * limit) - 1.0).abs() < 1e-9);
-    // without particle_count the deposit's count is estimated from its volume at n = 0.4
-    let q = Scenario::parse(&example("quick-levee"), &Limits::default()).unwrap();
-    let vol = 0.2 * 0.03 * 0.05 * 0.6;
-    let grain = std::f64::consts::PI / 6.0 * 0.006f64.powi(3);
-    assert_eq!(q.particles, (vol / grain).round() as u64);
+    // with a depth and a count, the grading's median is chosen so that the grains fill the
+    // depth at porosity 0.40: the paper's 22,303 grains and 9.7 m deposit (0.53 × 0.05 m of
+    // model area), within 2 % (sampling)
+    let fill = |grains: &[levee::physics::world::SphereSpec], area: f64| {
+        let v: f64 = grains
+            .iter()
+            .map(|g| 4.0 / 3.0 * std::f64::consts::PI * g.radius.powi(3))
+            .sum();
+        v / 0.6 / area
+    };
+    let depth = fill(&grains, 0.53 * 0.05);
+    assert!(
+        (depth / 0.097 - 1.0).abs() < 0.02,
+        "{depth} m of model deposit"
+    );
+    // without particle_count the count is the one that fills the depth at n = 0.4
+    let mut v: serde_json::Value = serde_json::from_slice(&example("quick-levee")).unwrap();
+    v["soil"]["source"]
+        .as_object_mut()
+        .unwrap()
+        .remove("particle_count");
+    let q = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap();
+    let qd = fill(&levee::scenario::build::grains(&q), 0.2 * 0.03);
+    assert!((qd / 0.05 - 1.0).abs() < 0.03, "{qd} m of model deposit");
 }
 
 /// Schema problems are all reported at once, each with its JSON pointer: an unknown field

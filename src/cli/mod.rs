@@ -22,6 +22,8 @@ enum Command {
     /// Runs the service: the OGC API - Processes over HTTP, live streams, the dashboard and
     /// the workers.
     Serve(serve::ServeArgs),
+    /// Submits a scenario to a server; `--follow` prints its progress and probes live.
+    Submit(serve::SubmitArgs),
     /// API keys for the service.
     #[command(subcommand)]
     Apikey(serve::ApiKeyCommand),
@@ -102,6 +104,12 @@ pub fn main() -> ExitCode {
         Command::Bench(b) => bench::run(b),
         Command::Serve(a) => serve::serve(a),
         Command::Apikey(c) => serve::apikey(c),
+        Command::Submit(a) => {
+            return serve::submit(a).unwrap_or_else(|e| {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            });
+        }
         Command::Validate { scenario } => return run::validate(&scenario),
         Command::Run {
             scenario,

@@ -97,3 +97,119 @@ pub fn apikey(c: ApiKeyCommand) -> Result<()> {
         }
     }
 }
+
+/// `levee submit` options.
+#[derive(Args, Debug)]
+pub struct SubmitArgs {
+    /// The scenario (JSON).
+    scenario: PathBuf,
+    /// The server.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// Follow the job: print progress and probe lines until it ends.
+    #[arg(long)]
+    follow: bool,
+    /// API key (also read from LEVEE_API_KEY).
+    #[arg(long, env = "LEVEE_API_KEY")]
+    api_key: Option<String>,
+}
+
+/// Submits a scenario; with `--follow`, prints the job's live frames and exits 0 only when it
+/// ends successful.
+pub fn submit(a: SubmitArgs) -> Result<std::process::ExitCode> {
+    runtime()?.block_on(submit_async(a))
+}
+
+async fn submit_async(a: SubmitArgs) -> Result<std::process::ExitCode> {
+    use anyhow::Context;
+    use futures_util::StreamExt;
+    use serde_json::Value;
+    use std::process::ExitCode;
+    let text = std::fs::read_to_string(&a.scenario)
+        .with_context(|| format!("reading {}", a.scenario.display()))?;
+    let scenario: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not JSON", a.scenario.display()))?;
+    let base = a.server.trim_end_matches('/').to_string();
+    let client = reqwest::Client::new();
+    let mut req = client
+        .post(format!("{base}/processes/levee-failure/execution"))
+        .json(&serde_json::json!({ "inputs": { "scenario": scenario } }));
+    if let Some(k) = &a.api_key {
+        req = req.bearer_auth(k);
+    }
+    let r = req
+        .send()
+        .await
+        .with_context(|| format!("reaching {base}"))?;
+    let code = r.status();
+    let body: Value = r.json().await.unwrap_or(Value::Null);
+    if code.as_u16() != 201 {
+        eprintln!(
+            "error: the server answered {code}: {}",
+            body["detail"].as_str().unwrap_or("")
+        );
+        for p in body["problems"].as_array().into_iter().flatten() {
+            eprintln!(
+                "  {}: {}",
+                p["pointer"].as_str().unwrap_or(""),
+                p["reason"].as_str().unwrap_or("")
+            );
+        }
+        return Ok(ExitCode::from(2));
+    }
+    let id = body["jobID"].as_str().unwrap_or_default().to_string();
+    println!("job {id} {}", body["status"].as_str().unwrap_or(""));
+    if !a.follow {
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut url = format!("{}/jobs/{id}/stream", base.replacen("http", "ws", 1));
+    if let Some(k) = &a.api_key {
+        url.push_str(&format!("?api_key={k}"));
+    }
+    let (mut ws, _) = tokio_tungstenite::connect_async(&url)
+        .await
+        .with_context(|| format!("opening {url}"))?;
+    let mut last = String::new();
+    while let Some(m) = ws.next().await {
+        let tokio_tungstenite::tungstenite::Message::Text(t) = m? else {
+            continue;
+        };
+        let f: Value = serde_json::from_str(&t).unwrap_or(Value::Null);
+        match f["type"].as_str() {
+            Some("status") => {
+                last = f["status"].as_str().unwrap_or("").to_string();
+                eprintln!(
+                    "[{:>3}%] {} {}",
+                    f["progress"],
+                    last,
+                    f["message"].as_str().unwrap_or("")
+                );
+            }
+            Some("probe") => println!(
+                "t={:.1} s  level {:.2} m  head {:.2} m  uplift {:.1} kN/m  FS {}  settlement {:.3} m  tilt {:.2}°",
+                f["time_s"].as_f64().unwrap_or(f64::NAN),
+                f["upstream_level_m"].as_f64().unwrap_or(f64::NAN),
+                f["head_m"].as_f64().unwrap_or(f64::NAN),
+                f["uplift_kn_per_m"].as_f64().unwrap_or(f64::NAN),
+                f["safety_factor"]
+                    .as_f64()
+                    .map_or("-".to_string(), |x| format!("{x:.2}")),
+                f["settlement_m"].as_f64().unwrap_or(f64::NAN),
+                f["tilt_deg"].as_f64().unwrap_or(f64::NAN),
+            ),
+            Some("event") => eprintln!(
+                "event {} at {:.1} s",
+                f["kind"].as_str().unwrap_or(""),
+                f["time_s"].as_f64().unwrap_or(f64::NAN)
+            ),
+            Some("lagged") => eprintln!("(missed {} frames)", f["missed"]),
+            _ => {}
+        }
+    }
+    println!("job {id} {last}");
+    Ok(if last == "successful" {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}

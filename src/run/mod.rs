@@ -10,8 +10,9 @@
 //! 3. `place_structure`: the structures are placed on the deposit surface and the whole
 //!    settles again (the world is rebuilt with the clumps: the grains keep their positions and
 //!    velocities, the contact history restarts);
-//! 4. `seepage`: pore water on (undamped from here on), the levels at their initial heights,
-//!    for the scenario's seepage time;
+//! 4. `seepage`: pore water on: its load on the grains and structures is ramped in with the
+//!    local damping still on and the whole settles submerged; then, undamped from
+//!    here on, the levels stay at their initial heights for the scenario's seepage time;
 //! 5. `rise`: the rising levels go up at their rate (prototype Pa/s at the floor) until
 //!    complete failure or every level at its maximum.
 //!
@@ -110,6 +111,17 @@ pub enum Live<'a> {
     Probe(&'a ProbeSample),
     /// An event.
     Event(&'a Event),
+    /// A particle frame (at the trajectory's particle interval): per grain x and z
+    /// (prototype m), radius (prototype m), speed (model m/s), and whether it is a member of a
+    /// structure.
+    Particles {
+        /// Prototype time (s).
+        time_s: f64,
+        /// `[x, z, radius, speed]` per sphere.
+        points: &'a [[f32; 4]],
+        /// Structure membership per sphere.
+        structure: &'a [bool],
+    },
 }
 
 /// A live observer of a run's probes and events (a service's stream). It is called on the
@@ -294,6 +306,58 @@ fn settle(
         }
     }
     Ok(Flow::Done)
+}
+
+/// Checks of the settling speed over which the water's load is ramped in.
+const WET_IN_CHECKS: f64 = 5.0;
+
+/// Brings the water into a deposit that settled dry (the paper lets its deposit come to a
+/// submerged equilibrium before the flow starts): the fluid's load on the grains and the
+/// structures ramps from 0 to 1 over five settling checks, with the settling stages' local
+/// damping still on, and the whole settles again until the mean grain speed (and every
+/// structure's) is under the threshold, or the stage's time limit.
+#[allow(clippy::too_many_arguments)]
+fn wet_in(
+    cw: &mut CoupledWorld,
+    v: f64,
+    t_max: f64,
+    check: f64,
+    progress: &mut dyn FnMut(&Progress),
+    stage: &str,
+    offset: f64,
+    stop: &Stop,
+) -> Result<Flow> {
+    let ramp = (WET_IN_CHECKS * check).min(0.5 * t_max);
+    let t0 = cw.time();
+    let steps = ((check / cw.fluid_dt()).ceil() as u64).max(1);
+    loop {
+        for _ in 0..steps {
+            if stop.requested() {
+                return Ok(Flow::Stopped);
+            }
+            cw.set_load_scale((cw.time() - t0) / ramp);
+            cw.step()?;
+        }
+        let t = cw.time() - t0;
+        let clump_v = cw
+            .dem
+            .clumps
+            .iter()
+            .map(|c| c.vel.norm())
+            .fold(0.0, f64::max);
+        let speed = mean_speed(&cw.dem);
+        progress(&Progress {
+            stage,
+            model_time_s: offset + cw.time(),
+            upstream_level_m: None,
+            rise_fraction: 0.0,
+            stage_fraction: (t / t_max).min(1.0),
+            mean_speed_m_s: Some(speed),
+        });
+        if (t >= ramp && speed < v && clump_v < v) || t >= t_max {
+            return Ok(Flow::Done);
+        }
+    }
 }
 
 /// Rebuilds `w` with its grains where they are now and the scenario's structures placed on
@@ -929,6 +993,29 @@ impl SinkHandle {
 
     fn particles(&mut self, t_s: f64, w: &World, n: f64) -> Result<()> {
         let t = Instant::now();
+        if let Some(l) = &self.live {
+            let ps = &w.particles;
+            let points: Vec<[f32; 4]> = (0..ps.len())
+                .map(|k| {
+                    let (s, v) = (ps.shape[k], ps.motion[k].vel);
+                    let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    [
+                        (s.pos[0] * n) as f32,
+                        (s.pos[2] * n) as f32,
+                        (s.radius * n) as f32,
+                        speed as f32,
+                    ]
+                })
+                .collect();
+            let structure: Vec<bool> = (0..ps.len())
+                .map(|k| ps.clump[k] != crate::physics::dem::particles::NO_CLUMP)
+                .collect();
+            (l.0)(Live::Particles {
+                time_s: t_s,
+                points: &points,
+                structure: &structure,
+            });
+        }
         let d = Sinks::encode_particles(t_s, w, n)?;
         self.busy += t.elapsed();
         self.send(Msg::Particles(log_time(t_s), d))
@@ -1222,11 +1309,33 @@ pub fn run(
                         st.stage = STAGES.len();
                         break;
                     };
-                    let Phase::Dry(mut w) = std::mem::replace(&mut st.phase, Phase::Moving) else {
+                    let Phase::Dry(w) = std::mem::replace(&mut st.phase, Phase::Moving) else {
                         unreachable!()
                     };
-                    w.set_local_damping(0.0);
-                    let cw = CoupledWorld::new(*w, fluid, sp.dem.fluid_substeps)?;
+                    let mut cw = CoupledWorld::new(*w, fluid, sp.dem.fluid_substeps)?;
+                    if !sp.soil.frozen
+                        && wet_in(
+                            &mut cw,
+                            v_settle,
+                            settle_t,
+                            check,
+                            progress,
+                            name,
+                            st.time_offset,
+                            &opts.stop,
+                        )? == Flow::Stopped
+                    {
+                        // nothing to save mid-way: a resume starts from the last stage end
+                        let t = st.time_offset + cw.time();
+                        sinks.finish()?;
+                        return Err(Stopped {
+                            stage: name.into(),
+                            model_time_s: t,
+                        }
+                        .into());
+                    }
+                    cw.dem.set_local_damping(0.0);
+                    cw.set_load_scale(1.0);
                     st.seepage_end = Some(cw.time() + t_model(sp.stages.seepage_time_s));
                     // the first sample after the first fluid step (before it the pressure
                     // field is unset)

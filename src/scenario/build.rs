@@ -5,8 +5,9 @@
 //! **Gradings.** A `uniformity` grading is a log-normal distribution *by mass*, truncated to
 //! `[d_min, d_max]`, whose spread gives the requested `C_u = d60/d10`
 //! (`σ = ln C_u / (z₆₀ − z₁₀)`, `z` the standard normal quantiles, centred in log space on the
-//! middle of the range); a `curve` is the piecewise log-linear mass curve through its points.
-//! Both are sampled by number (a grain's chance is its mass share over its mass), so that the
+//! given median `d50_m` or the middle of the range; see [`Grading::Uniformity`] for the
+//! default median of a deposit); a `curve` is the piecewise log-linear mass curve through its
+//! points. Both are sampled by number (a grain's chance is its mass share over its mass), so that the
 //! generated deposit has the requested curve by mass. [`realised_uniformity`] measures the
 //! result.
 
@@ -85,11 +86,12 @@ fn mass_cdf(g: &Grading, n: usize) -> Vec<(f64, f64)> {
             d_min_m,
             d_max_m,
             uniformity_coefficient,
+            d50_m,
         } => {
             // z quantiles of the standard normal at 60 % and 10 %
             let (z60, z10) = (0.253_347_1, -1.281_551_6);
             let sigma = uniformity_coefficient.ln().max(1e-9) / (z60 - z10);
-            let mu = 0.5 * (d_min_m.ln() + d_max_m.ln());
+            let mu = d50_m.map_or(0.5 * (d_min_m.ln() + d_max_m.ln()), f64::ln);
             let phi = |x: f64| 0.5 * (1.0 + erf((x - mu) / (sigma * std::f64::consts::SQRT_2)));
             let (lo, hi) = (phi(d_min_m.ln()), phi(d_max_m.ln()));
             (0..=n)
@@ -107,6 +109,53 @@ fn mass_cdf(g: &Grading, n: usize) -> Vec<(f64, f64)> {
                 .collect()
         }
     }
+}
+
+/// Mean grain volume by number (m³) of a grading: the mass over the number of grains.
+pub fn mean_grain_volume(g: &Grading) -> f64 {
+    let cdf = mass_cdf(g, 400);
+    let mut grains_per_mass = 0.0;
+    for w in cdf.windows(2) {
+        let (d0, f0) = w[0];
+        let (d1, f1) = w[1];
+        let v = std::f64::consts::PI / 6.0 * (d0 * d1).sqrt().powi(3);
+        grains_per_mass += (f1 - f0).max(0.0) / v;
+    }
+    if grains_per_mass > 0.0 {
+        1.0 / grains_per_mass
+    } else {
+        let d = cdf[cdf.len() - 1].0;
+        std::f64::consts::PI / 6.0 * d.powi(3)
+    }
+}
+
+/// The median (by mass) that gives a `uniformity` grading a mean grain volume of `v`, kept
+/// inside the size range (so the nearest one when `v` cannot be reached).
+pub fn d50_for_mean_volume(d_min: f64, d_max: f64, cu: f64, v: f64) -> f64 {
+    let at = |ld: f64| {
+        mean_grain_volume(&Grading::Uniformity {
+            d_min_m: d_min,
+            d_max_m: d_max,
+            uniformity_coefficient: cu,
+            d50_m: Some(ld.exp()),
+        })
+    };
+    let (mut lo, mut hi) = (d_min.ln(), d_max.ln());
+    if at(lo) >= v {
+        return d_min;
+    }
+    if at(hi) <= v {
+        return d_max;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if at(mid) < v {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (0.5 * (lo + hi)).exp()
 }
 
 /// Error function (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).

@@ -139,7 +139,8 @@ impl Scenario {
     }
 
     /// The rules beyond the schema, all reported together.
-    pub fn check(spec: Spec, limits: &Limits) -> Result<Scenario, Invalid> {
+    pub fn check(mut spec: Spec, limits: &Limits) -> Result<Scenario, Invalid> {
+        resolve_median(&mut spec);
         let mut p = Vec::new();
         let mut bad = |pointer: &str, reason: String| {
             p.push(Problem {
@@ -156,6 +157,7 @@ impl Scenario {
                 d_min_m,
                 d_max_m,
                 uniformity_coefficient,
+                ..
             } => {
                 if d_min_m >= d_max_m {
                     bad(
@@ -223,7 +225,7 @@ impl Scenario {
         // particles and the deposit
         let model = |x: f64| scaling.length_to_model(x);
         let box_volume = model(d.length_m) * model(d.width_m) * model(d.height_m);
-        let mean_volume = std::f64::consts::PI / 6.0 * (0.5 * (d_min + d_max)).powi(3);
+        let mean_volume = build::mean_grain_volume(&spec.soil.grading);
         let mut deposit_top = 0.0;
         let particles: u64 = match &spec.soil.source {
             Source::Deposit {
@@ -365,9 +367,24 @@ impl Scenario {
             bad("/pore_fluid/drag", "unknown drag law".into());
         }
 
-        // the DEM step: the damped single-contact limit of two of the smallest grains,
-        // 2/ω₀ (√(1 + ζ²) − ζ) with ω₀ = √(k/m*) and ζ the damping ratio of the restitution
-        let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * d_min.powi(3);
+        // the DEM step: the damped single-contact limit of two of the smallest grains that
+        // the scenario makes (a deposit's are drawn as the build draws them, from the same
+        // seed), 2/ω₀ (√(1 + ζ²) − ζ) with ω₀ = √(k/m*) and ζ the damping ratio of the
+        // restitution
+        let smallest = match &spec.soil.source {
+            Source::Deposit { .. } if particles <= limits.max_particles => {
+                build::sample_diameters(&spec.soil.grading, particles as usize, spec.seed)
+                    .into_iter()
+                    .fold(d_max, f64::min)
+            }
+            Source::List { spheres } => spheres
+                .iter()
+                .map(|q| q.diameter_m)
+                .fold(f64::INFINITY, f64::min)
+                .min(d_max),
+            _ => d_min,
+        };
+        let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * smallest.powi(3);
         let k = spec.soil.contact.normal_stiffness_n_m;
         let ln_e = spec.soil.contact.restitution.ln();
         let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
@@ -440,6 +457,42 @@ impl Scenario {
             .into_iter()
             .find(|l| l.name() == self.spec.pore_fluid.drag)
             .unwrap_or_default()
+    }
+}
+
+/// Fills in the default median of a `uniformity` grading (see [`Grading::Uniformity`]): for
+/// a deposit with a depth and a particle count, the median with which that many grains fill
+/// that depth of the box at [`DEPOSIT_POROSITY`].
+fn resolve_median(spec: &mut Spec) {
+    let scaling = Scaling::new(spec.centrifuge.g_level);
+    let d = &spec.domain;
+    let area = scaling.length_to_model(d.length_m) * scaling.length_to_model(d.width_m);
+    let Source::Deposit {
+        depth_m,
+        particle_count: Some(n),
+    } = spec.soil.source
+    else {
+        return;
+    };
+    if let Grading::Uniformity {
+        d_min_m,
+        d_max_m,
+        uniformity_coefficient,
+        d50_m: d50_m @ None,
+    } = &mut spec.soil.grading
+        && n > 0
+        && *d_min_m > 0.0
+        && d_max_m > d_min_m
+        && *uniformity_coefficient >= 1.0
+        && area > 0.0
+    {
+        let v = (1.0 - DEPOSIT_POROSITY) * area * scaling.length_to_model(depth_m) / n as f64;
+        *d50_m = Some(build::d50_for_mean_volume(
+            *d_min_m,
+            *d_max_m,
+            *uniformity_coefficient,
+            v,
+        ));
     }
 }
 

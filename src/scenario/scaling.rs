@@ -135,6 +135,27 @@ pub fn report(s: &Scenario) -> String {
         sc.time_to_model(sp.output.particles_interval_s),
     );
     let _ = writeln!(o, "grains: {} (model = prototype, not scaled)", s.particles);
+    if let super::spec::Grading::Uniformity {
+        d50_m: Some(d50), ..
+    } = &sp.soil.grading
+    {
+        let _ = writeln!(
+            o,
+            "grading: median diameter by mass d50 = {:.3} mm",
+            d50 * 1e3
+        );
+    }
+    if let super::spec::Source::Deposit { depth_m, .. } = &sp.soil.source {
+        let d = &sp.domain;
+        let area = sc.length_to_model(d.length_m) * sc.length_to_model(d.width_m);
+        let v = super::build::mean_grain_volume(&sp.soil.grading) * s.particles as f64;
+        let depth = v / (1.0 - super::DEPOSIT_POROSITY) / area / sc.length_to_model(1.0);
+        let _ = writeln!(
+            o,
+            "deposit: about {depth:.2} m deep at porosity {:.2} (asked {depth_m} m)",
+            super::DEPOSIT_POROSITY
+        );
+    }
     let _ = writeln!(
         o,
         "DEM step: {:.3e} s model (stability limit {:.3e} s); fluid step {:.3e} s model ({} DEM steps)",

@@ -145,6 +145,12 @@ pub enum Grading {
         d_max_m: f64,
         /// C_u = d60 / d10.
         uniformity_coefficient: f64,
+        /// Median diameter by mass, d50 (m). By default, for a deposit with both a depth and a
+        /// particle count, the one with which that many grains fill that depth at the
+        /// deposit porosity (0.40), kept inside the range; otherwise the middle of the range
+        /// in log space.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        d50_m: Option<f64>,
     },
     /// An explicit gradation curve.
     Curve {

@@ -155,8 +155,9 @@ impl<S: Send + Sync> FromRequest<S> for Body_ {
 
 /// Every route (method, path), in the order of `api/openapi.yaml`; the router is built from
 /// this list, and a test checks it against the document both ways.
-pub const ROUTES: [(&str, &str); 17] = [
+pub const ROUTES: [(&str, &str); 18] = [
     ("get", "/"),
+    ("get", "/dashboard"),
     ("get", "/conformance"),
     ("get", "/api"),
     ("get", "/processes"),
@@ -178,6 +179,7 @@ pub const ROUTES: [(&str, &str); 17] = [
 fn handler(method: &str, path: &str) -> MethodRouter<AppState> {
     match (method, path) {
         ("get", "/") => get(landing),
+        ("get", "/dashboard") => get(dashboard),
         ("get", "/conformance") => get(conformance),
         ("get", "/api") => get(openapi),
         ("get", "/processes") => get(processes),
@@ -295,8 +297,22 @@ async fn landing(headers: HeaderMap) -> Json<Value> {
             link(format!("{b}/conformance"), &format!("{REL}conformance"), "application/json", "conformance classes"),
             link(format!("{b}/processes"), &format!("{REL}processes"), "application/json", "processes"),
             link(format!("{b}/jobs"), &format!("{REL}job-list"), "application/json", "jobs"),
+            link(format!("{b}/dashboard"), "alternate", "text/html", "dashboard"),
         ]
     }))
+}
+
+/// The dashboard page, with the presets written into it.
+async fn dashboard() -> Response {
+    let presets: Vec<Value> = crate::scenario::presets::PRESETS
+        .iter()
+        .map(|(n, d, doc)| json!({ "name": n, "description": d, "scenario": doc }))
+        .collect();
+    let page = include_str!("dashboard.html").replace(
+        "/*PRESETS*/null",
+        &Value::Array(presets).to_string().replace("</", "<\\/"),
+    );
+    ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], page).into_response()
 }
 
 async fn conformance() -> Json<Value> {

@@ -85,6 +85,37 @@ fn message(p: &Progress) -> String {
     }
 }
 
+/// A `particles` frame: x, z and radius (prototype m, to the millimetre), speed (model m/s,
+/// three significant digits), and the indices of the structure's spheres.
+fn particles_frame(time_s: f64, points: &[[f32; 4]], structure: &[bool]) -> String {
+    use std::fmt::Write;
+    let mut o = String::with_capacity(points.len() * 24 + 64);
+    let _ = write!(o, "{{\"type\":\"particles\",\"time_s\":{time_s:.3}");
+    for (name, k) in [("x", 0), ("z", 1), ("r", 2)] {
+        let _ = write!(o, ",\"{name}\":[");
+        for (i, p) in points.iter().enumerate() {
+            let sep = if i > 0 { "," } else { "" };
+            let _ = write!(o, "{sep}{:.3}", p[k]);
+        }
+        o.push(']');
+    }
+    o.push_str(",\"speed\":[");
+    for (i, p) in points.iter().enumerate() {
+        let sep = if i > 0 { "," } else { "" };
+        let _ = write!(o, "{sep}{:.2e}", p[3]);
+    }
+    o.push_str("],\"structure\":[");
+    let mut first = true;
+    for (i, s) in structure.iter().enumerate() {
+        if *s {
+            let _ = write!(o, "{}{i}", if first { "" } else { "," });
+            first = false;
+        }
+    }
+    o.push_str("]}");
+    o
+}
+
 /// The statusInfo-like frame of the live stream.
 pub fn status_frame(job: &Job, status: Status, progress: i64, message: &str) -> String {
     json!({
@@ -134,6 +165,14 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                 let mut v = serde_json::to_value(e).unwrap_or_default();
                 v["type"] = "event".into();
                 v
+            }
+            Live::Particles {
+                time_s,
+                points,
+                structure,
+            } => {
+                feed2.publish(particles_frame(time_s, points, structure));
+                return;
             }
         };
         feed2.publish(v.to_string());

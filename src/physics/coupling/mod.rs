@@ -79,6 +79,10 @@ pub struct CoupledWorld {
     last: StepReport,
     /// Sample points per box-face edge for the clump pressure integral.
     samples: usize,
+    /// Share (0–1) of the fluid's force applied to the particles and clumps: 1 in a
+    /// simulation; ramped from 0 while the water comes into a deposit that settled dry, so
+    /// that buoyancy does not arrive as a shock (see [`CoupledWorld::set_load_scale`]).
+    load_scale: f64,
 }
 
 impl CoupledWorld {
@@ -121,6 +125,7 @@ impl CoupledWorld {
             counters: CouplingCounters::default(),
             last: StepReport::default(),
             samples: 12,
+            load_scale: 1.0,
         };
         w.fluid.set_gravity(-g[2]);
         w.average();
@@ -183,6 +188,19 @@ impl CoupledWorld {
             .max(report.solve.iterations);
         self.last = report;
         Ok(report)
+    }
+
+    /// Sets the share of the fluid's force on the particles and clumps (clamped to 0–1); the
+    /// fluid itself always feels the full drag. A preparation device: a deposit settled dry
+    /// is brought under water by ramping it from 0 to 1 (a step from dry to wet releases the
+    /// contacts' stored weight at once and can throw a light structure off its footing).
+    pub fn set_load_scale(&mut self, s: f64) {
+        self.load_scale = s.clamp(0.0, 1.0);
+    }
+
+    /// The share of the fluid's force applied.
+    pub fn load_scale(&self) -> f64 {
+        self.load_scale
     }
 
     /// Whether a world point lies inside a clump's box.
@@ -271,7 +289,7 @@ impl CoupledWorld {
             }
             // −V_p ∇p with ∇p = ∇P − ρ g (g along −z): the buoyancy is +ρ g V_p in z
             f[2] += rho * grav;
-            self.forces[id] = std::array::from_fn(|a| vp * f[a]);
+            self.forces[id] = std::array::from_fn(|a| self.load_scale * vp * f[a]);
         }
         self.dem.set_particle_forces(self.forces.clone())?;
 
@@ -280,8 +298,8 @@ impl CoupledWorld {
             .map(|i| self.body_pressure_load(i))
             .collect();
         for (c, (f, t)) in self.dem.clumps.iter_mut().zip(loads) {
-            c.ext_force = f;
-            c.ext_torque = t;
+            c.ext_force = f * self.load_scale;
+            c.ext_torque = t * self.load_scale;
         }
         Ok(())
     }
