@@ -556,3 +556,195 @@ fn migrations_have_matching_versions() {
     assert!(!a.is_empty());
     assert_eq!(a, b);
 }
+
+/// With keys required (as on a non-loopback address), writes need a known key, reads do not;
+/// a key's limit of queued and running jobs is enforced; the WebSocket takes the key as a
+/// query parameter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn service_api_keys_and_per_key_limits() {
+    let dir = scratch("keys");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 0;
+    cfg.require_api_keys = Some(true);
+    let svc = Service::open(cfg).await.unwrap();
+    let key = levee::service::new_key();
+    svc.store
+        .add_api_key("tester", &levee::service::key_hash(&key), 1)
+        .await
+        .unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let b = format!("http://{}", listener.local_addr().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let h = tokio::spawn(run_until(svc.clone(), listener, async {
+        let _ = rx.await;
+    }));
+    let c = reqwest::Client::new();
+    let (code, e) = submit(&c, &b, &tiny()).await;
+    assert_eq!(code, 401, "{e}");
+    let post = |k: &str| {
+        c.post(format!("{b}/processes/levee-failure/execution"))
+            .bearer_auth(k)
+            .json(&json!({ "inputs": { "scenario": tiny() } }))
+            .send()
+    };
+    assert_eq!(post("lv_wrong").await.unwrap().status().as_u16(), 401);
+    let r = post(&key).await.unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let id = r.json::<Value>().await.unwrap()["jobID"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let r = post(&key).await.unwrap();
+    assert_eq!(r.status().as_u16(), 429, "the key's one job is queued");
+    let (code, _) = get(&c, &format!("{b}/jobs/{id}")).await;
+    assert_eq!(code, 200, "reads need no key");
+    let r = c.delete(format!("{b}/jobs/{id}")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 401);
+    let r = c
+        .delete(format!("{b}/jobs/{id}?api_key={key}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(
+        post(&key).await.unwrap().status().as_u16(),
+        201,
+        "a slot again"
+    );
+    let ws = format!(
+        "{}/jobs/{id}/stream?api_key=nope",
+        b.replace("http://", "ws://")
+    );
+    assert!(tokio_tungstenite::connect_async(&ws).await.is_err());
+    let _ = tx.send(());
+    h.await.unwrap().unwrap();
+}
+
+/// A server shut down while a job runs puts it back in the queue with a checkpoint; the next
+/// server resumes it, and its final state is bitwise that of an uninterrupted `levee run`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_requeues_and_the_job_resumes_bitwise() {
+    let dir = scratch("requeue");
+    let mut s = tiny();
+    s["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(100);
+    // the reference, uninterrupted
+    let scen = dir.join("scenario.json");
+    std::fs::write(&scen, serde_json::to_vec(&s).unwrap()).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["run", scen.to_str().unwrap(), "--out"])
+        .arg(dir.join("reference"))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let reference: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("reference/summary.json")).unwrap())
+            .unwrap();
+
+    let data = dir.join("data");
+    let srv = Server::start(&data, None, 1).await;
+    let c = reqwest::Client::new();
+    let (_, info) = submit(&c, &srv.base, &s).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    let t = Instant::now();
+    loop {
+        let (_, j) = get(&c, &format!("{}/jobs/{id}", srv.base)).await;
+        if j["message"].as_str().unwrap_or("").starts_with("rise") {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "{j}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    srv.shutdown().await;
+    let uid = uuid::Uuid::parse_str(&id).unwrap();
+    {
+        let svc = Service::open(Config::new("127.0.0.1:0".parse().unwrap(), data.clone()))
+            .await
+            .unwrap();
+        let j = svc.store.get(uid).await.unwrap().unwrap();
+        assert_eq!(j.status.as_str(), "accepted", "{}", j.message);
+        assert_eq!(j.attempt, 1);
+        assert!(svc.job_dir(uid).join("checkpoints/latest.ckpt").is_file());
+    }
+    let srv = Server::start(&data, None, 1).await;
+    wait_status(&c, &srv.base, &id, "successful", Duration::from_secs(60)).await;
+    let (_, res) = get(&c, &format!("{}/jobs/{id}/results", srv.base)).await;
+    assert_eq!(
+        res["summary"]["final_state_hash"], reference["final_state_hash"],
+        "resumed bitwise"
+    );
+    assert_eq!(res["summary"]["dem_steps"], reference["dem_steps"]);
+    let j = srv.svc.store.get(uid).await.unwrap().unwrap();
+    assert_eq!(j.attempt, 2);
+    srv.shutdown().await;
+}
+
+/// SIGKILL of the server process loses nothing: after a restart the queued jobs are still
+/// queued and run, and the job that was running is requeued when its lease expires and
+/// finishes.
+#[test]
+fn sigkill_and_restart_lose_no_job() {
+    let dir = scratch("sigkill");
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let base = format!("http://127.0.0.1:{port}");
+    let start = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+            .args([
+                "serve",
+                "--bind",
+                &format!("127.0.0.1:{port}"),
+                "--lease-s",
+                "2",
+            ])
+            .arg("--data-dir")
+            .arg(&dir)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let c = reqwest::Client::new();
+    let ready = |c: &reqwest::Client| {
+        let t = Instant::now();
+        rt.block_on(async {
+            while c.get(format!("{base}/healthz")).send().await.is_err() {
+                assert!(t.elapsed() < Duration::from_secs(20), "the server starts");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+    };
+    let mut child = start();
+    ready(&c);
+    let mut s = tiny();
+    s["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(200);
+    let ids: Vec<String> = rt.block_on(async {
+        let mut ids = Vec::new();
+        for _ in 0..3 {
+            let (code, info) = submit(&c, &base, &s).await;
+            assert_eq!(code, 201);
+            ids.push(info["jobID"].as_str().unwrap().to_string());
+        }
+        wait_status(&c, &base, &ids[0], "running", Duration::from_secs(20)).await;
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        ids
+    });
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let mut child = start();
+    ready(&c);
+    rt.block_on(async {
+        let (_, j) = get(&c, &format!("{base}/jobs/{}", ids[2])).await;
+        assert!(
+            ["accepted", "running"].contains(&j["status"].as_str().unwrap()),
+            "{j}"
+        );
+        for id in &ids {
+            let j = wait_status(&c, &base, id, "successful", Duration::from_secs(120)).await;
+            assert_eq!(j["progress"], 100);
+        }
+    });
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

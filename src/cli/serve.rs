@@ -34,6 +34,10 @@ pub struct ServeArgs {
     /// Require API keys for writes even on loopback.
     #[arg(long)]
     require_api_keys: bool,
+    /// Seconds a worker's lease lasts without a heartbeat (a dead worker's job is requeued
+    /// after it).
+    #[arg(long, default_value_t = 30.0)]
+    lease_s: f64,
 }
 
 /// `levee apikey` commands.
@@ -71,6 +75,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.threads_per_job = a.threads_per_job.max(1);
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
+    cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }
