@@ -500,3 +500,56 @@ fn killed_run_is_recoverable() {
     assert!(stage_ends >= 4, "{stage_ends} stage ends recovered");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A slow disk delays the writer thread, never the file's integrity: with the writer pausing
+/// 3 ms before every record (the channel to it fills and the simulation waits), the run ends
+/// with the same final state, a valid trajectory and the same messages per channel as a run
+/// on a fast disk.
+#[test]
+fn slow_disk_delays_but_never_corrupts_the_trajectory() {
+    use levee::run::{RunOptions, run};
+    use levee::scenario::{Limits, Scenario};
+    let base = std::env::temp_dir().join(format!("levee-slow-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let bytes = std::fs::read(format!(
+        "{}/tests/data/tiny-levee.json",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let s = Scenario::parse(&bytes, &Limits::default()).unwrap();
+    let counts = |dir: &std::path::Path| {
+        let data = std::fs::read(dir.join("trajectory.mcap")).unwrap();
+        let summary = mcap::Summary::read(&data).unwrap().unwrap();
+        let stats = summary.stats.unwrap();
+        let mut by_topic: Vec<(String, u64)> = stats
+            .channel_message_counts
+            .iter()
+            .map(|(id, n)| (summary.channels[id].topic.clone(), *n))
+            .collect();
+        by_topic.sort();
+        // every message decodes
+        let n = mcap::MessageStream::new(&data)
+            .unwrap()
+            .collect::<Result<Vec<_>, _>>()
+            .unwrap()
+            .len();
+        assert_eq!(n as u64, stats.message_count);
+        by_topic
+    };
+    let fast = run(&s, &base.join("fast"), &RunOptions::default(), &mut |_| {}).unwrap();
+    let slow_opts = RunOptions {
+        writer_delay: std::time::Duration::from_millis(3),
+        ..RunOptions::default()
+    };
+    let t = std::time::Instant::now();
+    let slow = run(&s, &base.join("slow"), &slow_opts, &mut |_| {}).unwrap();
+    let slow_wall = t.elapsed().as_secs_f64();
+    assert_eq!(fast.final_state_hash, slow.final_state_hash);
+    let (a, b) = (counts(&base.join("fast")), counts(&base.join("slow")));
+    assert_eq!(a, b);
+    let messages: u64 = b.iter().map(|x| x.1).sum();
+    assert!(messages > 60, "{messages} messages");
+    // the pauses really happened (the run waited for the writer at the end)
+    assert!(slow_wall > 0.003 * messages as f64, "{slow_wall} s");
+    assert!(!base.join("slow/trajectory.mcap.partial").exists());
+}

@@ -921,6 +921,7 @@ impl SinkHandle {
         submitted: &[u8],
         threads: usize,
         live: Option<LiveTap>,
+        delay: std::time::Duration,
     ) -> Result<Self> {
         let mut sinks = Sinks::new(dir, s, submitted, threads)?;
         let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(64);
@@ -931,6 +932,9 @@ impl SinkHandle {
                 for m in rx {
                     if first_error.is_some() {
                         continue; // keep draining so that the simulation never blocks
+                    }
+                    if !delay.is_zero() {
+                        std::thread::sleep(delay);
                     }
                     let r = match m {
                         Msg::Probe(p) => sinks.write(&p),
@@ -1120,6 +1124,9 @@ pub struct RunOptions {
     pub stop: Stop,
     /// A live observer of the probes and events.
     pub live: Option<LiveTap>,
+    /// A pause of the writer thread before each record: a slow disk, for tests of the
+    /// writer's isolation (zero in use).
+    pub writer_delay: std::time::Duration,
 }
 
 /// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
@@ -1209,7 +1216,14 @@ pub fn run(
         Some(b) => b.clone(),
         None => serde_json::to_vec_pretty(&s.spec)?,
     };
-    let mut sinks = SinkHandle::new(dir, s, &submitted, opts.threads.max(1), opts.live.clone())?;
+    let mut sinks = SinkHandle::new(
+        dir,
+        s,
+        &submitted,
+        opts.threads.max(1),
+        opts.live.clone(),
+        opts.writer_delay,
+    )?;
     // on a resume the files are rewritten from the kept samples and events
     {
         let mut events = st.summary.events.iter().peekable();
