@@ -429,6 +429,15 @@ struct Sinks {
 /// followed by `uplift_p0_kpa` … `uplift_p9_kpa`, the base profile upstream to downstream.
 pub const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination";
 
+/// Particle positions and radii in a frame are rounded to this fraction of the smallest
+/// grain's radius.
+const PARTICLE_QUANTUM: f64 = 50.0;
+
+/// zstd level of the trajectory's chunks. Level 19 would take el-shamy's particle frames
+/// from about 13 to 11 bytes a grain, but the mcap crate's indexed chunk reader
+/// (`Summary::stream_chunk`) then returns only part of a chunk's messages, so the default stays.
+pub const ZSTD_LEVEL: u32 = 3;
+
 /// Points of the base pressure profile.
 pub const PROFILE_POINTS: usize = 10;
 
@@ -461,6 +470,7 @@ impl Sinks {
         let f = BufWriter::new(File::create(dir.join("trajectory.mcap.partial"))?);
         let mut mcap = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            .compression_level(ZSTD_LEVEL)
             .create(f)?;
         let schema = mcap.add_schema("levee.Probe", "jsonschema", PROBE_SCHEMA.as_bytes())?;
         let channel = mcap.add_channel(schema, "/probes", "json", &BTreeMap::new())?;
@@ -620,23 +630,30 @@ impl Sinks {
         use foxglove::messages::packed_element_field::NumericType;
         use foxglove::messages::{PackedElementField, PointCloud};
         let ps = &w.particles;
+        let grain = |k: usize| ps.clump[k] == crate::physics::dem::particles::NO_CLUMP;
+        // Positions and radii are rounded to 1/50 of the smallest grain's radius, and speeds
+        // to 10 mantissa bits (3 significant digits): the dropped bits are noise to a viewer,
+        // and zeros compress: a frame of el-shamy takes about 13 instead of 18 bytes a grain.
+        let r_min = (0..ps.len())
+            .filter(|&k| grain(k))
+            .map(|k| ps.shape[k].radius)
+            .fold(f64::INFINITY, f64::min);
+        let q = if r_min.is_finite() {
+            r_min * n / PARTICLE_QUANTUM
+        } else {
+            0.0
+        };
+        let round = |x: f64| if q > 0.0 { (x / q).round() * q } else { x };
         let mut data = Vec::with_capacity(ps.len() * 20);
-        for k in 0..ps.len() {
-            if ps.clump[k] != crate::physics::dem::particles::NO_CLUMP {
-                continue;
-            }
+        for k in (0..ps.len()).filter(|&k| grain(k)) {
             let s = ps.shape[k];
             let v = ps.motion[k].vel;
-            let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-            for x in [
-                s.pos[0] * n,
-                s.pos[1] * n,
-                s.pos[2] * n,
-                s.radius * n,
-                speed,
-            ] {
-                data.extend_from_slice(&(x as f32).to_le_bytes());
+            let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() as f32;
+            for x in [s.pos[0] * n, s.pos[1] * n, s.pos[2] * n, s.radius * n] {
+                data.extend_from_slice(&(round(x) as f32).to_le_bytes());
             }
+            let speed = f32::from_bits(speed.to_bits() & 0xFFFF_E000);
+            data.extend_from_slice(&speed.to_le_bytes());
         }
         let field = |name: &str, i: u32| PackedElementField {
             name: name.into(),
