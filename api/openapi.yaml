@@ -225,6 +225,23 @@ paths:
           description: Switching to the WebSocket protocol.
         '400': { $ref: '#/components/responses/BadRequest' }
         '404': { $ref: '#/components/responses/NotFound' }
+  /jobs/{jobID}/foxglove:
+    get:
+      tags: [Extensions]
+      summary: Live job over the Foxglove WebSocket protocol
+      description: |
+        Upgrade with subprotocol `foxglove.sdk.v1` or `foxglove.websocket.v1`: serverInfo and
+        advertise (`/probes`, `/events` as JSON, `/particles` as foxglove.PointCloud), then
+        binary message frames for the subscribed channels, the frames so far first.
+      operationId: getFoxglove
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - $ref: '#/components/parameters/apiKey'
+      responses:
+        '101':
+          description: Switching to the WebSocket protocol.
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
   /jobs/{jobID}/trajectory.mcap:
     get:
       tags: [Extensions]

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use futures_util::StreamExt;
+use futures_util::{SinkExt, StreamExt};
 use levee::service::{Config, Service, run_until};
 use serde_json::{Value, json};
 
@@ -747,4 +747,94 @@ fn sigkill_and_restart_lose_no_job() {
     });
     child.kill().unwrap();
     child.wait().unwrap();
+}
+
+/// `/jobs/{id}/foxglove` speaks the Foxglove WebSocket protocol: the subprotocol is
+/// negotiated, `serverInfo` and `advertise` name the trajectory's channels with their schemas,
+/// and a subscriber gets binary message frames (opcode 1, its subscription id, the prototype
+/// log time) of every probe sample (JSON) and particle frames (protobuf), the earlier ones first.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foxglove_websocket_protocol() {
+    use tokio_tungstenite::tungstenite::Message as M;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let dir = scratch("foxglove");
+    let srv = Server::start(&dir, None, 1).await;
+    let c = reqwest::Client::new();
+    let (_, info) = submit(&c, &srv.base, &tiny()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    wait_status(&c, &srv.base, &id, "successful", Duration::from_secs(60)).await;
+    let url = format!(
+        "{}/jobs/{id}/foxglove",
+        srv.base.replace("http://", "ws://")
+    );
+    let mut req = url.into_client_request().unwrap();
+    req.headers_mut().insert(
+        "sec-websocket-protocol",
+        "foxglove.websocket.v1".parse().unwrap(),
+    );
+    let (mut ws, resp) = tokio_tungstenite::connect_async(req).await.unwrap();
+    assert_eq!(
+        resp.headers()["sec-websocket-protocol"],
+        "foxglove.websocket.v1"
+    );
+    let mut texts = Vec::new();
+    while texts.len() < 2 {
+        match ws.next().await.unwrap().unwrap() {
+            M::Text(t) => texts.push(serde_json::from_str::<Value>(&t).unwrap()),
+            other => panic!("expected text, got {other:?}"),
+        }
+    }
+    assert_eq!(texts[0]["op"], "serverInfo");
+    let adv = texts[1].clone();
+    assert_eq!(adv["op"], "advertise");
+    let chans = adv["channels"].as_array().unwrap();
+    let by_topic = |t: &str| chans.iter().find(|c| c["topic"] == t).unwrap().clone();
+    assert_eq!(by_topic("/particles")["schemaName"], "foxglove.PointCloud");
+    assert_eq!(by_topic("/probes")["encoding"], "json");
+    let (probes, particles) = (
+        by_topic("/probes")["id"].clone(),
+        by_topic("/particles")["id"].clone(),
+    );
+    let sub = json!({ "op": "subscribe", "subscriptions": [
+        { "id": 7, "channelId": probes }, { "id": 9, "channelId": particles } ] });
+    ws.send(M::Text(sub.to_string().into())).await.unwrap();
+    let rows = {
+        let p =
+            levee::service::Service::open(Config::new("127.0.0.1:0".parse().unwrap(), dir.clone()))
+                .await
+                .unwrap()
+                .job_dir(uuid::Uuid::parse_str(&id).unwrap())
+                .join("probes.csv");
+        std::fs::read_to_string(p).unwrap().lines().count() - 1
+    };
+    let (mut n_probe, mut n_particles, mut last_t) = (0, 0, 0u64);
+    while n_probe < rows {
+        let m = tokio::time::timeout(Duration::from_secs(10), ws.next())
+            .await
+            .expect("frames come")
+            .unwrap()
+            .unwrap();
+        let M::Binary(b) = m else { continue };
+        assert_eq!(b[0], 1, "message data opcode");
+        let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
+        let t = u64::from_le_bytes(b[5..13].try_into().unwrap());
+        match sub {
+            7 => {
+                let v: Value = serde_json::from_slice(&b[13..]).unwrap();
+                assert!(v["head_m"].is_number());
+                assert!(t >= last_t, "probe times in order");
+                last_t = t;
+                n_probe += 1;
+            }
+            9 => {
+                // a PointCloud of 100 grains holds at least their 2,000 bytes of points
+                assert!(b.len() > 13 + 2000, "{} bytes", b.len());
+                n_particles += 1;
+            }
+            other => panic!("unknown subscription {other}"),
+        }
+    }
+    assert_eq!(n_probe, rows);
+    assert!(n_particles >= 1);
+    srv.shutdown().await;
 }

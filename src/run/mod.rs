@@ -453,9 +453,39 @@ fn timestamp(t_s: f64) -> foxglove::messages::Timestamp {
     foxglove::messages::Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
 }
 
+/// A `foxglove.PointCloud` (protobuf) in the `world` frame from packed little-endian float32
+/// points of x, y, z, radius and speed (20 bytes each): the trajectory's `/particles` message.
+pub fn point_cloud(t_s: f64, data: Vec<u8>) -> Result<Vec<u8>> {
+    use foxglove::Encode;
+    use foxglove::messages::packed_element_field::NumericType;
+    use foxglove::messages::{PackedElementField, PointCloud};
+    let field = |name: &str, i: u32| PackedElementField {
+        name: name.into(),
+        offset: 4 * i,
+        r#type: NumericType::Float32 as i32,
+    };
+    let msg = PointCloud {
+        timestamp: Some(timestamp(t_s)),
+        frame_id: "world".into(),
+        pose: None,
+        point_stride: 20,
+        fields: vec![
+            field("x", 0),
+            field("y", 1),
+            field("z", 2),
+            field("radius", 3),
+            field("speed", 4),
+        ],
+        data: data.into(),
+    };
+    let mut buf = Vec::new();
+    msg.encode(&mut buf)?;
+    Ok(buf)
+}
+
 /// MCAP log time of a prototype time (s): nanoseconds from the Unix epoch, so that a viewer's
 /// timeline reads in prototype seconds from 1970-01-01T00:00:00Z.
-fn log_time(t_s: f64) -> u64 {
+pub fn log_time(t_s: f64) -> u64 {
     (t_s.max(0.0) * 1e9) as u64
 }
 
@@ -626,9 +656,6 @@ impl Sinks {
     /// A particle frame: one point per grain (x, y, z, radius in prototype m, speed in m/s as
     /// float32), in the `world` frame.
     fn encode_particles(t_s: f64, w: &World, n: f64) -> Result<Vec<u8>> {
-        use foxglove::Encode;
-        use foxglove::messages::packed_element_field::NumericType;
-        use foxglove::messages::{PackedElementField, PointCloud};
         let ps = &w.particles;
         let grain = |k: usize| ps.clump[k] == crate::physics::dem::particles::NO_CLUMP;
         // Positions and radii are rounded to 1/50 of the smallest grain's radius, and speeds
@@ -655,28 +682,7 @@ impl Sinks {
             let speed = f32::from_bits(speed.to_bits() & 0xFFFF_E000);
             data.extend_from_slice(&speed.to_le_bytes());
         }
-        let field = |name: &str, i: u32| PackedElementField {
-            name: name.into(),
-            offset: 4 * i,
-            r#type: NumericType::Float32 as i32,
-        };
-        let msg = PointCloud {
-            timestamp: Some(timestamp(t_s)),
-            frame_id: "world".into(),
-            pose: None,
-            point_stride: 20,
-            fields: vec![
-                field("x", 0),
-                field("y", 1),
-                field("z", 2),
-                field("radius", 3),
-                field("speed", 4),
-            ],
-            data: data.into(),
-        };
-        let mut buf = Vec::new();
-        msg.encode(&mut buf)?;
-        Ok(buf)
+        point_cloud(t_s, data)
     }
 
     /// A vertical section (x–z) of the fluid through the middle of the width, as a

@@ -155,7 +155,7 @@ impl<S: Send + Sync> FromRequest<S> for Body_ {
 
 /// Every route (method, path), in the order of `api/openapi.yaml`; the router is built from
 /// this list, and a test checks it against the document both ways.
-pub const ROUTES: [(&str, &str); 18] = [
+pub const ROUTES: [(&str, &str); 19] = [
     ("get", "/"),
     ("get", "/dashboard"),
     ("get", "/conformance"),
@@ -168,6 +168,7 @@ pub const ROUTES: [(&str, &str); 18] = [
     ("delete", "/jobs/{jobID}"),
     ("get", "/jobs/{jobID}/results"),
     ("get", "/jobs/{jobID}/stream"),
+    ("get", "/jobs/{jobID}/foxglove"),
     ("get", "/jobs/{jobID}/trajectory.mcap"),
     ("get", "/jobs/{jobID}/probes"),
     ("get", "/jobs/{jobID}/plots/{file}"),
@@ -190,6 +191,7 @@ fn handler(method: &str, path: &str) -> MethodRouter<AppState> {
         ("delete", "/jobs/{jobID}") => delete(dismiss),
         ("get", "/jobs/{jobID}/results") => get(results),
         ("get", "/jobs/{jobID}/stream") => get(stream),
+        ("get", "/jobs/{jobID}/foxglove") => get(foxglove),
         ("get", "/jobs/{jobID}/trajectory.mcap") => get(trajectory),
         ("get", "/jobs/{jobID}/probes") => get(probes),
         ("get", "/jobs/{jobID}/plots/{file}") => get(plot_file),
@@ -1095,6 +1097,22 @@ async fn stream(
     let j = load(&svc, &id).await?;
     let b = base(&headers);
     Ok(ws.on_upgrade(move |socket| feed_socket(svc, j, b, socket, closing)))
+}
+
+async fn foxglove(
+    State((svc, closing)): State<AppState>,
+    Path(id): Path<String>,
+    Query(kq): Query<KeyQuery>,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> ApiResult<Response> {
+    if kq.api_key.is_some() {
+        caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
+    }
+    let j = load(&svc, &id).await?;
+    Ok(ws
+        .protocols(super::foxglove_ws::SUBPROTOCOLS)
+        .on_upgrade(move |socket| super::foxglove_ws::serve_client(svc, j, socket, closing)))
 }
 
 /// Sends a job's frames to one WebSocket client: the status, the frames so far, then the

@@ -6,6 +6,7 @@
 //! job's heartbeat, and its live feed ([`live`]).
 
 pub mod api;
+pub mod foxglove_ws;
 pub mod live;
 pub mod metrics;
 pub mod store;

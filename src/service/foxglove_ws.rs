@@ -1,0 +1,194 @@
+//! `/jobs/{id}/foxglove`: a running job over the Foxglove WebSocket protocol (subprotocols
+//! `foxglove.sdk.v1` and `foxglove.websocket.v1`), so that Foxglove or Lichtblick can watch it
+//! live with the trajectory's channels and schemas: `/probes` and `/events` (JSON, the
+//! `api/schemas` JSON Schemas) and `/particles` (`foxglove.PointCloud`, protobuf).
+//!
+//! The server sends `serverInfo` and `advertise`; a client `subscribe`s to channels and gets
+//! each message as a binary frame (opcode 1, subscription id, log time in ns, payload), the
+//! frames so far first. Log times are the prototype times, as in the MCAP file.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::ws::{CloseFrame, Message, WebSocket};
+use base64::Engine;
+use serde_json::{Value, json};
+use tokio::sync::broadcast::error::RecvError;
+use tokio::sync::watch;
+
+use super::Service;
+use super::store::Job;
+use crate::run::{EVENT_SCHEMA, PROBE_SCHEMA};
+
+/// The subprotocols accepted.
+pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
+
+const PROBES: u32 = 1;
+const EVENTS: u32 = 2;
+const PARTICLES: u32 = 3;
+
+fn advertise() -> Value {
+    let pc = <foxglove::messages::PointCloud as foxglove::Encode>::get_schema()
+        .expect("well-known schemas have one");
+    json!({
+        "op": "advertise",
+        "channels": [
+            { "id": PROBES, "topic": "/probes", "encoding": "json", "schemaName": "levee.Probe",
+              "schema": PROBE_SCHEMA, "schemaEncoding": "jsonschema" },
+            { "id": EVENTS, "topic": "/events", "encoding": "json", "schemaName": "levee.Event",
+              "schema": EVENT_SCHEMA, "schemaEncoding": "jsonschema" },
+            { "id": PARTICLES, "topic": "/particles", "encoding": "protobuf",
+              "schemaName": pc.name,
+              "schema": base64::engine::general_purpose::STANDARD.encode(&pc.data),
+              "schemaEncoding": "protobuf" },
+        ]
+    })
+}
+
+/// The channel and payload of a live frame, when it has one here.
+fn translate(text: &str) -> Option<(u32, u64, Vec<u8>)> {
+    let v: Value = serde_json::from_str(text).ok()?;
+    let t = v["time_s"].as_f64().unwrap_or(0.0);
+    let ns = crate::run::log_time(t);
+    match v["type"].as_str()? {
+        "probe" => Some((PROBES, ns, text.as_bytes().to_vec())),
+        "event" => Some((EVENTS, ns, text.as_bytes().to_vec())),
+        "particles" => {
+            let col = |k: &str| -> Vec<f32> {
+                v[k].as_array()
+                    .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(0.0) as f32).collect())
+                    .unwrap_or_default()
+            };
+            let (x, z, r, s) = (col("x"), col("z"), col("r"), col("speed"));
+            let members: std::collections::HashSet<u64> = v["structure"]
+                .as_array()
+                .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+                .unwrap_or_default();
+            let mut data = Vec::with_capacity(x.len() * 20);
+            for i in 0..x.len().min(z.len()).min(r.len()).min(s.len()) {
+                if members.contains(&(i as u64)) {
+                    continue;
+                }
+                for f in [x[i], 0.0, z[i], r[i], s[i]] {
+                    data.extend_from_slice(&f.to_le_bytes());
+                }
+            }
+            let msg = crate::run::point_cloud(t, data).ok()?;
+            Some((PARTICLES, ns, msg))
+        }
+        _ => None,
+    }
+}
+
+fn binary(sub: u32, ns: u64, payload: &[u8]) -> Message {
+    let mut b = Vec::with_capacity(13 + payload.len());
+    b.push(1u8);
+    b.extend_from_slice(&sub.to_le_bytes());
+    b.extend_from_slice(&ns.to_le_bytes());
+    b.extend_from_slice(payload);
+    Message::Binary(Bytes::from(b))
+}
+
+/// Serves one Foxglove client.
+pub async fn serve_client(
+    svc: Arc<Service>,
+    job: Job,
+    mut socket: WebSocket,
+    mut closing: watch::Receiver<bool>,
+) {
+    svc.metrics.ws_clients.inc();
+    let info = json!({
+        "op": "serverInfo",
+        "name": format!("levee {} job {}", env!("CARGO_PKG_VERSION"), job.id),
+        "capabilities": [],
+        "supportedEncodings": [],
+        "metadata": { "jobID": job.id.to_string(), "status": job.status.as_str() },
+        "sessionId": job.id.to_string(),
+    });
+    let feed = svc
+        .hub
+        .get(job.id)
+        .or_else(|| (!job.status.is_final()).then(|| svc.hub.open(job.id)));
+    let ok = socket
+        .send(Message::Text(info.to_string().into()))
+        .await
+        .is_ok()
+        && socket
+            .send(Message::Text(advertise().to_string().into()))
+            .await
+            .is_ok();
+    let Some(feed) = feed.filter(|_| ok) else {
+        let _ = socket
+            .send(Message::Close(Some(CloseFrame {
+                code: 1000,
+                reason: "the job has ended; its trajectory.mcap holds everything".into(),
+            })))
+            .await;
+        svc.metrics.ws_clients.dec();
+        return;
+    };
+    // subscription id per channel
+    let mut subs: HashMap<u32, u32> = HashMap::new();
+    let (_, _, mut rx) = feed.subscribe();
+    let mut last = 0u64;
+    loop {
+        tokio::select! {
+            m = socket.recv() => match m {
+                Some(Ok(Message::Text(t))) => {
+                    let v: Value = serde_json::from_str(&t).unwrap_or_default();
+                    match v["op"].as_str() {
+                        Some("subscribe") => {
+                            let mut new = Vec::new();
+                            for s in v["subscriptions"].as_array().into_iter().flatten() {
+                                if let (Some(id), Some(ch)) = (s["id"].as_u64(), s["channelId"].as_u64()) {
+                                    subs.insert(ch as u32, id as u32);
+                                    new.push(ch as u32);
+                                }
+                            }
+                            // the frames so far, of the channels just subscribed
+                            let (replay, _, _) = feed.subscribe();
+                            for (seq, text) in replay {
+                                last = last.max(seq);
+                                if let Some((ch, ns, p)) = translate(&text)
+                                    && new.contains(&ch)
+                                    && socket.send(binary(subs[&ch], ns, &p)).await.is_err()
+                                {
+                                    break;
+                                }
+                            }
+                        }
+                        Some("unsubscribe") => {
+                            let ids: Vec<u64> = v["subscriptionIds"].as_array().into_iter().flatten().filter_map(|x| x.as_u64()).collect();
+                            subs.retain(|_, s| !ids.contains(&(*s as u64)));
+                        }
+                        _ => {}
+                    }
+                }
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                _ => {}
+            },
+            m = rx.recv() => match m {
+                Ok((seq, text)) => {
+                    if seq <= last { continue; }
+                    last = seq;
+                    if let Some((ch, ns, p)) = translate(&text)
+                        && let Some(&sub) = subs.get(&ch)
+                        && socket.send(binary(sub, ns, &p)).await.is_err()
+                    {
+                        break;
+                    }
+                }
+                Err(RecvError::Lagged(n)) => {
+                    svc.metrics.dropped_frames.inc_by(n);
+                }
+                Err(RecvError::Closed) => break,
+            },
+            _ = closing.changed() => {
+                let _ = socket.send(Message::Close(Some(CloseFrame { code: 1001, reason: "the server is shutting down".into() }))).await;
+                break;
+            }
+        }
+    }
+    svc.metrics.ws_clients.dec();
+}
