@@ -980,3 +980,93 @@ fn structure_load_under_seepage() {
     assert!(f.y.abs() < 1e-6 * uplift, "F_y {:.3e} N", f.y);
     assert!(m.x.abs() < 1e-6 * uplift * hs, "M_x {:.3e} N·m", m.x);
 }
+
+/// The porosity of the cells under a structure is the bed's: the soil inside the masked cells
+/// of the structure's footprint is not pushed into the cells below. A simple-cubic bed of 4 mm
+/// spheres (porosity 1 − π/6 = 0.476) fills z < 40 mm everywhere, and a structure box with its
+/// base at 34 mm sits over the middle (its lowest members overlap the top grains; nothing is
+/// stepped, only averaged); 10 mm cells, so the row 30–40 mm is masked under the box. The row
+/// below (20–30 mm) under the box must have the porosity it has away from it, within 0.005
+/// (it was much lower when the masked cells' shares moved into it).
+#[test]
+fn porosity_under_a_structure_is_the_beds() {
+    use levee::physics::clump::MemberSphere;
+    use levee::physics::world::ClumpSpec;
+    use nalgebra::Vector3;
+    let params = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -G],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [0.1, 0.02, 0.1],
+            periodic: [false; 3],
+        },
+    };
+    let mut b = WorldBuilder::new(params, ContactTable::single(contact()));
+    let r = 2e-3;
+    let (x0, base) = (0.03, 0.034);
+    for k in 0..10 {
+        for j in 0..5 {
+            for i in 0..25 {
+                let p = [
+                    r + 2.0 * r * i as f64,
+                    r + 2.0 * r * j as f64,
+                    r + 2.0 * r * k as f64,
+                ];
+                b.add_sphere(SphereSpec::new(p, r, 2650.0));
+            }
+        }
+    }
+    let rm = 2.5e-3;
+    let mut spheres = Vec::new();
+    for k in 0..4 {
+        for j in 0..4 {
+            for i in 0..8 {
+                spheres.push(MemberSphere {
+                    pos: Vector3::new(
+                        x0 + rm + 2.0 * rm * i as f64,
+                        rm + 2.0 * rm * j as f64,
+                        base + rm + 2.0 * rm * k as f64,
+                    ),
+                    radius: rm,
+                });
+            }
+        }
+    }
+    b.add_clump(ClumpSpec {
+        spheres,
+        density: 2000.0,
+        material: levee::physics::dem::particles::MaterialId(0),
+        vel: [0.0; 3],
+        angvel: [0.0; 3],
+    });
+    let dem = b.build().unwrap();
+    let grid = FluidGrid::over([0.0; 3], [0.1, 0.02, 0.06], [10, 1, 6]);
+    let fl = Fluid::new(
+        grid,
+        FluidParams::default(),
+        G,
+        vec![Patch::whole(Face::ZMax, 0)],
+    )
+    .unwrap();
+    let w = CoupledWorld::new(dem, fl, 1).unwrap();
+    let g = *w.fluid.grid();
+    let n_at = |i: usize, k: usize| w.fluid.porosity[g.index([i, 0, k])];
+    // the masked cells: row 3 (30–40 mm) under the box
+    assert!(!w.fluid.active()[g.index([5, 0, 3])]);
+    assert!(w.fluid.active()[g.index([1, 0, 3])]);
+    let away = n_at(1, 2);
+    assert!(
+        (away - (1.0 - std::f64::consts::PI / 6.0)).abs() < 0.03,
+        "{away}"
+    );
+    for i in 4..6 {
+        let under = n_at(i, 2);
+        assert!(
+            (under - away).abs() < 0.005,
+            "porosity under the structure {under:.3}, away from it {away:.3}"
+        );
+    }
+}

@@ -8,9 +8,13 @@
 //!    the porosity `n`), the mean solid velocity and the Sauter mean diameter `Σd³/Σd²`, each
 //!    particle spread over the eight nearest cell centres with trilinear (cloud-in-cell)
 //!    weights, so a particle crossing a face changes the fields continuously. Clump members are
-//!    not soil: the cells whose centres lie inside a clump's box are masked as impervious.
+//!    not soil: the cells whose centres lie inside a clump's box are masked as impervious, and
+//!    the shares of masked cells are dropped (the soil in a masked cell is not moved into the
+//!    cells below, which would leave them with the porosity of a much denser bed).
 //! 2. **Fluid step** ([`Fluid::step`]) with `∂n/∂t` from the change since the last step.
-//! 3. **Forces** on each particle, with the same weights: its volume share of the cells' drag,
+//! 3. **Forces** on each particle, with the same weights renormalised over the active cells (a
+//!    grain next to or inside a masked cell feels the flow of the active cells around it): its
+//!    volume share of the cells' drag,
 //!    `f V_p / (1 − n) = V_p β/(1 − n) (u − v_s)`, plus the pressure-gradient force `−V_p ∇p`
 //!    (with `∇p = ∇P − ρ g`, it includes the buoyancy `ρ g V_p`). Their sum over the particles
 //!    equals the drag the fluid feels (the reaction is in the fluid's implicit drag term).
@@ -233,9 +237,13 @@ impl CoupledWorld {
             let v = ps.motion[k].vel;
             let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
             let d = 2.0 * s.radius;
-            let w = active_weights(&g, &active, s.pos);
+            // plain trilinear shares, the shares of masked cells dropped: moving them into the
+            // active neighbours would pack the soil under a structure's footprint into the
+            // cells below it (a porosity near the floor value, a bed that hardly lets water
+            // through under the base)
+            let w = g.weights(s.pos);
             for &(c, wt) in &w {
-                if wt == 0.0 {
+                if wt == 0.0 || !active[c] {
                     continue;
                 }
                 solid[c] += wt * vp;
