@@ -68,6 +68,10 @@ impl Table {
             header.iter().map(|h| (h.clone(), Vec::new())).collect();
         let mut stage = Vec::new();
         for line in lines {
+            // a line cut short (a run still writing, a killed run) is skipped
+            if line.split(',').count() != header.len() {
+                continue;
+            }
             for (h, v) in header.iter().zip(line.split(',')) {
                 if h == "stage" {
                     stage.push(v.to_string());
