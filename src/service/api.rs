@@ -398,7 +398,6 @@ async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<V
             "probes_csv": { "title": "Probe series (CSV)", "schema": { "type": "string", "contentMediaType": "text/csv" } },
         });
     } else {
-        let any = json!({});
         let mut inputs = serde_json::Map::new();
         let mut outputs = serde_json::Map::new();
         for (name, schema) in echo_io() {
@@ -408,7 +407,6 @@ async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<V
             );
             outputs.insert(name.to_string(), json!({ "title": name, "schema": schema }));
         }
-        let _ = any;
         d["inputs"] = Value::Object(inputs);
         d["outputs"] = Value::Object(outputs);
     }
