@@ -1288,22 +1288,10 @@ pub fn run(
         });
         let mut flow = Flow::Done;
         match (name, &mut st.phase) {
-            ("settle_1g", Phase::Dry(w)) => {
-                if !sp.soil.frozen {
-                    flow = settle(
-                        w,
-                        v_settle,
-                        settle_t,
-                        check,
-                        progress,
-                        name,
-                        st.time_offset,
-                        &opts.stop,
-                    )?;
+            ("settle_1g" | "settle_ng", Phase::Dry(w)) => {
+                if name == "settle_ng" {
+                    w.set_gravity([0.0, 0.0, -n_g]);
                 }
-            }
-            ("settle_ng", Phase::Dry(w)) => {
-                w.set_gravity([0.0, 0.0, -n_g]);
                 if !sp.soil.frozen {
                     flow = settle(
                         w,

@@ -1082,6 +1082,14 @@ async fn metrics(State((svc, _)): State<AppState>) -> ApiResult<Response> {
         .into_response())
 }
 
+/// The job of a WebSocket route; a key given as `?api_key=` must be known (reads need none).
+async fn socket_job(svc: &Service, id: &str, kq: &KeyQuery, headers: &HeaderMap) -> ApiResult<Job> {
+    if kq.api_key.is_some() {
+        caller_key(svc, headers, kq.api_key.as_deref()).await?;
+    }
+    load(svc, id).await
+}
+
 async fn stream(
     State((svc, closing)): State<AppState>,
     Path(id): Path<String>,
@@ -1089,10 +1097,7 @@ async fn stream(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> ApiResult<Response> {
-    if kq.api_key.is_some() {
-        caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
-    }
-    let j = load(&svc, &id).await?;
+    let j = socket_job(&svc, &id, &kq, &headers).await?;
     let b = base(&headers);
     Ok(ws.on_upgrade(move |socket| feed_socket(svc, j, b, socket, closing)))
 }
@@ -1104,10 +1109,7 @@ async fn foxglove(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> ApiResult<Response> {
-    if kq.api_key.is_some() {
-        caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
-    }
-    let j = load(&svc, &id).await?;
+    let j = socket_job(&svc, &id, &kq, &headers).await?;
     Ok(ws
         .protocols(super::foxglove_ws::SUBPROTOCOLS)
         .on_upgrade(move |socket| super::foxglove_ws::serve_client(svc, j, socket, closing)))

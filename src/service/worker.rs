@@ -207,18 +207,13 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                     _ = beat.tick() => {
                         let (p, m) = slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
                         match svc.store.heartbeat(id, job.attempt, svc.cfg.lease, p, &m).await {
-                            Ok(hb) => {
-                                if !hb.owned {
-                                    rj.request_stop(if hb.dismiss_requested { StopReason::Dismissed } else { StopReason::LostLease });
-                                    // a dismissal shows as a lost lease (the job is no longer running)
-                                    if let Ok(Some(j)) = svc.store.get(id).await && j.status == Status::Dismissed {
-                                        rj.request_stop(StopReason::Dismissed);
-                                    }
-                                }
-                                if hb.dismiss_requested {
-                                    rj.request_stop(StopReason::Dismissed);
-                                }
+                            Ok(hb) if !hb.owned => {
+                                // the job is no longer running under this attempt: dismissed
+                                // (by a client on any node) or taken over by another worker
+                                let dismissed = matches!(svc.store.get(id).await, Ok(Some(j)) if j.status == Status::Dismissed);
+                                rj.request_stop(if dismissed { StopReason::Dismissed } else { StopReason::LostLease });
                             }
+                            Ok(_) => {}
                             Err(e) => eprintln!("levee: job {id}: heartbeat: {e:#}"),
                         }
                         if (p, &m) != (last.0, &last.1) {
