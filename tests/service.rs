@@ -47,14 +47,14 @@ impl Server {
     }
 }
 
-fn scratch(name: &str) -> PathBuf {
+pub(crate) fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("levee-svc-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
 }
 
-fn tiny() -> Value {
+pub(crate) fn tiny() -> Value {
     let p = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
@@ -66,13 +66,13 @@ fn endless() -> Value {
     s
 }
 
-async fn get(c: &reqwest::Client, url: &str) -> (u16, Value) {
+pub(crate) async fn get(c: &reqwest::Client, url: &str) -> (u16, Value) {
     let r = c.get(url).send().await.unwrap();
     let code = r.status().as_u16();
     (code, r.json().await.unwrap_or(Value::Null))
 }
 
-async fn submit(c: &reqwest::Client, base: &str, scenario: &Value) -> (u16, Value) {
+pub(crate) async fn submit(c: &reqwest::Client, base: &str, scenario: &Value) -> (u16, Value) {
     let r = c
         .post(format!("{base}/processes/levee-failure/execution"))
         .json(&json!({ "inputs": { "scenario": scenario } }))
@@ -83,7 +83,7 @@ async fn submit(c: &reqwest::Client, base: &str, scenario: &Value) -> (u16, Valu
     (code, r.json().await.unwrap())
 }
 
-async fn wait_status(
+pub(crate) async fn wait_status(
     c: &reqwest::Client,
     base: &str,
     id: &str,
@@ -105,7 +105,7 @@ async fn wait_status(
 }
 
 /// A fresh PostgreSQL database for one test, from `LEVEE_TEST_PG_URL` (None without it).
-async fn pg_database() -> Option<(String, String)> {
+pub(crate) async fn pg_database() -> Option<(String, String)> {
     let url = std::env::var("LEVEE_TEST_PG_URL").ok()?;
     use sqlx::Executor;
     let pool = sqlx::postgres::PgPool::connect(&url).await.unwrap();
@@ -117,7 +117,7 @@ async fn pg_database() -> Option<(String, String)> {
     Some((format!("{base}/{name}"), name))
 }
 
-async fn pg_drop(name: &str) {
+pub(crate) async fn pg_drop(name: &str) {
     let url = std::env::var("LEVEE_TEST_PG_URL").unwrap();
     use sqlx::Executor;
     let pool = sqlx::postgres::PgPool::connect(&url).await.unwrap();
@@ -349,6 +349,15 @@ async fn story(database: Option<String>, tag: &str) {
         .unwrap();
     assert!(m.contains("levee_jobs{status=\"successful\"} 2"), "{m}");
     assert!(m.contains("route=\"/jobs/{jobID}\""));
+    // one levee-failure job claimed and run (echo runs at once, without a worker)
+    assert!(m.contains("levee_job_queue_wait_seconds_count 1\n"), "{m}");
+    assert!(m.contains("levee_job_run_seconds_count 1\n"), "{m}");
+    assert!(
+        m.contains(
+            "route=\"/processes/{processID}/execution\",method=\"POST\",status=\"201\"} 2\n"
+        ),
+        "{m}"
+    );
     let (code, ready) = get(&c, &format!("{b}/readyz")).await;
     assert_eq!(code, 200, "{ready}");
     srv.shutdown().await;
@@ -836,5 +845,153 @@ async fn foxglove_websocket_protocol() {
     }
     assert_eq!(n_probe, rows);
     assert!(n_particles >= 1);
+    srv.shutdown().await;
+}
+
+/// A slow client (a 4 KiB receive buffer, reading nothing while frames pour in) never slows
+/// the publisher: 20,000 frames of 2 KB are published in well under two seconds; the client,
+/// reading at last, gets `lagged` notices whose `missed` counts plus the frames it received
+/// make exactly the frames published, in order, then the final status; `/metrics` counts the
+/// dropped frames and the connected client.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_subscriber_gets_lagged_notices_and_never_slows_the_job() {
+    use tokio_tungstenite::tungstenite::Message as M;
+    const N: u64 = 20_000;
+    let dir = scratch("lagged");
+    // no workers: the job stays queued and the test publishes its frames itself
+    let srv = Server::start(&dir, None, 0).await;
+    let c = reqwest::Client::new();
+    let b = srv.base.clone();
+    let (_, info) = submit(&c, &b, &endless()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    let feed = srv.svc.hub.open(uuid::Uuid::parse_str(&id).unwrap());
+
+    let addr: std::net::SocketAddr = b.trim_start_matches("http://").parse().unwrap();
+    let sock = tokio::net::TcpSocket::new_v4().unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    let stream = sock.connect(addr).await.unwrap();
+    let url = format!("ws://{addr}/jobs/{id}/stream");
+    let (mut ws, _) = tokio_tungstenite::client_async(url, stream).await.unwrap();
+    let t = Instant::now();
+    while feed.subscribers() == 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "the client subscribes"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let m = c
+        .get(format!("{b}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(m.contains("levee_websocket_clients 1\n"), "{m}");
+
+    let pad = "x".repeat(2000);
+    let t = Instant::now();
+    for n in 1..=N {
+        feed.publish(json!({ "type": "probe", "n": n, "pad": pad }).to_string());
+    }
+    let publish_s = t.elapsed().as_secs_f64();
+    feed.close(
+        json!({ "type": "status", "jobID": id, "status": "successful", "progress": 100 })
+            .to_string(),
+    );
+    eprintln!("published {N} frames in {publish_s:.3} s with a stalled subscriber");
+    assert!(
+        publish_s < 2.0,
+        "publishing waited for the slow client: {publish_s} s"
+    );
+
+    let (mut got, mut missed, mut last_n, mut notices) = (0u64, 0u64, 0u64, 0);
+    let mut final_status = Value::Null;
+    while let Some(m) = tokio::time::timeout(Duration::from_secs(30), ws.next())
+        .await
+        .expect("the stream ends after the final status")
+    {
+        let M::Text(t) = m.unwrap() else { continue };
+        let v: Value = serde_json::from_str(&t).unwrap();
+        match v["type"].as_str().unwrap() {
+            "probe" => {
+                let n = v["n"].as_u64().unwrap();
+                assert!(n > last_n, "frames in order: {n} after {last_n}");
+                last_n = n;
+                got += 1;
+            }
+            "lagged" => {
+                missed += v["missed"].as_u64().unwrap();
+                notices += 1;
+            }
+            "status" => final_status = v,
+            other => panic!("unexpected frame {other}"),
+        }
+    }
+    eprintln!("received {got} frames, {notices} lagged notices for {missed} missed");
+    assert!(
+        notices >= 1 && missed > 0,
+        "the slow client was told it lagged"
+    );
+    assert_eq!(
+        got + missed,
+        N,
+        "received plus missed is every frame published"
+    );
+    assert_eq!(last_n, N, "the newest frame arrives");
+    assert_eq!(final_status["status"], "successful");
+    let m = c
+        .get(format!("{b}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        m.contains(&format!("levee_dropped_frames_total {missed}\n")),
+        "{m}"
+    );
+    srv.shutdown().await;
+}
+
+/// A job whose disk is full (its probe table goes to `/dev/full`, which answers every write
+/// with ENOSPC) ends `failed` with a message that names the file and the cause, keeps what it
+/// wrote, and the server goes on serving: the next job succeeds.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_fails_the_job_not_the_server() {
+    let dir = scratch("fulldisk");
+    let c = reqwest::Client::new();
+    // queue the job with no workers, point its probe table at /dev/full, then serve it
+    let srv = Server::start(&dir, None, 0).await;
+    let (_, info) = submit(&c, &srv.base, &tiny()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    let job_dir = srv.svc.job_dir(uuid::Uuid::parse_str(&id).unwrap());
+    std::fs::create_dir_all(&job_dir).unwrap();
+    std::os::unix::fs::symlink("/dev/full", job_dir.join("probes.csv")).unwrap();
+    srv.shutdown().await;
+
+    let srv = Server::start(&dir, None, 1).await;
+    let b = &srv.base;
+    let j = wait_status(&c, b, &id, "failed", Duration::from_secs(60)).await;
+    let msg = j["message"].as_str().unwrap();
+    assert!(
+        msg.contains("probes.csv") && msg.contains("No space left on device"),
+        "the message names the file and the cause: {msg}"
+    );
+    let (code, e) = get(&c, &format!("{b}/jobs/{id}/results")).await;
+    assert_eq!(code, 500, "{e}");
+    assert!(e["type"].as_str().unwrap().ends_with("job-failed"), "{e}");
+    assert!(
+        job_dir.join("trajectory.mcap.partial").exists(),
+        "what the job wrote is kept"
+    );
+    let (code, _) = get(&c, &format!("{b}/healthz")).await;
+    assert_eq!(code, 200);
+    let (_, next) = submit(&c, b, &tiny()).await;
+    let next = next["jobID"].as_str().unwrap();
+    wait_status(&c, b, next, "successful", Duration::from_secs(60)).await;
     srv.shutdown().await;
 }

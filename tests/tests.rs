@@ -5,6 +5,7 @@ mod cli;
 mod clump;
 mod common;
 mod dem;
+mod fleet;
 mod fluid;
 mod layers;
 mod run;

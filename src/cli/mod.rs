@@ -22,6 +22,8 @@ enum Command {
     /// Runs the service: the OGC API - Processes over HTTP, live streams, the dashboard and
     /// the workers.
     Serve(serve::ServeArgs),
+    /// Runs workers only, sharing a database and a data directory with the API nodes.
+    Worker(serve::WorkerArgs),
     /// Submits a scenario to a server; `--follow` prints its progress and probes live.
     Submit(serve::SubmitArgs),
     /// API keys for the service.
@@ -103,6 +105,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Bench(b) => bench::run(b),
         Command::Serve(a) => serve::serve(a),
+        Command::Worker(a) => serve::worker(a),
         Command::Apikey(c) => serve::apikey(c),
         Command::Submit(a) => {
             return serve::submit(a).unwrap_or_else(|e| {

@@ -38,6 +38,45 @@ pub struct ServeArgs {
     /// after it).
     #[arg(long, default_value_t = 30.0)]
     lease_s: f64,
+    /// Wall seconds between checkpoints of a running simulation.
+    #[arg(long, default_value_t = 60.0)]
+    checkpoint_interval_s: f64,
+}
+
+/// `levee worker` options.
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    /// Database URL shared with the API nodes (postgres://…; a SQLite file works for workers
+    /// on the same machine).
+    #[arg(long)]
+    database: String,
+    /// Data directory shared with the API nodes: job folders, checkpoints, trajectories.
+    #[arg(long, default_value = "./levee-data")]
+    data_dir: PathBuf,
+    /// Threads of each simulation.
+    #[arg(long, default_value_t = 1)]
+    threads_per_job: usize,
+    /// Simulations run at once by this worker.
+    #[arg(long, default_value_t = 1)]
+    max_jobs: usize,
+    /// Seconds a lease lasts without a heartbeat (a dead worker's job is taken over after it).
+    #[arg(long, default_value_t = 30.0)]
+    lease_s: f64,
+    /// Wall seconds between checkpoints of a running simulation (what a job taken over
+    /// resumes from).
+    #[arg(long, default_value_t = 60.0)]
+    checkpoint_interval_s: f64,
+}
+
+/// Runs workers only, until SIGTERM or Ctrl-C.
+pub fn worker(a: WorkerArgs) -> Result<()> {
+    let mut cfg = Config::new(SocketAddr::from(([127, 0, 0, 1], 0)), a.data_dir);
+    cfg.database = Some(a.database);
+    cfg.workers = a.max_jobs.max(1);
+    cfg.threads_per_job = a.threads_per_job.max(1);
+    cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
+    cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
+    runtime()?.block_on(service::work(cfg))
 }
 
 /// `levee apikey` commands.
@@ -76,6 +115,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
     cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
+    cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }

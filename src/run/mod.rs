@@ -70,20 +70,47 @@ const STOP_CHECK_STEPS: u64 = 500;
 /// may ask. The run looks at it every fluid step and every few hundred DEM steps; when it sees it
 /// the wet stages save `latest.ckpt`, the trajectory is closed with what it holds, and the run
 /// returns [`Stopped`].
+///
+/// A stop can also ask the run to *abandon* its outputs: it then writes nothing more (no
+/// checkpoint, no last chunk, no rename), because another worker may own the job folder by now.
 #[derive(Clone, Debug, Default)]
-pub struct Stop(Option<std::sync::Arc<std::sync::atomic::AtomicBool>>);
+pub struct Stop {
+    flag: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    abandon: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+}
 
 impl Stop {
     /// A stop that can be requested through `flag`.
     pub fn new(flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Self {
-        Stop(Some(flag))
+        Stop {
+            flag: Some(flag),
+            abandon: None,
+        }
+    }
+
+    /// A stop requested through `flag` that abandons the outputs when `abandon` is set too.
+    pub fn abandoning(
+        flag: std::sync::Arc<std::sync::atomic::AtomicBool>,
+        abandon: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    ) -> Self {
+        Stop {
+            flag: Some(flag),
+            abandon: Some(abandon),
+        }
     }
 
     /// Whether a stop was requested.
     pub fn requested(&self) -> bool {
-        self.0
+        self.flag
             .as_ref()
             .is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
+    }
+
+    /// Whether the outputs are to be abandoned.
+    pub fn abandons(&self) -> bool {
+        self.abandon
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
     }
 }
 
@@ -263,6 +290,19 @@ fn mean_speed(w: &World) -> f64 {
     if n == 0 { 0.0 } else { s / n as f64 }
 }
 
+/// Fails the run when the grains' state is no longer finite (a diverging simulation), with
+/// the stage, the time and what to change, instead of running on with NaN until the end.
+fn check_finite(stage: &str, model_time_s: f64, speed: f64, dt: f64) -> Result<()> {
+    if speed.is_finite() {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "the simulation diverged in stage {stage} at model time {model_time_s:.4} s: the grains' \
+         speeds are no longer finite; try a smaller DEM step than {dt:.3e} s (dem.dt_s) or \
+         stiffer damping"
+    )
+}
+
 /// Runs a DEM world until settled (mean grain and clump speed below `v`) or `t_max` (model s)
 /// more time, checking every `check` model seconds.
 /// Reports progress after every check (`stage`, the model time offset of earlier worlds).
@@ -293,6 +333,7 @@ fn settle(
         }
         let clump_v = w.clumps.iter().map(|c| c.vel.norm()).fold(0.0, f64::max);
         let speed = mean_speed(w);
+        check_finite(stage, offset + w.time(), speed + clump_v, w.dt())?;
         progress(&Progress {
             stage,
             model_time_s: offset + w.time(),
@@ -346,6 +387,7 @@ fn wet_in(
             .map(|c| c.vel.norm())
             .fold(0.0, f64::max);
         let speed = mean_speed(&cw.dem);
+        check_finite(stage, offset + cw.time(), speed + clump_v, cw.dem.dt())?;
         progress(&Progress {
             stage,
             model_time_s: offset + cw.time(),
@@ -594,6 +636,22 @@ impl Sinks {
     }
 
     fn write(&mut self, p: &ProbeSample) -> Result<()> {
+        self.write_csv(p).with_context(|| self.where_csv())?;
+        let t = log_time(p.time_s);
+        self.message(self.channel, t, &serde_json::to_vec(p)?)?;
+        self.samples += 1;
+        if self.samples.is_multiple_of(64) {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// What a failed write of the probe table was doing.
+    fn where_csv(&self) -> String {
+        format!("writing {}", self.dir.join("probes.csv").display())
+    }
+
+    fn write_csv(&mut self, p: &ProbeSample) -> std::io::Result<()> {
         let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
         write!(
             self.csv,
@@ -622,20 +680,18 @@ impl Sinks {
                 None => write!(self.csv, ",")?,
             }
         }
-        writeln!(self.csv)?;
-        let t = log_time(p.time_s);
-        self.message(self.channel, t, &serde_json::to_vec(p)?)?;
-        self.samples += 1;
-        if self.samples.is_multiple_of(64) {
-            self.flush()?;
-        }
-        Ok(())
+        writeln!(self.csv)
     }
 
     /// Ends the current chunk and flushes both files (a killed run keeps what came before).
     fn flush(&mut self) -> Result<()> {
-        self.mcap.flush()?;
-        self.csv.flush()?;
+        self.mcap.flush().with_context(|| {
+            format!(
+                "writing {}",
+                self.dir.join("trajectory.mcap.partial").display()
+            )
+        })?;
+        self.csv.flush().with_context(|| self.where_csv())?;
         Ok(())
     }
 
@@ -861,8 +917,17 @@ impl Sinks {
         self.message(self.log, log_time(t_s), &serde_json::to_vec(&v)?)
     }
 
+    /// Lets go of the files without writing what is buffered: the probe table's buffer is
+    /// dropped, and the trajectory writer (which would close the file on drop) is leaked with
+    /// its buffer and file handle, a few megabytes, once per abandoned attempt.
+    fn abandon(self) {
+        let Sinks { csv, mcap, .. } = self;
+        drop(csv.into_parts());
+        std::mem::forget(mcap);
+    }
+
     fn finish(mut self) -> Result<()> {
-        self.csv.flush()?;
+        self.csv.flush().with_context(|| self.where_csv())?;
         self.mcap.finish()?;
         drop(self.mcap);
         std::fs::rename(
@@ -923,6 +988,8 @@ enum Msg {
     /// A log line copied from an earlier trajectory.
     LogRaw(u64, Vec<u8>),
     Flush,
+    /// Drop everything not yet written and touch the files no more.
+    Abandon,
 }
 
 /// The simulation thread's side of the outputs: messages go through a bounded channel to a
@@ -969,6 +1036,10 @@ impl SinkHandle {
                         Msg::LogRaw(t, d) => sinks.message(sinks.log, t, &d),
                         Msg::Fluid(t, d) => sinks.message(sinks.grid, t, &d),
                         Msg::Flush => sinks.flush(),
+                        Msg::Abandon => {
+                            sinks.abandon();
+                            return Ok(());
+                        }
                     };
                     if let Err(e) = r {
                         first_error = Some(e);
@@ -1073,6 +1144,16 @@ impl SinkHandle {
         self.send(Msg::Flush)
     }
 
+    /// Makes the writer drop what it holds and stop, without writing (see [`Stop`]).
+    fn abandon(mut self) {
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.send(Msg::Abandon);
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
     /// Closes the channel and waits for the writer to finish the files.
     fn finish(mut self) -> Result<()> {
         drop(self.tx.take());
@@ -1082,6 +1163,17 @@ impl SinkHandle {
             .join()
             .map_err(|_| anyhow::anyhow!("the trajectory writer panicked"))?
     }
+}
+
+/// The model time (s) at which a checkpoint of a run was saved.
+pub fn checkpoint_model_time(path: &Path) -> Result<f64> {
+    let st: RunState = checkpoint::load(path)?;
+    Ok(st.time_offset
+        + match &st.phase {
+            Phase::Dry(w) => w.time(),
+            Phase::Wet(c) => c.time(),
+            Phase::Moving => 0.0,
+        })
 }
 
 /// The stages, in order.
@@ -1352,7 +1444,11 @@ pub fn run(
                     {
                         // nothing to save mid-way: a resume starts from the last stage end
                         let t = st.time_offset + cw.time();
-                        sinks.finish()?;
+                        if opts.stop.abandons() {
+                            sinks.abandon();
+                        } else {
+                            sinks.finish()?;
+                        }
                         return Err(Stopped {
                             stage: name.into(),
                             model_time_s: t,
@@ -1378,7 +1474,7 @@ pub fn run(
                     dir,
                     &mut last_checkpoint,
                 )?;
-                if flow == Flow::Stopped {
+                if flow == Flow::Stopped && !opts.stop.abandons() {
                     // the wet stages resume exactly from here; a settling stage starts again
                     // from the last stage end's checkpoint
                     st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
@@ -1389,6 +1485,14 @@ pub fn run(
         }
         if flow == Flow::Stopped {
             let t = model_now(&st);
+            if opts.stop.abandons() {
+                sinks.abandon();
+                return Err(Stopped {
+                    stage: name.into(),
+                    model_time_s: t,
+                }
+                .into());
+            }
             sinks.log(
                 t * s.scaling.n,
                 &format!("stopped on request in stage {name}"),
@@ -1439,8 +1543,10 @@ pub fn run(
             st.stage = STAGES.len();
         }
         st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
-        checkpoint::save(&dir.join("checkpoints").join(format!("{name}.ckpt")), &st)?;
-        checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
+        if !opts.stop.abandons() {
+            checkpoint::save(&dir.join("checkpoints").join(format!("{name}.ckpt")), &st)?;
+            checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
+        }
         if opts.stop_after.as_deref() == Some(name) {
             break;
         }
@@ -1600,6 +1706,7 @@ fn wet_stage(
                     });
                 }
             }
+            check_finite(name, now, p.kinetic_energy_j, cw.dem.dt())?;
             sinks.write(&p)?;
             sinks.structure(p.time_s, cw, s.scaling.n)?;
             if now >= st.next_frame - 1e-12 {
@@ -1624,6 +1731,7 @@ fn wet_stage(
                 return Ok(Flow::Done);
             }
             if opts.checkpoint_interval_s > 0.0
+                && !opts.stop.abandons()
                 && last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_interval_s
             {
                 *last_checkpoint = Instant::now();

@@ -23,6 +23,7 @@ use tokio::sync::watch;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use uuid::Uuid;
 
+use super::live::is_final_status;
 use super::store::{Job, JobFilter, NewJob, Status};
 use super::{Service, StopReason, key_hash};
 use crate::scenario::{Limits, Scenario};
@@ -1197,14 +1198,4 @@ async fn feed_socket(
         })))
         .await;
     svc.metrics.ws_clients.dec();
-}
-
-fn is_final_status(text: &str) -> bool {
-    text.contains("\"type\":\"status\"") && {
-        let v: Value = serde_json::from_str(text).unwrap_or_default();
-        v["status"]
-            .as_str()
-            .and_then(Status::parse)
-            .is_some_and(|s| s.is_final())
-    }
 }

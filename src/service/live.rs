@@ -6,8 +6,11 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
-use tokio::sync::broadcast;
+use serde_json::{Value, json};
+use tokio::sync::{broadcast, mpsc};
 use uuid::Uuid;
+
+use super::store::{JobStore, RELAY_MAX_BYTES, Status};
 
 /// Frames kept for late subscribers, per job.
 pub const REPLAY_FRAMES: usize = 20_000;
@@ -120,4 +123,130 @@ impl Hub {
         let g = self.feeds.lock().unwrap_or_else(|e| e.into_inner());
         g.map.values().map(|f| f.subscribers()).sum()
     }
+}
+
+/// Whether a frame is a job's final status.
+pub fn is_final_status(text: &str) -> bool {
+    text.contains("\"type\":\"status\"") && {
+        let v: Value = serde_json::from_str(text).unwrap_or_default();
+        v["status"]
+            .as_str()
+            .and_then(Status::parse)
+            .is_some_and(|s| s.is_final())
+    }
+}
+
+/// Frames queued for the other nodes before the newest are dropped (they lag).
+const RELAY_QUEUE: usize = 4096;
+
+/// The frames of this node's jobs on their way to the API nodes elsewhere (PostgreSQL only):
+/// probe, event and status frames travel in `NOTIFY levee_frames`; a particle frame, too large
+/// for a notification, is written to the job folder (`live/particles.json`, shared by the
+/// nodes) and the notification only says that it is there. Sending never waits: when the
+/// queue is full the frame is dropped, and the other nodes' subscribers see a gap.
+#[derive(Clone, Default)]
+pub struct Relay {
+    tx: Option<mpsc::Sender<(Uuid, String, bool)>>,
+}
+
+impl Relay {
+    /// Starts relaying through `store` when it carries frames between nodes.
+    pub fn start(store: Arc<dyn JobStore>, node: String, jobs_dir: std::path::PathBuf) -> Relay {
+        if store.relayed().is_none() {
+            return Relay::default();
+        }
+        let (tx, mut rx) = mpsc::channel::<(Uuid, String, bool)>(RELAY_QUEUE);
+        tokio::spawn(async move {
+            while let Some((job, text, particles)) = rx.recv().await {
+                let payload = if particles {
+                    let dir = jobs_dir.join(job.to_string()).join("live");
+                    let tmp = dir.join("particles.json.tmp");
+                    let wrote = async {
+                        tokio::fs::create_dir_all(&dir).await?;
+                        tokio::fs::write(&tmp, text.as_bytes()).await?;
+                        tokio::fs::rename(&tmp, dir.join("particles.json")).await
+                    };
+                    if wrote.await.is_err() {
+                        continue;
+                    }
+                    json!({ "node": node, "job": job, "particles_file": true }).to_string()
+                } else {
+                    format!(
+                        "{{\"node\":{},\"job\":\"{job}\",\"frame\":{text}}}",
+                        Value::String(node.clone())
+                    )
+                };
+                if payload.len() > RELAY_MAX_BYTES {
+                    continue;
+                }
+                if let Err(e) = store.relay(&payload).await {
+                    eprintln!("levee: relaying a live frame of job {job}: {e:#}");
+                }
+            }
+        });
+        Relay { tx: Some(tx) }
+    }
+
+    /// Whether frames go anywhere.
+    pub fn enabled(&self) -> bool {
+        self.tx.is_some()
+    }
+
+    /// Queues a frame of `job` (`particles`: a particle frame).
+    pub fn send(&self, job: Uuid, text: String, particles: bool) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.try_send((job, text, particles));
+        }
+    }
+}
+
+/// Feeds this node's hub with the frames other nodes relay: each goes into its job's feed (a
+/// final status closes it), particle frames are read from the shared job folder. Frames of
+/// this node's own jobs are skipped (they are in the hub already).
+pub fn receive_relayed(
+    store: &Arc<dyn JobStore>,
+    hub: Arc<Hub>,
+    node: String,
+    jobs_dir: std::path::PathBuf,
+) {
+    let Some(mut rx) = store.relayed() else {
+        return;
+    };
+    tokio::spawn(async move {
+        loop {
+            let payload = match rx.recv().await {
+                Ok(p) => p,
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => return,
+            };
+            let Ok(v) = serde_json::from_str::<Value>(&payload) else {
+                continue;
+            };
+            if v["node"].as_str() == Some(node.as_str()) {
+                continue;
+            }
+            let Some(job) = v["job"].as_str().and_then(|j| Uuid::parse_str(j).ok()) else {
+                continue;
+            };
+            let text = if v["particles_file"] == true {
+                let f = jobs_dir
+                    .join(job.to_string())
+                    .join("live")
+                    .join("particles.json");
+                match tokio::fs::read_to_string(f).await {
+                    Ok(t) => t,
+                    Err(_) => continue,
+                }
+            } else {
+                v["frame"].to_string()
+            };
+            let feed = hub.open(job);
+            if is_final_status(&text) {
+                feed.close(text);
+                hub.retire(job);
+            } else {
+                feed.publish(text);
+            }
+        }
+    });
 }

@@ -23,7 +23,7 @@ use anyhow::{Context, Result};
 use sha2::{Digest, Sha256};
 use uuid::Uuid;
 
-use self::live::Hub;
+use self::live::{Hub, Relay};
 use self::store::{JobStore, SqlStore};
 
 /// How `levee serve` runs.
@@ -49,6 +49,8 @@ pub struct Config {
     pub require_api_keys: Option<bool>,
     /// Attempts a job gets before the reaper fails it.
     pub max_attempts: i64,
+    /// Wall seconds between checkpoints of a running simulation.
+    pub checkpoint_interval_s: f64,
 }
 
 impl Config {
@@ -65,6 +67,7 @@ impl Config {
             lease: Duration::from_secs(30),
             require_api_keys: None,
             max_attempts: 3,
+            checkpoint_interval_s: 60.0,
         }
     }
 
@@ -101,6 +104,8 @@ pub enum StopReason {
 pub struct RunningJob {
     /// The flag the simulation watches.
     pub stop: Arc<AtomicBool>,
+    /// Set with the stop when the worker lost the job: the simulation writes nothing more.
+    pub abandon: Arc<AtomicBool>,
     reason: AtomicU8,
 }
 
@@ -108,11 +113,13 @@ impl RunningJob {
     fn new() -> Self {
         RunningJob {
             stop: Arc::new(AtomicBool::new(false)),
+            abandon: Arc::new(AtomicBool::new(false)),
             reason: AtomicU8::new(StopReason::None as u8),
         }
     }
 
-    /// Asks the simulation to stop (the first reason given wins).
+    /// Asks the simulation to stop (the first reason given wins). A lost lease also abandons
+    /// the outputs: another worker may be writing the job's folder by now.
     pub fn request_stop(&self, why: StopReason) {
         let _ = self.reason.compare_exchange(
             StopReason::None as u8,
@@ -120,6 +127,9 @@ impl RunningJob {
             Ordering::SeqCst,
             Ordering::SeqCst,
         );
+        if self.reason() == StopReason::LostLease {
+            self.abandon.store(true, Ordering::SeqCst);
+        }
         self.stop.store(true, Ordering::SeqCst);
     }
 
@@ -139,7 +149,9 @@ pub struct Service {
     /// The job store.
     pub store: Arc<dyn JobStore>,
     /// Live feeds.
-    pub hub: Hub,
+    pub hub: Arc<Hub>,
+    /// This node's live frames on their way to the other nodes.
+    pub relay: Relay,
     /// Configuration.
     pub cfg: Config,
     /// Jobs running in this process.
@@ -165,9 +177,19 @@ impl Service {
             std::env::var("HOSTNAME").unwrap_or_else(|_| "levee".into()),
             std::process::id()
         );
+        let hub = Arc::new(Hub::default());
+        let jobs_dir = cfg.data_dir.join("jobs");
+        let relay = Relay::start(store.clone(), node.clone(), jobs_dir.clone());
+        live::receive_relayed(
+            &(store.clone() as Arc<dyn JobStore>),
+            hub.clone(),
+            node.clone(),
+            jobs_dir,
+        );
         Ok(Arc::new(Service {
             store,
-            hub: Hub::default(),
+            hub,
+            relay,
             cfg,
             running: Mutex::new(HashMap::new()),
             shutting_down: AtomicBool::new(false),
@@ -251,6 +273,31 @@ pub async fn run_until(
         .with_graceful_shutdown(graceful)
         .await?;
     // the workers end when their jobs have checkpointed
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
+    for w in workers {
+        let _ = tokio::time::timeout_at(deadline, w).await;
+    }
+    Ok(())
+}
+
+/// `levee worker`: the worker loops without the HTTP API, until SIGTERM or Ctrl-C; then the
+/// running jobs checkpoint and go back to the queue, as in [`serve`].
+pub async fn work(cfg: Config) -> Result<()> {
+    let svc = Service::open(cfg).await?;
+    eprintln!(
+        "levee {} worker {}: database {}, {} job(s) × {} thread(s); data in {}",
+        env!("CARGO_PKG_VERSION"),
+        svc.node,
+        store::redact(&svc.cfg.database_url()),
+        svc.cfg.workers,
+        svc.cfg.threads_per_job,
+        svc.cfg.data_dir.display(),
+    );
+    let workers = worker::start(svc.clone());
+    shutdown_signal().await;
+    eprintln!("levee: worker shutting down: running jobs checkpoint and requeue");
+    svc.shutting_down.store(true, Ordering::SeqCst);
+    svc.stop_all(StopReason::Shutdown);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
     for w in workers {
         let _ = tokio::time::timeout_at(deadline, w).await;

@@ -169,6 +169,23 @@ pub enum Outcome {
     Dismissed,
 }
 
+/// One claim of a job by a worker, as recorded.
+#[derive(Clone, Debug, Serialize)]
+pub struct Attempt {
+    /// The attempt number (the fencing token).
+    pub attempt: i64,
+    /// The worker that claimed it.
+    pub worker: String,
+    /// When it was claimed (ms since the Unix epoch).
+    pub started_ms: i64,
+    /// When it ended: the worker's own report, or the reaper's when the lease expired.
+    pub ended_ms: Option<i64>,
+    /// `successful`, `failed`, `requeued`, `dismissed`, `lease expired`, `lost lease`.
+    pub outcome: Option<String>,
+    /// The model time (s) of the checkpoint the attempt resumed from.
+    pub resumed_from_s: Option<f64>,
+}
+
 /// An API key as stored (the key itself is never stored, only its SHA-256).
 #[derive(Clone, Debug)]
 pub struct ApiKey {
@@ -222,6 +239,15 @@ pub trait JobStore: Send + Sync {
     async fn api_key(&self, hash: &str) -> Result<Option<ApiKey>>;
     /// Accepted and running jobs of a key.
     async fn active_jobs(&self, api_key_id: &str) -> Result<i64>;
+    /// The attempts of a job, in order.
+    async fn attempts(&self, id: Uuid) -> Result<Vec<Attempt>>;
+    /// Records that an attempt resumed from a checkpoint at `model_time_s`.
+    async fn note_resume(&self, id: Uuid, attempt: i64, model_time_s: f64) -> Result<()>;
+    /// Sends a live frame to the other nodes (PostgreSQL `NOTIFY levee_frames`; nothing on
+    /// SQLite, whose jobs all run in one process).
+    async fn relay(&self, payload: &str) -> Result<()>;
+    /// The frames other nodes relay, when this store carries them.
+    fn relayed(&self) -> Option<tokio::sync::broadcast::Receiver<String>>;
 }
 
 /// Milliseconds since the Unix epoch.
@@ -246,6 +272,7 @@ pub struct SqlStore {
     dialect: Dialect,
     wake: Arc<Notify>,
     url: String,
+    frames: tokio::sync::broadcast::Sender<String>,
 }
 
 const JOB_COLUMNS: &str = "id, process_id, status, progress, message, inputs, api_key_id, \
@@ -254,6 +281,10 @@ const JOB_COLUMNS: &str = "id, process_id, status, progress, message, inputs, ap
 
 /// The PostgreSQL notification channel that wakes workers.
 const CHANNEL: &str = "levee_jobs";
+/// The PostgreSQL notification channel that carries live frames between nodes.
+const FRAMES: &str = "levee_frames";
+/// The largest `NOTIFY` payload PostgreSQL takes is 8,000 bytes.
+pub const RELAY_MAX_BYTES: usize = 7_900;
 
 impl SqlStore {
     /// Opens (creating a SQLite file if needed) and migrates the database at `url`
@@ -303,6 +334,7 @@ impl SqlStore {
             dialect,
             wake: Arc::new(Notify::new()),
             url: url.to_string(),
+            frames: tokio::sync::broadcast::channel(4096).0,
         });
         if dialect == Dialect::Postgres {
             store.listen();
@@ -315,13 +347,18 @@ impl SqlStore {
     fn listen(&self) {
         let wake = self.wake.clone();
         let url = self.url.clone();
+        let frames = self.frames.clone();
         tokio::spawn(async move {
             loop {
                 match sqlx::postgres::PgListener::connect(&url).await {
                     Ok(mut l) => {
-                        if l.listen(CHANNEL).await.is_ok() {
-                            while l.recv().await.is_ok() {
-                                wake.notify_waiters();
+                        if l.listen_all([CHANNEL, FRAMES]).await.is_ok() {
+                            while let Ok(n) = l.recv().await {
+                                if n.channel() == FRAMES {
+                                    let _ = frames.send(n.payload().to_string());
+                                } else {
+                                    wake.notify_waiters();
+                                }
                             }
                         }
                     }
@@ -339,6 +376,21 @@ impl SqlStore {
                 .execute(&self.pool)
                 .await;
         }
+    }
+
+    /// Marks an attempt ended (the first report wins).
+    async fn end_attempt(&self, id: Uuid, attempt: i64, now: i64, outcome: &str) -> Result<()> {
+        sqlx::query(
+            "UPDATE attempts SET ended_ms = $1, outcome = $2 \
+             WHERE job_id = $3 AND attempt = $4 AND ended_ms IS NULL",
+        )
+        .bind(now)
+        .bind(outcome.to_string())
+        .bind(id.to_string())
+        .bind(attempt)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
     }
 
     async fn one(&self, sql: &'static str, id: Uuid) -> Result<Option<Job>> {
@@ -511,13 +563,27 @@ impl JobStore for SqlStore {
                  ORDER BY created_ms, id LIMIT 1 FOR UPDATE SKIP LOCKED)"
             ),
         };
+        let mut tx = self.pool.begin().await?;
         let row = sqlx::query(sql)
             .bind(worker.to_string())
             .bind(now + lease.as_millis() as i64)
             .bind(now)
-            .fetch_optional(&self.pool)
+            .fetch_optional(&mut *tx)
             .await?;
-        row.map(|r| job_of(&r)).transpose()
+        let job = row.map(|r| job_of(&r)).transpose()?;
+        if let Some(j) = &job {
+            sqlx::query(
+                "INSERT INTO attempts (job_id, attempt, worker, started_ms) VALUES ($1, $2, $3, $4)",
+            )
+            .bind(j.id.to_string())
+            .bind(j.attempt)
+            .bind(worker.to_string())
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(job)
     }
 
     async fn heartbeat(
@@ -586,10 +652,19 @@ impl JobStore for SqlStore {
             .bind(attempt)
             .execute(&self.pool)
             .await?;
+        let owned = r.rows_affected() == 1;
+        let ended = match (&outcome, owned) {
+            (_, false) => "lost lease",
+            (Outcome::Successful(_), _) => "successful",
+            (Outcome::Failed(_), _) => "failed",
+            (Outcome::Requeue, _) => "requeued",
+            (Outcome::Dismissed, _) => "dismissed",
+        };
+        self.end_attempt(id, attempt, now, ended).await?;
         if matches!(outcome, Outcome::Requeue) {
             self.announce().await;
         }
-        Ok(r.rows_affected() == 1)
+        Ok(owned)
     }
 
     async fn dismiss(&self, id: Uuid) -> Result<Option<Job>> {
@@ -612,26 +687,32 @@ impl JobStore for SqlStore {
             "UPDATE jobs SET status = 'failed', message = 'failed', \
              error = 'the job was given up after its last attempt''s worker stopped answering', \
              finished_ms = $1, updated_ms = $1, worker = NULL, lease_until_ms = NULL \
-             WHERE status = 'running' AND lease_until_ms < $1 AND attempt >= max_attempts",
+             WHERE status = 'running' AND lease_until_ms < $1 AND attempt >= max_attempts \
+             RETURNING id, attempt",
         )
         .bind(now)
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
+        .fetch_all(&self.pool)
+        .await?;
         let requeued = sqlx::query(
             "UPDATE jobs SET status = 'accepted', \
              message = 'requeued after its worker stopped answering', updated_ms = $1, \
              worker = NULL, lease_until_ms = NULL \
-             WHERE status = 'running' AND lease_until_ms < $1",
+             WHERE status = 'running' AND lease_until_ms < $1 RETURNING id, attempt",
         )
         .bind(now)
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
-        if requeued > 0 {
+        .fetch_all(&self.pool)
+        .await?;
+        for r in failed.iter().chain(&requeued) {
+            let id: String = r.try_get("id")?;
+            let attempt: i64 = r.try_get("attempt")?;
+            if let Ok(id) = Uuid::parse_str(&id) {
+                self.end_attempt(id, attempt, now, "lease expired").await?;
+            }
+        }
+        if !requeued.is_empty() {
             self.announce().await;
         }
-        Ok(failed + requeued)
+        Ok((failed.len() + requeued.len()) as u64)
     }
 
     async fn counts(&self) -> Result<Vec<(Status, i64)>> {
@@ -702,5 +783,51 @@ impl JobStore for SqlStore {
         .fetch_one(&self.pool)
         .await?
         .try_get("n")?)
+    }
+
+    async fn attempts(&self, id: Uuid) -> Result<Vec<Attempt>> {
+        let rows = sqlx::query(
+            "SELECT attempt, worker, started_ms, ended_ms, outcome, resumed_from_s \
+             FROM attempts WHERE job_id = $1 ORDER BY attempt",
+        )
+        .bind(id.to_string())
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(Attempt {
+                    attempt: r.try_get("attempt")?,
+                    worker: r.try_get("worker")?,
+                    started_ms: r.try_get("started_ms")?,
+                    ended_ms: r.try_get("ended_ms")?,
+                    outcome: r.try_get("outcome")?,
+                    resumed_from_s: r.try_get("resumed_from_s")?,
+                })
+            })
+            .collect()
+    }
+
+    async fn note_resume(&self, id: Uuid, attempt: i64, model_time_s: f64) -> Result<()> {
+        sqlx::query("UPDATE attempts SET resumed_from_s = $1 WHERE job_id = $2 AND attempt = $3")
+            .bind(model_time_s)
+            .bind(id.to_string())
+            .bind(attempt)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn relay(&self, payload: &str) -> Result<()> {
+        if self.dialect == Dialect::Postgres {
+            sqlx::query("SELECT pg_notify('levee_frames', $1)")
+                .bind(payload.to_string())
+                .execute(&self.pool)
+                .await?;
+        }
+        Ok(())
+    }
+
+    fn relayed(&self) -> Option<tokio::sync::broadcast::Receiver<String>> {
+        (self.dialect == Dialect::Postgres).then(|| self.frames.subscribe())
     }
 }

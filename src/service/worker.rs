@@ -141,7 +141,17 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         rj.request_stop(StopReason::Shutdown);
     }
     let feed = svc.hub.open(id);
-    feed.publish(status_frame(
+    let relay = svc.relay.clone();
+    let publish = {
+        let (feed, relay) = (feed.clone(), relay.clone());
+        move |text: String| {
+            if relay.enabled() {
+                relay.send(id, text.clone(), false);
+            }
+            feed.publish(text);
+        }
+    };
+    publish(status_frame(
         &job,
         Status::Running,
         job.progress,
@@ -151,9 +161,24 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
     let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary>>();
     let dir = svc.job_dir(id);
     let threads = svc.cfg.threads_per_job.max(1);
+    let interval = svc.cfg.checkpoint_interval_s;
     let inputs = job.inputs.clone();
-    let stop = Stop::new(rj.stop.clone());
+    let ckpt = dir.join("checkpoints").join("latest.ckpt");
+    if ckpt.exists() {
+        let c = ckpt.clone();
+        match tokio::task::spawn_blocking(move || run::checkpoint_model_time(&c)).await {
+            Ok(Ok(t)) => {
+                if let Err(e) = svc.store.note_resume(id, job.attempt, t).await {
+                    eprintln!("levee: job {id}: recording the resume: {e:#}");
+                }
+            }
+            Ok(Err(e)) => eprintln!("levee: job {id}: reading {}: {e:#}", ckpt.display()),
+            Err(_) => {}
+        }
+    }
+    let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
     let feed2 = feed.clone();
+    let relay2 = relay.clone();
     let tap = LiveTap(Arc::new(move |l: Live<'_>| {
         let v = match l {
             Live::Probe(p) => {
@@ -171,18 +196,26 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                 points,
                 structure,
             } => {
-                feed2.publish(particles_frame(time_s, points, structure));
+                let text = particles_frame(time_s, points, structure);
+                if relay2.enabled() {
+                    relay2.send(id, text.clone(), true);
+                }
+                feed2.publish(text);
                 return;
             }
         };
-        feed2.publish(v.to_string());
+        let text = v.to_string();
+        if relay2.enabled() {
+            relay2.send(id, text.clone(), false);
+        }
+        feed2.publish(text);
     }));
     let slot2 = slot.clone();
     let spawned = std::thread::Builder::new()
         .name(format!("levee-job-{}", &id.to_string()[..8]))
         .spawn(move || {
             let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                simulate(&dir, &inputs, threads, stop, tap, &slot2)
+                simulate(&dir, &inputs, threads, interval, stop, tap, &slot2)
             }))
             .unwrap_or_else(|p| {
                 let what = p
@@ -201,6 +234,9 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         Ok(_) => {
             let mut beat = tokio::time::interval(HEARTBEAT);
             let mut last = (-1i64, String::new());
+            // self-fencing: a worker that could not renew its lease for half of it stops and
+            // abandons the job's outputs before the lease can expire and another worker claim it
+            let mut renewed = Instant::now();
             loop {
                 tokio::select! {
                     r = &mut rx => break r.unwrap_or_else(|_| Err(anyhow::anyhow!("the simulation thread ended without a result"))),
@@ -213,11 +249,15 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                                 let dismissed = matches!(svc.store.get(id).await, Ok(Some(j)) if j.status == Status::Dismissed);
                                 rj.request_stop(if dismissed { StopReason::Dismissed } else { StopReason::LostLease });
                             }
-                            Ok(_) => {}
+                            Ok(_) => renewed = Instant::now(),
                             Err(e) => eprintln!("levee: job {id}: heartbeat: {e:#}"),
                         }
+                        if renewed.elapsed() > svc.cfg.lease / 2 {
+                            eprintln!("levee: job {id}: the lease could not be renewed for {:.1} s; stopping and leaving the job to another worker", renewed.elapsed().as_secs_f64());
+                            rj.request_stop(StopReason::LostLease);
+                        }
                         if (p, &m) != (last.0, &last.1) {
-                            feed.publish(status_frame(&job, Status::Running, p, &m));
+                            publish(status_frame(&job, Status::Running, p, &m));
                             last = (p, m);
                         }
                     }
@@ -279,11 +319,15 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
     } else {
         slot.lock().unwrap_or_else(|e| e.into_inner()).0
     };
+    let last = status_frame(&job, status, progress, &msg);
+    if relay.enabled() {
+        relay.send(id, last.clone(), false);
+    }
     if status.is_final() {
-        feed.close(status_frame(&job, status, progress, &msg));
+        feed.close(last);
         svc.hub.retire(id);
     } else {
-        feed.publish(status_frame(&job, status, progress, &msg));
+        feed.publish(last);
     }
 }
 
@@ -292,6 +336,7 @@ fn simulate(
     dir: &std::path::Path,
     inputs: &str,
     threads: usize,
+    checkpoint_interval_s: f64,
     stop: Stop,
     live: LiveTap,
     slot: &Slot,
@@ -306,7 +351,7 @@ fn simulate(
     let ckpt = dir.join("checkpoints").join("latest.ckpt");
     let opts = RunOptions {
         from: ckpt.exists().then_some(ckpt),
-        checkpoint_interval_s: 60.0,
+        checkpoint_interval_s,
         submitted: Some(bytes),
         threads,
         stop,

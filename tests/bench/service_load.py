@@ -146,6 +146,10 @@ def main():
         stop.set()
         loaded = run_time(base, job)
         csv_rows = len(session.get(f"{base}/jobs/{job}/probes?f=csv").text.splitlines()) - 1
+        # every frame the job published: a late subscriber gets them all from the replay
+        late = []
+        asyncio.new_event_loop().run_until_complete(subscriber(url, late))
+        published = late[0][0]
         proc.terminate()
         proc.wait()
     lat = sorted(latencies)
@@ -160,6 +164,8 @@ def main():
         "subscribers_done": len(results),
         "subscribers_lagged": len(results) - len(full),
         "frames_per_full_subscriber": {"min": min(frames) if frames else None, "max": max(frames) if frames else None},
+        "frames_published": published,
+        "full_subscribers_with_every_frame": sum(1 for f in frames if f == published),
         "probe_rows": csv_rows,
         "server_peak_rss_mb": round(peak[0] / 1024, 1),
         "simulation_wall_s": {"alone": round(alone, 2), "under_load": round(loaded, 2), "slowdown": round(loaded / alone - 1, 4)},
