@@ -273,14 +273,29 @@ paths:
         - name: f
           in: query
           required: false
+          description: json (columns) or csv (the probe table as written).
           schema: { type: string, enum: [json, csv] }
+        - name: format
+          in: query
+          required: false
+          description: >-
+            As f, or a format for flood-forecasting platforms: pi-xml and pi-json (Delft-FEWS
+            PI time series, one series per probe and location), csv-long (one row per value).
+          schema: { type: string, enum: [json, csv, pi-xml, pi-json, csv-long] }
+        - name: t0
+          in: query
+          required: false
+          description: The time of prototype time zero for pi-xml, pi-json and csv-long (RFC 3339; 1970-01-01T00:00:00Z by default).
+          schema: { type: string, format: date-time }
       responses:
         '200':
-          description: Columns of the probe series (prototype units).
+          description: The probe series (prototype units).
           content:
             application/json:
               schema: { type: object }
             text/csv:
+              schema: { type: string }
+            application/xml:
               schema: { type: string }
         '400': { $ref: '#/components/responses/BadRequest' }
         '404': { $ref: '#/components/responses/NotFound' }

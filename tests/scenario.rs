@@ -131,6 +131,51 @@ fn rule_problems_all_at_once_with_pointers() {
     assert!(dt.reason.contains("stability limit"), "{}", dt.reason);
 }
 
+/// A hydrograph (issue 7) replaces the rate: it may not come with one, its times increase
+/// (the schema keeps them at 0 or later), its levels are heights above the floor; each problem
+/// has its pointer. A valid one sets the rise's length (in the scaling report) and its levels.
+#[test]
+fn hydrograph_rules_and_levels() {
+    let mut v: serde_json::Value = serde_json::from_slice(&example("el-shamy")).unwrap();
+    v["water_levels"]["upstream"]["hydrograph"] = serde_json::json!([
+        { "time_s": 0.0, "level_m": 10.7 },
+        { "time_s": 100.0, "level_m": 11.0 },
+        { "time_s": 100.0, "level_m": -1.0 }
+    ]);
+    let err = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap_err();
+    let p: Vec<&str> = err.0.iter().map(|x| x.pointer.as_str()).collect();
+    for want in [
+        "/water_levels/upstream/hydrograph",
+        "/water_levels/upstream/hydrograph/2/time_s",
+        "/water_levels/upstream/hydrograph/2/level_m",
+    ] {
+        assert!(p.contains(&want), "{want:?} missing from {p:?}");
+    }
+    let up = v["water_levels"]["upstream"].as_object_mut().unwrap();
+    up.remove("rise_rate_pa_s");
+    up.remove("max_m");
+    up.insert(
+        "hydrograph".into(),
+        serde_json::json!([
+            { "time_s": 0.0, "level_m": 10.7 },
+            { "time_s": 100.0, "level_m": 12.7 },
+            { "time_s": 300.0, "level_m": 13.7 }
+        ]),
+    );
+    let s = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap();
+    let w = &s.spec.water_levels["upstream"];
+    let rho_g = 1000.0 * 9.81;
+    assert_eq!(w.rise_duration_s(rho_g), 300.0);
+    for (t, want) in [(50.0, 11.7), (200.0, 13.2)] {
+        let (h, end) = w.level_during_rise(t, rho_g);
+        assert!((h - want).abs() < 1e-12 && !end, "{h} at {t} s");
+    }
+    assert_eq!(w.level_during_rise(300.0, rho_g), (13.7, true));
+    assert_eq!(w.level_during_rise(1e4, rho_g), (13.7, true));
+    let report = levee::scenario::scaling::report(&s);
+    assert!(report.contains("hydrograph length (s)"), "{report}");
+}
+
 /// Centrifuge factors at 100 g (DESIGN §2.4): model = prototype × factor.
 #[test]
 fn scaling_factors_at_100g() {

@@ -255,6 +255,32 @@ async fn story(database: Option<String>, tag: &str) {
     assert_eq!(probe_frames, rows, "one probe frame per probe sample");
     let (_, pj) = get(&c, res["probes"]["href"].as_str().unwrap()).await;
     assert_eq!(pj["series"]["head_m"].as_array().unwrap().len(), rows);
+    // the Delft-FEWS export of the same series
+    let r = c
+        .get(format!(
+            "{b}/jobs/{id}/probes?format=pi-xml&t0=2026-12-13T06:00:00Z"
+        ))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("application/xml")
+    );
+    let xml = r.text().await.unwrap();
+    let series = xml.matches("<series>").count();
+    assert!(series >= 13, "{series} series");
+    assert_eq!(
+        xml.matches("<event ").count(),
+        series * rows,
+        "every sample of every series"
+    );
+    assert!(xml.contains("date=\"2026-12-13\""));
+    let (code, e) = get(&c, &format!("{b}/jobs/{id}/probes?format=pi-xml&t0=soon")).await;
+    assert_eq!(code, 400, "{e}");
 
     let traj = res["trajectory"]["href"].as_str().unwrap();
     let full = c.get(traj).send().await.unwrap().bytes().await.unwrap();

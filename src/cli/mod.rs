@@ -89,6 +89,31 @@ enum Command {
         /// A run's output directory.
         dir: std::path::PathBuf,
     },
+    /// Writes a run's probe series for a flood-forecasting platform: Delft-FEWS PI-XML or
+    /// PI-JSON time series, or long-format CSV.
+    Export {
+        /// A run's output directory (with probes.csv).
+        dir: std::path::PathBuf,
+        /// pi-xml, pi-json or csv-long.
+        #[arg(long, default_value = "pi-xml", value_parser = clap::builder::PossibleValuesParser::new(levee::run::export::Format::NAMES))]
+        format: String,
+        /// The time of prototype time zero (RFC 3339); 1970-01-01T00:00:00Z by default.
+        #[arg(long)]
+        t0: Option<String>,
+        /// Output file; standard output when absent.
+        #[arg(short = 'o', long = "out")]
+        out: Option<std::path::PathBuf>,
+    },
+    /// The execute step of a Delft-FEWS General Adapter: reads the PI run file and the
+    /// upstream water level series it points to, runs the scenario with that hydrograph, and
+    /// writes the probe series as PI-XML and the diagnostics as pi_diag.xml; exit 1 on failure.
+    FewsAdapter {
+        /// The PI run file (pi_run.xml).
+        run_file: std::path::PathBuf,
+        /// Threads of the simulation.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
     /// Prints a preset scenario, or lists them.
     Preset {
         /// Preset name (see --list).
@@ -174,6 +199,18 @@ pub fn main() -> ExitCode {
                 }
             );
         }),
+        Command::Export {
+            dir,
+            format,
+            t0,
+            out,
+        } => export(&dir, &format, t0.as_deref(), out.as_deref()),
+        Command::FewsAdapter { run_file, threads } => levee::run::fews::adapter(&run_file, threads)
+            .map(|r| {
+                for (level, line) in &r.diagnostics {
+                    eprintln!("levee: [{level}] {line}");
+                }
+            }),
         Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
             for f in files {
                 println!("{}", f.display());
@@ -185,6 +222,30 @@ pub fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+fn export(
+    dir: &std::path::Path,
+    format: &str,
+    t0: Option<&str>,
+    out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    use levee::run::export;
+    let f = export::Format::parse(format).expect("clap checked the name");
+    let t0 = match t0 {
+        Some(s) => export::parse_t0(s)?,
+        None => jiff::Timestamp::UNIX_EPOCH,
+    };
+    let text = export::export_dir(dir, f, t0)?;
+    match out {
+        Some(p) => {
+            std::fs::write(p, text).map_err(|e| anyhow::anyhow!("writing {}: {e}", p.display()))
+        }
+        None => {
+            print!("{text}");
+            Ok(())
         }
     }
 }

@@ -23,6 +23,8 @@
 //! the first structure as placed).
 
 pub mod checkpoint;
+pub mod export;
+pub mod fews;
 pub mod inspect;
 pub mod plot;
 pub mod recover;
@@ -1610,19 +1612,14 @@ fn wet_stage(
     let up = names
         .iter()
         .position(|n| n.as_str() == "upstream")
-        .or_else(|| {
-            sp.water_levels
-                .values()
-                .position(|w| w.rise_rate_pa_s > 0.0)
-        });
+        .or_else(|| sp.water_levels.values().position(|w| w.varies()));
     let down = names.iter().position(|n| n.as_str() == "downstream");
     let rho_g_proto = sp.pore_fluid.density_kg_m3 * G;
     let gs = sp.soil.density_kg_m3 / sp.pore_fluid.density_kg_m3;
     let rise_total: f64 = sp
         .water_levels
         .values()
-        .filter(|w| w.rise_rate_pa_s > 0.0)
-        .map(|w| (w.max_m.unwrap_or(w.initial_m) - w.initial_m) * rho_g_proto / w.rise_rate_pa_s)
+        .map(|w| w.rise_duration_s(rho_g_proto))
         .fold(0.0, f64::max);
     let seepage_end = st.seepage_end.unwrap_or(0.0);
     loop {
@@ -1642,13 +1639,12 @@ fn wet_stage(
             .water_levels
             .values()
             .map(|w| {
-                if w.rise_rate_pa_s > 0.0 && name == "rise" {
-                    let mx = w.max_m.unwrap_or(w.initial_m);
-                    let h = w.initial_m + w.rise_rate_pa_s * t_rise_proto / rho_g_proto;
-                    if h < mx {
+                if w.varies() && name == "rise" {
+                    let (h, at_end) = w.level_during_rise(t_rise_proto, rho_g_proto);
+                    if !at_end {
                         all_max = false;
                     }
-                    h.min(mx)
+                    h
                 } else {
                     w.initial_m
                 }

@@ -299,6 +299,48 @@ impl Scenario {
         // water levels and boundaries
         for (name, w) in &spec.water_levels {
             let ptr = format!("/water_levels/{}", pointer_escape(name));
+            if let Some(h) = &w.hydrograph {
+                if w.rise_rate_pa_s != 0.0 || w.max_m.is_some() {
+                    bad(
+                        &format!("{ptr}/hydrograph"),
+                        "a hydrograph sets the level over time: leave out rise_rate_pa_s and max_m"
+                            .into(),
+                    );
+                }
+                if h.len() < 2 {
+                    bad(
+                        &format!("{ptr}/hydrograph"),
+                        format!("a hydrograph needs at least two points, not {}", h.len()),
+                    );
+                }
+                for (k, p) in h.iter().enumerate() {
+                    if !p.time_s.is_finite() || p.time_s < 0.0 {
+                        bad(
+                            &format!("{ptr}/hydrograph/{k}/time_s"),
+                            format!(
+                                "{} s: times count from the start of the rise, at 0 or later",
+                                p.time_s
+                            ),
+                        );
+                    }
+                    if k > 0 && p.time_s <= h[k - 1].time_s {
+                        bad(
+                            &format!("{ptr}/hydrograph/{k}/time_s"),
+                            format!(
+                                "{} s does not follow {} s: times must increase",
+                                p.time_s,
+                                h[k - 1].time_s
+                            ),
+                        );
+                    }
+                    if !p.level_m.is_finite() || p.level_m < 0.0 {
+                        bad(
+                            &format!("{ptr}/hydrograph/{k}/level_m"),
+                            format!("{} m: a level is a height above the floor", p.level_m),
+                        );
+                    }
+                }
+            }
             if w.rise_rate_pa_s != 0.0 && w.max_m.is_none() {
                 bad(
                     &format!("{ptr}/max_m"),
@@ -404,12 +446,7 @@ impl Scenario {
         let mut rise_time: f64 = 0.0;
         let rho_g = spec.pore_fluid.density_kg_m3 * 9.81;
         for w in spec.water_levels.values() {
-            if let Some(mx) = w.max_m
-                && w.rise_rate_pa_s > 0.0
-            {
-                let t = (mx - w.initial_m).max(0.0) * rho_g / w.rise_rate_pa_s;
-                rise_time = rise_time.max(t);
-            }
+            rise_time = rise_time.max(w.rise_duration_s(rho_g));
         }
         let model_time = scaling.time_to_model(
             rise_time + spec.stages.seepage_time_s + 3.0 * spec.stages.settle_max_time_s,

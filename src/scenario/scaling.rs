@@ -116,6 +116,14 @@ pub fn report(s: &Scenario) -> String {
         if let Some(m) = w.max_m {
             row(&format!("level {name} max (m)"), m, sc.length_to_model(m));
         }
+        if let Some(h) = &w.hydrograph {
+            let last = h.last().map_or(0.0, |p| p.time_s);
+            row(
+                &format!("level {name} hydrograph length (s)"),
+                last,
+                sc.time_to_model(last),
+            );
+        }
         if w.rise_rate_pa_s != 0.0 {
             row(
                 &format!("level {name} rise (Pa/s)"),

@@ -324,6 +324,66 @@ pub struct WaterLevel {
     /// Highest level (prototype m).
     #[serde(default)]
     pub max_m: Option<f64>,
+    /// The level as a time series (a flood hydrograph) instead of a rate: prototype time from
+    /// the start of the rise stage and level, linear in between, the last level held after
+    /// the last point (where the rise ends).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hydrograph: Option<Vec<LevelPoint>>,
+}
+
+/// A point of a hydrograph.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LevelPoint {
+    /// Prototype time from the start of the rise stage (s).
+    pub time_s: f64,
+    /// Level above the floor (prototype m).
+    pub level_m: f64,
+}
+
+impl WaterLevel {
+    /// Whether the level changes during the rise stage.
+    pub fn varies(&self) -> bool {
+        self.rise_rate_pa_s > 0.0 || self.hydrograph.is_some()
+    }
+
+    /// Prototype seconds the rise takes for this level (0 for a fixed one).
+    pub fn rise_duration_s(&self, rho_g: f64) -> f64 {
+        match &self.hydrograph {
+            Some(h) => h.last().map_or(0.0, |p| p.time_s),
+            None if self.rise_rate_pa_s > 0.0 => {
+                (self.max_m.unwrap_or(self.initial_m) - self.initial_m).max(0.0) * rho_g
+                    / self.rise_rate_pa_s
+            }
+            None => 0.0,
+        }
+    }
+
+    /// The level (prototype m) `t` prototype seconds into the rise stage, and whether it has
+    /// reached its end (the maximum, or the hydrograph's last point).
+    pub fn level_during_rise(&self, t: f64, rho_g: f64) -> (f64, bool) {
+        if let Some(h) = &self.hydrograph {
+            let Some(last) = h.last() else {
+                return (self.initial_m, true);
+            };
+            if t >= last.time_s {
+                return (last.level_m, true);
+            }
+            let k = h.partition_point(|p| p.time_s <= t);
+            if k == 0 {
+                return (h[0].level_m, false);
+            }
+            let (a, b) = (h[k - 1], h[k]);
+            let f = (t - a.time_s) / (b.time_s - a.time_s);
+            return (a.level_m + f * (b.level_m - a.level_m), false);
+        }
+        if self.rise_rate_pa_s > 0.0 {
+            let mx = self.max_m.unwrap_or(self.initial_m);
+            let h = self.initial_m + self.rise_rate_pa_s * t / rho_g;
+            return (h.min(mx), h >= mx);
+        }
+        (self.initial_m, true)
+    }
 }
 
 /// A face part held at a level.

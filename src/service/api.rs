@@ -982,6 +982,10 @@ async fn trajectory(
 #[derive(serde::Deserialize)]
 struct FormatQuery {
     f: Option<String>,
+    /// `pi-xml`, `pi-json`, `csv-long` (or `json`, `csv`: the same as `f`).
+    format: Option<String>,
+    /// T0 of a Delft-FEWS export (RFC 3339).
+    t0: Option<String>,
 }
 
 async fn probes(
@@ -993,7 +997,24 @@ async fn probes(
     let text = tokio::fs::read_to_string(&p)
         .await
         .map_err(anyhow::Error::from)?;
-    match fq.f.as_deref() {
+    if let (Some(_), Some(_)) = (&fq.f, &fq.format) {
+        return Err(invalid(vec![
+            json!({ "pointer": "format", "reason": "give f or format, not both" }),
+        ]));
+    }
+    let name = fq.format.as_deref().or(fq.f.as_deref());
+    if let Some(fmt) = name.and_then(crate::run::export::Format::parse) {
+        let t0 = match fq.t0.as_deref() {
+            Some(t) => crate::run::export::parse_t0(t).map_err(|e| {
+                invalid(vec![json!({ "pointer": "t0", "reason": format!("{e:#}") })])
+            })?,
+            None => jiff::Timestamp::UNIX_EPOCH,
+        };
+        let series = crate::run::export::series_of_csv(&text)?;
+        let body = crate::run::export::write(&series, fmt, t0, &format!("levee job {id}"));
+        return Ok(([(header::CONTENT_TYPE, fmt.media_type())], body).into_response());
+    }
+    match name {
         Some("csv") => {
             Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], text).into_response())
         }
@@ -1019,7 +1040,7 @@ async fn probes(
             Ok(Json(json!({ "jobID": id, "units": "prototype (see the column names)", "series": series })).into_response())
         }
         Some(other) => Err(invalid(vec![
-            json!({ "pointer": "f", "reason": format!("{other:?}: the formats are json and csv") }),
+            json!({ "pointer": "format", "reason": format!("{other:?}: the formats are json, csv, pi-xml, pi-json and csv-long") }),
         ])),
     }
 }

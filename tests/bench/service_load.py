@@ -108,10 +108,10 @@ def main():
             time.sleep(0.05)
         results = []
         url = base.replace("http://", "ws://") + f"/jobs/{job}/stream"
-        loop = asyncio.new_event_loop()
-        subs = threading.Thread(
-            target=lambda: loop.run_until_complete(asyncio.gather(*[subscriber(url, results) for _ in range(a.subscribers)]))
-        )
+        async def all_subscribers():
+            await asyncio.gather(*[subscriber(url, results) for _ in range(a.subscribers)])
+
+        subs = threading.Thread(target=lambda: asyncio.run(all_subscribers()))
         subs.start()
         peak = [0]
         stop = threading.Event()
@@ -148,7 +148,7 @@ def main():
         csv_rows = len(session.get(f"{base}/jobs/{job}/probes?f=csv").text.splitlines()) - 1
         # every frame the job published: a late subscriber gets them all from the replay
         late = []
-        asyncio.new_event_loop().run_until_complete(subscriber(url, late))
+        asyncio.run(subscriber(url, late))
         published = late[0][0]
         proc.terminate()
         proc.wait()

@@ -1,0 +1,315 @@
+//! The probe series in the formats flood-forecasting platforms read (issue 7): Delft-FEWS PI
+//! time series as XML (`pi_timeseries.xsd`, the Published Interface of Delft-FEWS) and as JSON
+//! (PI-JSON, the same header and events), and a long-format CSV (one row per value).
+//!
+//! One series per probe and location, in prototype units: the water levels `upstream` and
+//! `downstream`; at the `structure` the uplift force, settlement, horizontal displacement,
+//! tilt, head difference and seepage discharge; at the `toe` the porosity, the critical and
+//! exit gradients and the safety factor; the uplift pressure at ten points along the base,
+//! `base_p0` (upstream) to `base_p9` (downstream). Times are `t0` plus the prototype time of
+//! each sample (`t0` defaults to 1970-01-01T00:00:00Z, the MCAP file's timeline; a forecasting
+//! run gives its own T0). Values that were not measured (no structure, no safety factor yet)
+//! are `missVal` (-999).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow};
+
+use super::PROFILE_POINTS;
+
+/// The value written where a probe has no value.
+pub const MISSING: f64 = -999.0;
+
+/// An export format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// Delft-FEWS PI-XML time series.
+    PiXml,
+    /// Delft-FEWS PI-JSON time series.
+    PiJson,
+    /// Long-format CSV: `datetime,time_s,location_id,parameter_id,value,unit`.
+    CsvLong,
+}
+
+impl Format {
+    /// The formats' names.
+    pub const NAMES: [&'static str; 3] = ["pi-xml", "pi-json", "csv-long"];
+
+    /// Parses a name (`pi-xml`, `pi-json`, `csv-long`).
+    pub fn parse(s: &str) -> Option<Format> {
+        match s {
+            "pi-xml" => Some(Format::PiXml),
+            "pi-json" => Some(Format::PiJson),
+            "csv-long" => Some(Format::CsvLong),
+            _ => None,
+        }
+    }
+
+    /// The media type.
+    pub fn media_type(self) -> &'static str {
+        match self {
+            Format::PiXml => "application/xml; charset=utf-8",
+            Format::PiJson => "application/json",
+            Format::CsvLong => "text/csv; charset=utf-8",
+        }
+    }
+
+    /// A file name for the export of a run.
+    pub fn file_name(self) -> &'static str {
+        match self {
+            Format::PiXml => "probes.pi.xml",
+            Format::PiJson => "probes.pi.json",
+            Format::CsvLong => "probes.long.csv",
+        }
+    }
+}
+
+/// One time series: a probe at a location.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Series {
+    /// FEWS location id.
+    pub location_id: String,
+    /// FEWS parameter id.
+    pub parameter_id: String,
+    /// Unit.
+    pub units: String,
+    /// `(prototype time s, value)`; NaN where there is no value.
+    pub events: Vec<(f64, f64)>,
+}
+
+/// Which probe columns become which series: column, location, parameter, unit.
+const SERIES: [(&str, &str, &str, &str); 13] = [
+    ("upstream_level_m", "upstream", "water_level", "m"),
+    ("downstream_level_m", "downstream", "water_level", "m"),
+    ("head_m", "upstream", "head_above_ground", "m"),
+    ("head_difference_m", "structure", "head_difference", "m"),
+    ("uplift_kn_per_m", "structure", "uplift_force", "kN/m"),
+    ("settlement_m", "structure", "settlement", "m"),
+    (
+        "horizontal_displacement_m",
+        "structure",
+        "horizontal_displacement",
+        "m",
+    ),
+    ("tilt_deg", "structure", "tilt", "deg"),
+    (
+        "discharge_m3_s_per_m",
+        "structure",
+        "seepage_discharge",
+        "m3/s/m",
+    ),
+    ("toe_porosity", "toe", "porosity", "-"),
+    ("critical_gradient_toe", "toe", "critical_gradient", "-"),
+    ("exit_gradient_toe", "toe", "exit_gradient", "-"),
+    ("safety_factor", "toe", "safety_factor", "-"),
+];
+
+/// The export of a run folder's probes in `format`, with the scenario's name (from
+/// `summary.json`, when the run got that far) as the station name.
+pub fn export_dir(dir: &Path, format: Format, t0: jiff::Timestamp) -> Result<String> {
+    let series = read_series(dir)?;
+    let station = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["scenario"].as_str().map(String::from))
+        .unwrap_or_else(|| "levee".to_string());
+    Ok(write(&series, format, t0, &station))
+}
+
+/// Parses a T0 (RFC 3339, for example `2026-12-13T06:00:00Z`).
+pub fn parse_t0(s: &str) -> Result<jiff::Timestamp> {
+    s.parse::<jiff::Timestamp>()
+        .map_err(|e| anyhow!("{s:?} is not an RFC 3339 time such as 2026-12-13T06:00:00Z: {e}"))
+}
+
+/// The series of a run folder's `probes.csv` (rows cut short by a running or killed run are
+/// skipped).
+pub fn read_series(dir: &Path) -> Result<Vec<Series>> {
+    let path = dir.join("probes.csv");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    series_of_csv(&text).with_context(|| format!("reading {}", path.display()))
+}
+
+/// The series of a probe table's text.
+pub fn series_of_csv(text: &str) -> Result<Vec<Series>> {
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines
+        .next()
+        .ok_or_else(|| anyhow!("the probe table is empty"))?
+        .split(',')
+        .collect();
+    let col = |name: &str| head.iter().position(|h| *h == name);
+    let t = col("time_s").ok_or_else(|| anyhow!("the probe table has no time_s column"))?;
+    let rows: Vec<Vec<&str>> = lines
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|r| r.len() == head.len())
+        .collect();
+    let value = |s: &str| s.parse::<f64>().unwrap_or(f64::NAN);
+    let mut out = Vec::new();
+    let mut push = |c: usize, loc: String, par: &str, unit: &str| {
+        out.push(Series {
+            location_id: loc,
+            parameter_id: par.to_string(),
+            units: unit.to_string(),
+            events: rows.iter().map(|r| (value(r[t]), value(r[c]))).collect(),
+        });
+    };
+    for (name, loc, par, unit) in SERIES {
+        if let Some(c) = col(name) {
+            push(c, loc.to_string(), par, unit);
+        }
+    }
+    for k in 0..PROFILE_POINTS {
+        if let Some(c) = col(&format!("uplift_p{k}_kpa")) {
+            push(c, format!("base_p{k}"), "uplift_pressure", "kPa");
+        }
+    }
+    Ok(out)
+}
+
+/// Date and time (UTC) of `t0` plus `t_s` seconds: `("YYYY-MM-DD", "HH:MM:SS[.mmm]")`, the
+/// fraction only when the time is not whole seconds.
+fn date_time(t0: jiff::Timestamp, t_s: f64) -> (String, String) {
+    let at = t0
+        .checked_add(jiff::SignedDuration::from_secs_f64(t_s))
+        .unwrap_or(t0);
+    let at = at.round(jiff::Unit::Millisecond).unwrap_or(at);
+    let date = at.strftime("%Y-%m-%d").to_string();
+    let mut time = at.strftime("%H:%M:%S").to_string();
+    let frac = at.subsec_millisecond().rem_euclid(1000);
+    if frac != 0 {
+        let _ = write!(time, ".{frac:03}");
+    }
+    (date, time)
+}
+
+fn value_text(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v}")
+    } else {
+        format!("{MISSING:.1}")
+    }
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// Writes the series in `format`; `station` names the run (the scenario's name).
+pub fn write(series: &[Series], format: Format, t0: jiff::Timestamp, station: &str) -> String {
+    match format {
+        Format::PiXml => pi_xml(series, t0, station),
+        Format::PiJson => pi_json(series, t0, station),
+        Format::CsvLong => csv_long(series, t0),
+    }
+}
+
+fn span(s: &Series) -> (f64, f64) {
+    let first = s.events.first().map_or(0.0, |e| e.0);
+    let last = s.events.last().map_or(0.0, |e| e.0);
+    (first, last)
+}
+
+fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
+    let mut x = String::new();
+    x.push_str("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
+    x.push_str(
+        "<TimeSeries xmlns=\"http://www.wldelft.nl/fews/PI\" \
+         xmlns:xsi=\"http://www.w3.org/2001/XMLSchema-instance\" \
+         xsi:schemaLocation=\"http://www.wldelft.nl/fews/PI \
+         http://fews.wldelft.nl/schemas/version1.0/pi-schemas/pi_timeseries.xsd\" \
+         version=\"1.2\">\n",
+    );
+    x.push_str("  <timeZone>0.0</timeZone>\n");
+    for s in series {
+        let (a, b) = span(s);
+        let (sd, st) = date_time(t0, a);
+        let (ed, et) = date_time(t0, b);
+        let _ = write!(
+            x,
+            "  <series>\n    <header>\n      <type>instantaneous</type>\n      \
+             <moduleInstanceId>levee</moduleInstanceId>\n      \
+             <locationId>{}</locationId>\n      <parameterId>{}</parameterId>\n      \
+             <timeStep unit=\"nonequidistant\"/>\n      \
+             <startDate date=\"{sd}\" time=\"{st}\"/>\n      \
+             <endDate date=\"{ed}\" time=\"{et}\"/>\n      <missVal>{MISSING:.1}</missVal>\n      \
+             <stationName>{}</stationName>\n      <units>{}</units>\n    </header>\n",
+            xml_escape(&s.location_id),
+            xml_escape(&s.parameter_id),
+            xml_escape(station),
+            xml_escape(&s.units),
+        );
+        for &(t, v) in &s.events {
+            let (d, tm) = date_time(t0, t);
+            let _ = writeln!(
+                x,
+                "    <event date=\"{d}\" time=\"{tm}\" value=\"{}\" flag=\"0\"/>",
+                value_text(v)
+            );
+        }
+        x.push_str("  </series>\n");
+    }
+    x.push_str("</TimeSeries>\n");
+    x
+}
+
+fn pi_json(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
+    use serde_json::json;
+    let ts: Vec<serde_json::Value> = series
+        .iter()
+        .map(|s| {
+            let (a, b) = span(s);
+            let (sd, st) = date_time(t0, a);
+            let (ed, et) = date_time(t0, b);
+            let events: Vec<serde_json::Value> = s
+                .events
+                .iter()
+                .map(|&(t, v)| {
+                    let (d, tm) = date_time(t0, t);
+                    json!({ "date": d, "time": tm, "value": value_text(v), "flag": "0" })
+                })
+                .collect();
+            json!({
+                "header": {
+                    "type": "instantaneous",
+                    "moduleInstanceId": "levee",
+                    "locationId": s.location_id,
+                    "parameterId": s.parameter_id,
+                    "timeStep": { "unit": "nonequidistant" },
+                    "startDate": { "date": sd, "time": st },
+                    "endDate": { "date": ed, "time": et },
+                    "missVal": format!("{MISSING:.1}"),
+                    "stationName": station,
+                    "units": s.units,
+                },
+                "events": events,
+            })
+        })
+        .collect();
+    json!({ "version": "1.2", "timeZone": "0.0", "timeSeries": ts }).to_string()
+}
+
+fn csv_long(series: &[Series], t0: jiff::Timestamp) -> String {
+    let mut x = String::from("datetime,time_s,location_id,parameter_id,value,unit\n");
+    for s in series {
+        for &(t, v) in &s.events {
+            let (d, tm) = date_time(t0, t);
+            let value = if v.is_finite() {
+                format!("{v}")
+            } else {
+                String::new()
+            };
+            let _ = writeln!(
+                x,
+                "{d}T{tm}Z,{t},{},{},{value},{}",
+                s.location_id, s.parameter_id, s.units
+            );
+        }
+    }
+    x
+}
