@@ -9,15 +9,15 @@ use futures_util::{SinkExt, StreamExt};
 use levee::service::{Config, Service, run_until};
 use serde_json::{Value, json};
 
-struct Server {
-    base: String,
+pub(crate) struct Server {
+    pub(crate) base: String,
     svc: Arc<Service>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     handle: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
 
 impl Server {
-    async fn start(dir: &Path, database: Option<String>, workers: usize) -> Server {
+    pub(crate) async fn start(dir: &Path, database: Option<String>, workers: usize) -> Server {
         let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.to_path_buf());
         cfg.database = database;
         cfg.workers = workers;
@@ -37,7 +37,7 @@ impl Server {
         }
     }
 
-    async fn shutdown(mut self) {
+    pub(crate) async fn shutdown(mut self) {
         let _ = self.stop.take().unwrap().send(());
         tokio::time::timeout(Duration::from_secs(10), self.handle)
             .await
@@ -165,7 +165,7 @@ async fn story(database: Option<String>, tag: &str) {
         .iter()
         .map(|p| p["id"].as_str().unwrap())
         .collect();
-    assert_eq!(ids, ["levee-failure", "echo"]);
+    assert_eq!(ids, ["levee-failure", "levee-screening", "echo"]);
     let (_, desc) = get(&c, &format!("{b}/processes/levee-failure")).await;
     assert_eq!(
         desc["jobControlOptions"],

@@ -13,4 +13,5 @@ mod fluid;
 mod layers;
 mod run;
 mod scenario;
+mod screening;
 mod service;

@@ -111,6 +111,20 @@ fn mass_cdf(g: &Grading, n: usize) -> Vec<(f64, f64)> {
     }
 }
 
+/// The median diameter by mass, d50 (m), of a grading as the deposit draws it (the range
+/// truncates a uniformity grading, so this is not always its `d50_m` parameter).
+pub fn median_diameter(g: &Grading) -> f64 {
+    let cdf = mass_cdf(g, 400);
+    for w in cdf.windows(2) {
+        let ((d0, f0), (d1, f1)) = (w[0], w[1]);
+        if f1 >= 0.5 && f1 > f0 {
+            let t = ((0.5 - f0) / (f1 - f0)).clamp(0.0, 1.0);
+            return (d0.ln() + t * (d1.ln() - d0.ln())).exp();
+        }
+    }
+    cdf[cdf.len() - 1].0
+}
+
 /// Mean grain volume by number (m³) of a grading: the mass over the number of grains.
 pub fn mean_grain_volume(g: &Grading) -> f64 {
     let cdf = mass_cdf(g, 400);

@@ -16,6 +16,7 @@
 pub mod build;
 pub mod presets;
 pub mod scaling;
+pub mod screening;
 pub mod spec;
 
 use std::fmt;

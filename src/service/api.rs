@@ -47,6 +47,8 @@ pub const CONFORMANCE: [&str; 6] = [
 pub const FAILURE: &str = "levee-failure";
 /// The echo process of the OGC test suite.
 pub const ECHO: &str = "echo";
+/// The screening process: the classical design checks, synchronous.
+pub const SCREENING: &str = "levee-screening";
 
 type AppState = (Arc<Service>, watch::Receiver<bool>);
 
@@ -340,6 +342,12 @@ fn process_summary(id: &str, b: &str) -> Value {
             "Runs a scenario document (api/schemas/scenario.schema.json) through settling, seepage and the rising flood until the structure fails; results: the summary inline and links to the trajectory (MCAP), the probe series and the plots.",
             json!(["async-execute", "dismiss"]),
         )
+    } else if id == SCREENING {
+        (
+            "Screening: classical design checks of a structure",
+            "For the same scenario document, in milliseconds: Bligh's creep ratio, Lane's weighted creep ratio, the uplift under the base and the exit gradient at the toe from the flat-floor seepage solution, and Terzaghi's heave safety factor; each with its value at the design flood, its limit, the head at which it reaches it, its formula and its reference.",
+            json!(["sync-execute"]),
+        )
     } else {
         (
             "Echo",
@@ -361,7 +369,7 @@ fn process_summary(id: &str, b: &str) -> Value {
 async fn processes(headers: HeaderMap) -> Json<Value> {
     let b = base(&headers);
     Json(json!({
-        "processes": [process_summary(FAILURE, &b), process_summary(ECHO, &b)],
+        "processes": [process_summary(FAILURE, &b), process_summary(SCREENING, &b), process_summary(ECHO, &b)],
         "links": [ link(format!("{b}/processes"), "self", "application/json", "processes") ],
     }))
 }
@@ -371,17 +379,37 @@ fn no_process(id: &str) -> ApiError {
         StatusCode::NOT_FOUND,
         "no-such-process",
         "No such process",
-        format!("there is no process {id:?}; the processes are {FAILURE} and {ECHO}"),
+        format!("there is no process {id:?}; the processes are {FAILURE}, {SCREENING} and {ECHO}"),
     )
 }
 
 async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<Value>> {
     let b = base(&headers);
     let mut d = match id.as_str() {
-        FAILURE | ECHO => process_summary(&id, &b),
+        FAILURE | SCREENING | ECHO => process_summary(&id, &b),
         _ => return Err(no_process(&id)),
     };
-    if id == FAILURE {
+    if id == SCREENING {
+        let schema: Value =
+            serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
+        d["inputs"] = json!({
+            "scenario": {
+                "title": "Scenario document",
+                "description": "The scenario of levee-failure; its first structure is screened at the highest upstream level.",
+                "minOccurs": 1, "maxOccurs": 1,
+                "schema": schema,
+            },
+            "prism_depth_m": {
+                "title": "Depth of Terzaghi's prism beside the toe (m)",
+                "description": "Half the base length by default.",
+                "minOccurs": 0, "maxOccurs": 1,
+                "schema": { "type": "number", "exclusiveMinimum": 0 },
+            }
+        });
+        d["outputs"] = json!({
+            "screening": { "title": "The checks, their assumptions and the uplift profile", "schema": { "type": "object" } },
+        });
+    } else if id == FAILURE {
         let schema: Value =
             serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
         d["inputs"] = json!({
@@ -498,7 +526,7 @@ async fn execute(
     headers: HeaderMap,
     Body_(body): Body_,
 ) -> ApiResult<Response> {
-    if id != FAILURE && id != ECHO {
+    if id != FAILURE && id != ECHO && id != SCREENING {
         return Err(no_process(&id));
     }
     let key = caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
@@ -582,12 +610,30 @@ async fn execute(
             .await?;
         return Ok(created(&job, &headers));
     }
-    // levee-failure
+    // levee-failure and levee-screening
     for k in inputs.keys() {
+        if k == "prism_depth_m" && id == SCREENING {
+            continue;
+        }
         if k != "scenario" {
-            problems.push(json!({ "pointer": format!("/inputs/{}", crate::scenario::pointer_escape(k)), "reason": "unknown input; levee-failure takes `scenario`" }));
+            let takes = if id == SCREENING {
+                "levee-screening takes `scenario` and `prism_depth_m`"
+            } else {
+                "levee-failure takes `scenario`"
+            };
+            problems.push(json!({ "pointer": format!("/inputs/{}", crate::scenario::pointer_escape(k)), "reason": format!("unknown input; {takes}") }));
         }
     }
+    let prism_depth = match inputs.get("prism_depth_m") {
+        None => None,
+        Some(v) => match v.get("value").unwrap_or(v).as_f64() {
+            Some(d) if d > 0.0 && d.is_finite() => Some(d),
+            _ => {
+                problems.push(json!({ "pointer": "/inputs/prism_depth_m", "reason": "must be a positive number of metres" }));
+                None
+            }
+        },
+    };
     let scenario = match inputs.get("scenario") {
         // a qualified value ({"value": …}) or the document itself
         Some(Value::Object(m)) if m.contains_key("value") && m.len() <= 2 => {
@@ -602,10 +648,14 @@ async fn execute(
         }
     };
     let mut scenario_doc = None;
+    let mut parsed = None;
     if let Some(sv) = scenario {
         let bytes = serde_json::to_vec(&sv).map_err(anyhow::Error::from)?;
         match Scenario::parse(&bytes, &Limits::default()) {
-            Ok(_) => scenario_doc = Some(sv),
+            Ok(s) => {
+                scenario_doc = Some(sv);
+                parsed = Some(s);
+            }
             Err(inv) => {
                 for p in inv.0 {
                     problems.push(json!({ "pointer": format!("/inputs/scenario{}", p.pointer), "reason": p.reason }));
@@ -615,6 +665,15 @@ async fn execute(
     }
     if !problems.is_empty() {
         return Err(invalid(problems));
+    }
+    if id == SCREENING {
+        let s = parsed.expect("a valid scenario when there are no problems");
+        return match crate::scenario::screening::screen(&s, prism_depth) {
+            Ok(r) => Ok((StatusCode::OK, Json(json!({ "screening": r }))).into_response()),
+            Err(reason) => Err(invalid(vec![
+                json!({ "pointer": "/inputs/scenario", "reason": reason }),
+            ])),
+        };
     }
     if let Some(k) = &key {
         let active = svc.store.active_jobs(&k.id).await?;
