@@ -22,6 +22,10 @@ impl Server {
         cfg.database = database;
         cfg.workers = workers;
         cfg.body_limit_bytes = 1 << 20;
+        Server::with(cfg).await
+    }
+
+    async fn with(cfg: Config) -> Server {
         let svc = Service::open(cfg).await.unwrap();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
@@ -1020,4 +1024,75 @@ async fn a_full_disk_fails_the_job_not_the_server() {
     let next = next["jobID"].as_str().unwrap();
     wait_status(&c, b, next, "successful", Duration::from_secs(60)).await;
     srv.shutdown().await;
+}
+
+/// CORS answers the configured origin's preflight and no other; an idle live stream is pinged;
+/// at shutdown the stream is closed with 1001 and a reason, and the server is gone within
+/// 10 s.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cors_pings_and_closing_streams_at_shutdown() {
+    use tokio_tungstenite::tungstenite::Message as M;
+    let dir = scratch("cors");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 0;
+    cfg.cors_origins = vec!["https://flood.example".into()];
+    cfg.ws_ping = Duration::from_millis(200);
+    let srv = Server::with(cfg).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let pre = |origin: &'static str| {
+        c.request(
+            reqwest::Method::OPTIONS,
+            format!("{b}/processes/levee-failure/execution"),
+        )
+        .header("origin", origin)
+        .header("access-control-request-method", "POST")
+        .header("access-control-request-headers", "content-type")
+        .send()
+    };
+    let ok = pre("https://flood.example").await.unwrap();
+    assert_eq!(
+        ok.headers()
+            .get("access-control-allow-origin")
+            .map(|v| v.to_str().unwrap()),
+        Some("https://flood.example")
+    );
+    let other = pre("https://elsewhere.example").await.unwrap();
+    assert!(other.headers().get("access-control-allow-origin").is_none());
+
+    // a queued job (no workers): its stream stays open and idle
+    let (_, info) = submit(&c, b, &endless()).await;
+    let id = info["jobID"].as_str().unwrap();
+    let url = format!("{}/jobs/{id}/stream", b.replace("http://", "ws://"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    let first = ws.next().await.unwrap().unwrap();
+    assert!(matches!(first, M::Text(_)), "the status first: {first:?}");
+    let t = Instant::now();
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(5), ws.next())
+            .await
+            .expect("a ping comes")
+            .unwrap()
+            .unwrap();
+        if matches!(m, M::Ping(_)) {
+            break;
+        }
+    }
+    eprintln!("pinged after {:.2} s of silence", t.elapsed().as_secs_f64());
+    let reader = tokio::spawn(async move {
+        while let Some(Ok(m)) = ws.next().await {
+            if let M::Close(Some(f)) = m {
+                return Some((u16::from(f.code), f.reason.to_string()));
+            }
+        }
+        None
+    });
+    srv.shutdown().await;
+    let (code, reason) = tokio::time::timeout(Duration::from_secs(5), reader)
+        .await
+        .unwrap()
+        .unwrap()
+        .expect("a close frame");
+    assert_eq!(code, 1001, "going away");
+    assert!(reason.contains("shutting down"), "{reason}");
 }

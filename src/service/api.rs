@@ -1197,7 +1197,8 @@ async fn foxglove(
 }
 
 /// Sends a job's frames to one WebSocket client: the status, the frames so far, then the
-/// live ones; `lagged` when it fell behind; pings every 15 s; closes after the final status.
+/// live ones; `lagged` when it fell behind; pings every 15 s (`Config::ws_ping`); closes after
+/// the final status, or with 1001 and a reason when the server shuts down.
 async fn feed_socket(
     svc: Arc<Service>,
     job: Job,
@@ -1239,7 +1240,7 @@ async fn feed_socket(
             return;
         }
     }
-    let mut ping = tokio::time::interval(Duration::from_secs(15));
+    let mut ping = tokio::time::interval(svc.cfg.ws_ping);
     ping.tick().await;
     while !(done || closed && rx.is_empty()) {
         tokio::select! {

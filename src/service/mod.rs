@@ -51,6 +51,8 @@ pub struct Config {
     pub max_attempts: i64,
     /// Wall seconds between checkpoints of a running simulation.
     pub checkpoint_interval_s: f64,
+    /// How often an idle live stream is pinged.
+    pub ws_ping: Duration,
 }
 
 impl Config {
@@ -68,6 +70,7 @@ impl Config {
             require_api_keys: None,
             max_attempts: 3,
             checkpoint_interval_s: 60.0,
+            ws_ping: Duration::from_secs(15),
         }
     }
 
