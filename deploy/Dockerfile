@@ -5,7 +5,7 @@ FROM rust:1-bookworm AS build
 WORKDIR /src
 # the context is the repository (see .dockerignore: no target/, no data)
 COPY . .
-RUN cargo build --release --locked --bin levee \
+RUN cargo build --release --locked --features s3 --bin levee \
     && strip target/release/levee
 
 FROM debian:bookworm-slim AS runtime

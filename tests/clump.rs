@@ -237,3 +237,68 @@ fn clump_external_loads() {
         1e-6 / iz
     );
 }
+
+/// A clump travelling ten periods along a periodic axis beside a row of free spheres (listed
+/// neighbours across the periodic faces, never touching): the clump is brought back into the
+/// box by whole periods at the neighbour rebuilds, so the list's periodic shifts stay in range
+/// (before, a clump more than a period out made a shift code past the table and the run
+/// panicked), and with no contact its velocity and the spheres stay exactly as they were.
+#[test]
+fn a_clump_crossing_a_periodic_axis_many_times() {
+    use levee::physics::world::SphereSpec;
+    let mut p = params(None, [0.0; 3], 0.05);
+    p.domain.lo = [-0.05, -0.02, -0.05];
+    p.domain.hi = [0.05, 0.02, 0.05];
+    p.domain.periodic = [false, true, false];
+    let props = ContactProps::linear(1e5, 1e5, 0.5, Damping::Restitution(0.5));
+    let mut b = WorldBuilder::new(p, ContactTable::single(props));
+    let r = 0.004;
+    b.add_clump(ClumpSpec {
+        spheres: vec![
+            MemberSphere {
+                pos: Vector3::new(0.0, -0.01, 0.0),
+                radius: r,
+            },
+            MemberSphere {
+                pos: Vector3::new(0.0, 0.01, 0.0),
+                radius: r,
+            },
+        ],
+        density: 2650.0,
+        material: MaterialId(0),
+        vel: [0.0, 2.0, 0.0],
+        angvel: [0.0; 3],
+    });
+    // a row of spheres 0.5 mm from the members' path (inside the neighbour skin)
+    let row: Vec<[f64; 3]> = [-0.015, -0.005, 0.005, 0.015]
+        .iter()
+        .map(|&y| [2.0 * r + 0.0005, y, 0.0])
+        .collect();
+    for q in &row {
+        b.add_sphere(SphereSpec::new(*q, r, 2650.0));
+    }
+    let mut w = b.build().unwrap();
+    let t_end = 0.2; // 0.4 m: ten periods of 0.04 m
+    let steps = (t_end / w.dt()).ceil() as u64;
+    w.run(steps).expect("the run goes on");
+    let c = &w.clumps[0];
+    assert!(
+        (-0.02..0.02 + 0.011).contains(&c.pos.y),
+        "the clump is near the box: y = {}",
+        c.pos.y
+    );
+    assert_eq!(c.vel, Vector3::new(0.0, 2.0, 0.0), "no contact, no change");
+    // where it is: 2 m/s × t, modulo the period
+    let travelled = 2.0 * w.time();
+    let want = (travelled + 0.02).rem_euclid(0.04) - 0.02;
+    let got = (c.pos.y + 0.02).rem_euclid(0.04) - 0.02;
+    assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    for (k, q) in row.iter().enumerate() {
+        let i = w.particles.index_of[k] as usize;
+        let p = w.particles.shape[i].pos;
+        assert!(
+            (0..3).all(|a| (p[a] - q[a]).abs() < 1e-15),
+            "sphere {k} untouched: {p:?}"
+        );
+    }
+}

@@ -39,10 +39,12 @@ fn examples_are_valid() {
         .map(|g| 2.0 * g.radius)
         .fold(f64::MAX, f64::min);
     assert!((0.0017..0.0085).contains(&d_s));
-    let m = 2650.0 * std::f64::consts::PI / 6.0 * d_s.powi(3);
-    let ln_e = 0.5f64.ln();
-    let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
-    let limit = 2.0 * (0.5 * m / 1e5).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
+    // and it is the physics layer's limit for those grains
+    let limit = levee::scenario::build::builder(&s, &grains, 9.81, 0.3)
+        .unwrap()
+        .build()
+        .unwrap()
+        .stability_limit();
     assert!((s.dem_dt_limit_s / limit - 1.0).abs() < 1e-9);
     assert!((s.dem_dt_s / (0.15 * limit) - 1.0).abs() < 1e-9);
     // with a depth and a count, the grading's median is chosen so that the grains fill the
@@ -228,4 +230,32 @@ fn validate_command() {
         assert!(err.contains(want), "{want:?} in {err}");
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The DEM step the validator accepts is the one the run accepts: a step just under the
+/// validator's limit builds, one just over it is refused by the validator (the two once
+/// disagreed by 4 %: the validator's damping ratio for the restitution was not the physics
+/// layer's).
+#[test]
+fn validator_and_physics_agree_on_the_step_limit() {
+    let p = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+    let s = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap();
+    let limit = s.dem_dt_limit_s;
+    v["dem"] = serde_json::json!({ "dt_s": 0.999 * limit });
+    let s = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap();
+    let grains = levee::scenario::build::grains(&s);
+    let w = levee::scenario::build::builder(&s, &grains, 9.81, 0.3)
+        .unwrap()
+        .build()
+        .expect("the run accepts the step the validator accepted");
+    assert!(
+        (w.stability_limit() - limit).abs() <= 1e-12 * limit,
+        "physics {} s, validator {limit} s",
+        w.stability_limit()
+    );
+    v["dem"] = serde_json::json!({ "dt_s": 1.001 * limit });
+    let err = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap_err();
+    assert!(err.0.iter().any(|p| p.pointer == "/dem/dt_s"), "{err}");
 }

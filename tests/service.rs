@@ -1096,3 +1096,85 @@ async fn cors_pings_and_closing_streams_at_shutdown() {
     assert_eq!(code, 1001, "going away");
     assert!(reason.contains("shutting down"), "{reason}");
 }
+
+/// Without a shared data directory (issue 7): an API node and a worker node with data
+/// directories of their own share a database and an artifact store (`file://` here, the same
+/// code as `s3://`). The worker uploads the finished job's files before the job reads
+/// `successful`; the API node, which never saw them, serves the trajectory (with a Range
+/// request), the probe table and a plot from the store, and keeps what it fetched.
+/// Checkpoints stay with the worker.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn artifacts_in_object_storage_reach_an_api_node_without_the_data_directory() {
+    let root = scratch("objects");
+    let (objects, db_dir) = (root.join("objects"), root.join("db"));
+    for d in [&objects, &db_dir] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    let db = format!("sqlite://{}", db_dir.join("levee.sqlite").display());
+    let store_url = format!("file://{}", objects.display());
+    let node = |dir: PathBuf, workers: usize| {
+        let mut c = Config::new("127.0.0.1:0".parse().unwrap(), dir);
+        c.database = Some(db.clone());
+        c.workers = workers;
+        c.artifacts = Some(store_url.clone());
+        c
+    };
+    let api = Server::with(node(root.join("api"), 0)).await;
+    let worker = Server::with(node(root.join("worker"), 1)).await;
+    let c = reqwest::Client::new();
+    let b = &api.base;
+    let (_, info) = submit(&c, b, &tiny()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    let uid = uuid::Uuid::parse_str(&id).unwrap();
+    wait_status(&c, b, &id, "successful", Duration::from_secs(90)).await;
+    let local = api.svc.job_dir(uid);
+    assert!(
+        !local.join("trajectory.mcap").exists(),
+        "the API node has no copy yet"
+    );
+    let (code, res) = get(&c, &format!("{b}/jobs/{id}/results")).await;
+    assert_eq!(code, 200, "{res}");
+    let traj = res["trajectory"]["href"].as_str().unwrap();
+    let bytes = c.get(traj).send().await.unwrap().bytes().await.unwrap();
+    assert_eq!(&bytes[..8], b"\x89MCAP0\r\n");
+    let worker_copy = std::fs::read(worker.svc.job_dir(uid).join("trajectory.mcap")).unwrap();
+    assert_eq!(bytes.len(), worker_copy.len(), "the whole trajectory");
+    let part = c
+        .get(traj)
+        .header("range", "bytes=0-7")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(part.status().as_u16(), 206);
+    let csv = c
+        .get(format!("{b}/jobs/{id}/probes?f=csv"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let worker_csv = std::fs::read_to_string(worker.svc.job_dir(uid).join("probes.csv")).unwrap();
+    assert_eq!(csv, worker_csv);
+    let plot = res
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.ends_with("_png"))
+        .map(|(_, v)| v["href"].as_str().unwrap().to_string())
+        .expect("a plot link");
+    let png = c.get(&plot).send().await.unwrap().bytes().await.unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert!(
+        local.join("trajectory.mcap").is_file(),
+        "kept after the fetch"
+    );
+    let stored = objects.join("jobs").join(&id);
+    assert!(stored.join("summary.json").is_file());
+    assert!(
+        !stored.join("checkpoints").exists(),
+        "checkpoints stay local"
+    );
+    api.shutdown().await;
+    worker.shutdown().await;
+}

@@ -41,6 +41,10 @@ pub struct ServeArgs {
     /// Wall seconds between checkpoints of a running simulation.
     #[arg(long, default_value_t = 60.0)]
     checkpoint_interval_s: f64,
+    /// Object storage for the job artifacts (s3://bucket/prefix with AWS_* settings, or
+    /// file:///path), for nodes that do not share the data directory.
+    #[arg(long)]
+    artifacts: Option<String>,
 }
 
 /// `levee worker` options.
@@ -66,6 +70,10 @@ pub struct WorkerArgs {
     /// resumes from).
     #[arg(long, default_value_t = 60.0)]
     checkpoint_interval_s: f64,
+    /// Object storage for the job artifacts (s3://bucket/prefix with AWS_* settings, or
+    /// file:///path), for nodes that do not share the data directory.
+    #[arg(long)]
+    artifacts: Option<String>,
 }
 
 /// Runs workers only, until SIGTERM or Ctrl-C.
@@ -76,6 +84,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
     cfg.threads_per_job = a.threads_per_job.max(1);
     cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
     cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
+    cfg.artifacts = a.artifacts;
     runtime()?.block_on(service::work(cfg))
 }
 
@@ -116,6 +125,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
     cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
     cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
+    cfg.artifacts = a.artifacts;
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }

@@ -545,6 +545,32 @@ impl World {
     }
 
     fn rebuild(&mut self) {
+        // A clump that drifted more than one and a half periods out of the box along a
+        // periodic axis comes back by whole periods (physically the same place): the list
+        // encodes a pair's periodic shift in ±2 periods, which its members' unwrapped
+        // positions must stay near. Not sooner: a clump centred on a face (a structure that
+        // spans a periodic width) would jump to and fro, and each jump rounds its position
+        // differently.
+        let dom = &self.params.domain;
+        let len = dom.len();
+        let mut moved = false;
+        for c in &mut self.clumps {
+            for a in 0..3 {
+                let slack = 1.5 * len[a];
+                if dom.periodic[a]
+                    && (c.pos[a] < dom.lo[a] - slack || c.pos[a] >= dom.hi[a] + slack)
+                {
+                    let k = ((c.pos[a] - dom.lo[a]) / len[a]).floor();
+                    if k.is_finite() {
+                        c.pos[a] -= k * len[a];
+                        moved = true;
+                    }
+                }
+            }
+        }
+        if moved {
+            self.place_members();
+        }
         let old_walls = self.wall_list.history_by_id(&self.particles.id);
         self.list.rebuild(
             &mut self.particles,

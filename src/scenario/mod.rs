@@ -427,11 +427,18 @@ impl Scenario {
                 .min(d_max),
             _ => d_min,
         };
+        // the physics layer's own limit (its damping for the restitution, its pair masses),
+        // so that a step accepted here is one the run accepts
         let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * smallest.powi(3);
         let k = spec.soil.contact.normal_stiffness_n_m;
-        let ln_e = spec.soil.contact.restitution.ln();
-        let zeta = -ln_e / (std::f64::consts::PI.powi(2) + ln_e * ln_e).sqrt();
-        let limit = 2.0 * (0.5 * m / k).sqrt() * ((1.0 + zeta * zeta).sqrt() - zeta);
+        let contact = crate::physics::dem::contact::ContactProps::linear(
+            k,
+            spec.soil.contact.shear_stiffness_n_m,
+            spec.soil.contact.friction,
+            crate::physics::dem::contact::Damping::Restitution(spec.soil.contact.restitution),
+        );
+        let pair = crate::physics::params::ContactTable::single(contact).compile();
+        let limit = crate::physics::world::stability_limit(&pair, false, m, 0.5 * smallest, true).0;
         let dt = spec.dem.dt_s.unwrap_or(AUTO_DT_SAFETY * limit);
         if dt > limit {
             bad(

@@ -998,6 +998,11 @@ async fn job_file(svc: &Service, id: &str, name: &str) -> ApiResult<std::path::P
     let p = svc.job_dir(j.id).join(name);
     if p.is_file() {
         Ok(p)
+    } else if let Some(a) = &svc.artifacts
+        && j.status.is_final()
+        && a.fetch(j.id, name, &p).await?
+    {
+        Ok(p)
     } else {
         Err(ApiError::new(
             StatusCode::NOT_FOUND,

@@ -6,6 +6,7 @@
 //! job's heartbeat, and its live feed ([`live`]).
 
 pub mod api;
+pub mod artifacts;
 pub mod foxglove_ws;
 pub mod live;
 pub mod metrics;
@@ -53,6 +54,9 @@ pub struct Config {
     pub checkpoint_interval_s: f64,
     /// How often an idle live stream is pinged.
     pub ws_ping: Duration,
+    /// Object storage for the job artifacts (`s3://…`, `file:///…`), for nodes without a
+    /// shared data directory.
+    pub artifacts: Option<String>,
 }
 
 impl Config {
@@ -71,6 +75,7 @@ impl Config {
             max_attempts: 3,
             checkpoint_interval_s: 60.0,
             ws_ping: Duration::from_secs(15),
+            artifacts: None,
         }
     }
 
@@ -155,6 +160,8 @@ pub struct Service {
     pub hub: Arc<Hub>,
     /// This node's live frames on their way to the other nodes.
     pub relay: Relay,
+    /// The artifact store, when the artifacts live in object storage.
+    pub artifacts: Option<Arc<artifacts::Artifacts>>,
     /// Configuration.
     pub cfg: Config,
     /// Jobs running in this process.
@@ -180,6 +187,12 @@ impl Service {
             std::env::var("HOSTNAME").unwrap_or_else(|_| "levee".into()),
             std::process::id()
         );
+        let artifacts = cfg
+            .artifacts
+            .as_deref()
+            .map(artifacts::Artifacts::open)
+            .transpose()?
+            .map(Arc::new);
         let hub = Arc::new(Hub::default());
         let jobs_dir = cfg.data_dir.join("jobs");
         let relay = Relay::start(store.clone(), node.clone(), jobs_dir.clone());
@@ -193,6 +206,7 @@ impl Service {
             store,
             hub,
             relay,
+            artifacts,
             cfg,
             running: Mutex::new(HashMap::new()),
             shutting_down: AtomicBool::new(false),

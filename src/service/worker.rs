@@ -299,6 +299,25 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
             (Outcome::Failed(m.clone()), Status::Failed, m)
         }
     };
+    // with object storage, the files are there before the outcome is visible
+    let (outcome, status, msg) = match (&svc.artifacts, outcome) {
+        (Some(a), o @ (Outcome::Successful(_) | Outcome::Failed(_))) => {
+            match a.upload_job(id, &svc.job_dir(id)).await {
+                Ok(_) => (o, status, msg),
+                Err(e) if matches!(o, Outcome::Successful(_)) => {
+                    let m = format!(
+                        "the simulation finished but its results could not be stored: {e:#}"
+                    );
+                    (Outcome::Failed(m.clone()), Status::Failed, m)
+                }
+                Err(e) => {
+                    eprintln!("levee: job {id}: uploading what the failed job wrote: {e:#}");
+                    (o, status, msg)
+                }
+            }
+        }
+        (_, o) => (o, status, msg),
+    };
     let lost = rj.reason() == StopReason::LostLease;
     if !lost {
         match svc.store.finish(id, job.attempt, outcome).await {

@@ -275,6 +275,11 @@ pub(crate) fn entries_by_chunk<'a, T>(
 const NO_SHIFT: u32 = 2 * 25 + 2 * 5 + 2;
 
 fn shift_code(s: [i64; 3]) -> u32 {
+    assert!(
+        s.iter().all(|x| x.abs() <= 2),
+        "a neighbour pair {s:?} periods apart: the list encodes at most ±2 (a clump member far \
+         outside the periodic box)"
+    );
     ((s[0] + 2) * 25 + (s[1] + 2) * 5 + (s[2] + 2)) as u32
 }
 
