@@ -1177,4 +1177,11 @@ async fn artifacts_in_object_storage_reach_an_api_node_without_the_data_director
     );
     api.shutdown().await;
     worker.shutdown().await;
+    #[cfg(not(feature = "s3"))]
+    {
+        let e = levee::service::artifacts::Artifacts::open("s3://bucket/levee")
+            .err()
+            .expect("no S3 in this build");
+        assert!(format!("{e:#}").contains("--features s3"), "{e:#}");
+    }
 }

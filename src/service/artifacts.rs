@@ -11,7 +11,8 @@
 //!
 //! Limits: a running job's files (the partial trajectory, the probe table so far) are not in
 //! the object store until the job ends, so an API node on another machine serves them only
-//! after the end (its live stream still works: the frames are relayed through PostgreSQL);
+//! after the end (its live probe, event and status frames still arrive through PostgreSQL;
+//! the particle frames, which go through the shared directory, do not);
 //! checkpoints stay on the worker's disk, so a job taken over by a worker on another machine
 //! without the shared directory starts again from the beginning.
 
@@ -40,6 +41,12 @@ impl Artifacts {
     /// from the environment.
     pub fn open(url: &str) -> Result<Artifacts> {
         let u = url::Url::parse(url).with_context(|| format!("artifacts URL {url:?}"))?;
+        if matches!(u.scheme(), "s3" | "s3a") && !cfg!(feature = "s3") {
+            anyhow::bail!(
+                "artifacts URL {url}: this levee was built without S3 support; build it with \
+                 `cargo build --release --features s3` (the deploy/Dockerfile does)"
+            );
+        }
         let opts: Vec<(String, String)> = std::env::vars()
             .filter(|(k, _)| k.starts_with("AWS_"))
             .map(|(k, v)| (k.to_ascii_lowercase(), v))
