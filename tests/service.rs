@@ -76,6 +76,11 @@ pub(crate) async fn get(c: &reqwest::Client, url: &str) -> (u16, Value) {
     (code, r.json().await.unwrap_or(Value::Null))
 }
 
+/// The body of a GET as text.
+pub(crate) async fn text(c: &reqwest::Client, url: impl reqwest::IntoUrl) -> String {
+    c.get(url).send().await.unwrap().text().await.unwrap()
+}
+
 pub(crate) async fn submit(c: &reqwest::Client, base: &str, scenario: &Value) -> (u16, Value) {
     let r = c
         .post(format!("{base}/processes/levee-failure/execution"))
@@ -246,14 +251,7 @@ async fn story(database: Option<String>, tag: &str) {
     assert_eq!(res["summary"]["particles"], 100);
     assert_eq!(res["summary"]["completed"], true);
 
-    let csv = c
-        .get(res["probes_csv"]["href"].as_str().unwrap())
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let csv = text(&c, res["probes_csv"]["href"].as_str().unwrap()).await;
     let rows = csv.lines().count() - 1;
     assert!(rows > 5);
     assert_eq!(probe_frames, rows, "one probe frame per probe sample");
@@ -369,14 +367,7 @@ async fn story(database: Option<String>, tag: &str) {
     let (_, none) = get(&c, &format!("{b}/jobs?status=running")).await;
     assert_eq!(none["numberMatched"], 0);
 
-    let m = c
-        .get(format!("{b}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = text(&c, format!("{b}/metrics")).await;
     assert!(m.contains("levee_jobs{status=\"successful\"} 2"), "{m}");
     assert!(m.contains("route=\"/jobs/{jobID}\""));
     // one levee-failure job claimed and run (echo runs at once, without a worker)
@@ -910,14 +901,7 @@ async fn a_slow_subscriber_gets_lagged_notices_and_never_slows_the_job() {
         );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let m = c
-        .get(format!("{b}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = text(&c, format!("{b}/metrics")).await;
     assert!(m.contains("levee_websocket_clients 1\n"), "{m}");
 
     let pad = "x".repeat(2000);
@@ -971,14 +955,7 @@ async fn a_slow_subscriber_gets_lagged_notices_and_never_slows_the_job() {
     );
     assert_eq!(last_n, N, "the newest frame arrives");
     assert_eq!(final_status["status"], "successful");
-    let m = c
-        .get(format!("{b}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = text(&c, format!("{b}/metrics")).await;
     assert!(
         m.contains(&format!("levee_dropped_frames_total {missed}\n")),
         "{m}"
@@ -1146,14 +1123,7 @@ async fn artifacts_in_object_storage_reach_an_api_node_without_the_data_director
         .await
         .unwrap();
     assert_eq!(part.status().as_u16(), 206);
-    let csv = c
-        .get(format!("{b}/jobs/{id}/probes?f=csv"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let csv = text(&c, format!("{b}/jobs/{id}/probes?f=csv")).await;
     let worker_csv = std::fs::read_to_string(worker.svc.job_dir(uid).join("probes.csv")).unwrap();
     assert_eq!(csv, worker_csv);
     let plot = res

@@ -7,6 +7,36 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 use levee::service::{self, Config};
 
+/// The options of the simulations a process runs (`levee serve` and `levee worker`).
+#[derive(Args, Debug)]
+pub struct JobArgs {
+    /// Threads of each simulation.
+    #[arg(long, default_value_t = 1)]
+    threads_per_job: usize,
+    /// Seconds a worker's lease lasts without a heartbeat (a dead worker's job is taken over
+    /// after it).
+    #[arg(long, default_value_t = 30.0)]
+    lease_s: f64,
+    /// Wall seconds between checkpoints of a running simulation (what a job taken over
+    /// resumes from).
+    #[arg(long, default_value_t = 60.0)]
+    checkpoint_interval_s: f64,
+    /// Object storage for the job artifacts (s3://bucket/prefix with AWS_* settings, in a
+    /// build with the s3 feature, or file:///path), for nodes that do not share the data
+    /// directory.
+    #[arg(long)]
+    artifacts: Option<String>,
+}
+
+impl JobArgs {
+    fn apply(self, cfg: &mut Config) {
+        cfg.threads_per_job = self.threads_per_job.max(1);
+        cfg.lease = std::time::Duration::from_secs_f64(self.lease_s.max(1.0));
+        cfg.checkpoint_interval_s = self.checkpoint_interval_s.max(0.1);
+        cfg.artifacts = self.artifacts;
+    }
+}
+
 /// `levee serve` options.
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -22,9 +52,6 @@ pub struct ServeArgs {
     /// Simulations run at once by this process (0: the API alone; workers run elsewhere).
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Threads of each simulation.
-    #[arg(long, default_value_t = 1)]
-    threads_per_job: usize,
     /// Origins allowed by CORS (repeat, or `*`).
     #[arg(long = "cors-origin")]
     cors_origins: Vec<String>,
@@ -34,17 +61,8 @@ pub struct ServeArgs {
     /// Require API keys for writes even on loopback.
     #[arg(long)]
     require_api_keys: bool,
-    /// Seconds a worker's lease lasts without a heartbeat (a dead worker's job is requeued
-    /// after it).
-    #[arg(long, default_value_t = 30.0)]
-    lease_s: f64,
-    /// Wall seconds between checkpoints of a running simulation.
-    #[arg(long, default_value_t = 60.0)]
-    checkpoint_interval_s: f64,
-    /// Object storage for the job artifacts (s3://bucket/prefix with AWS_* settings, or
-    /// file:///path), for nodes that do not share the data directory.
-    #[arg(long)]
-    artifacts: Option<String>,
+    #[command(flatten)]
+    jobs: JobArgs,
 }
 
 /// `levee worker` options.
@@ -57,23 +75,11 @@ pub struct WorkerArgs {
     /// Data directory shared with the API nodes: job folders, checkpoints, trajectories.
     #[arg(long, default_value = "./levee-data")]
     data_dir: PathBuf,
-    /// Threads of each simulation.
-    #[arg(long, default_value_t = 1)]
-    threads_per_job: usize,
     /// Simulations run at once by this worker.
     #[arg(long, default_value_t = 1)]
     max_jobs: usize,
-    /// Seconds a lease lasts without a heartbeat (a dead worker's job is taken over after it).
-    #[arg(long, default_value_t = 30.0)]
-    lease_s: f64,
-    /// Wall seconds between checkpoints of a running simulation (what a job taken over
-    /// resumes from).
-    #[arg(long, default_value_t = 60.0)]
-    checkpoint_interval_s: f64,
-    /// Object storage for the job artifacts (s3://bucket/prefix with AWS_* settings, or
-    /// file:///path), for nodes that do not share the data directory.
-    #[arg(long)]
-    artifacts: Option<String>,
+    #[command(flatten)]
+    jobs: JobArgs,
 }
 
 /// Runs workers only, until SIGTERM or Ctrl-C.
@@ -81,10 +87,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
     let mut cfg = Config::new(SocketAddr::from(([127, 0, 0, 1], 0)), a.data_dir);
     cfg.database = Some(a.database);
     cfg.workers = a.max_jobs.max(1);
-    cfg.threads_per_job = a.threads_per_job.max(1);
-    cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
-    cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
-    cfg.artifacts = a.artifacts;
+    a.jobs.apply(&mut cfg);
     runtime()?.block_on(service::work(cfg))
 }
 
@@ -120,12 +123,9 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let mut cfg = Config::new(a.bind, a.data_dir);
     cfg.database = a.database;
     cfg.workers = a.workers;
-    cfg.threads_per_job = a.threads_per_job.max(1);
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
-    cfg.lease = std::time::Duration::from_secs_f64(a.lease_s.max(1.0));
-    cfg.checkpoint_interval_s = a.checkpoint_interval_s.max(0.1);
-    cfg.artifacts = a.artifacts;
+    a.jobs.apply(&mut cfg);
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }
