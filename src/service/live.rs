@@ -136,7 +136,7 @@ pub fn is_final_status(text: &str) -> bool {
     }
 }
 
-/// Frames queued for the other nodes before the newest are dropped (they lag).
+/// Frames queued for the other nodes; a frame that finds the queue full is dropped.
 const RELAY_QUEUE: usize = 4096;
 
 /// The frames of this node's jobs on their way to the API nodes elsewhere (PostgreSQL only):

@@ -141,22 +141,15 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         rj.request_stop(StopReason::Shutdown);
     }
     let feed = svc.hub.open(id);
-    let relay = svc.relay.clone();
-    let publish = {
-        let (feed, relay) = (feed.clone(), relay.clone());
-        move |text: String| {
-            if relay.enabled() {
-                relay.send(id, text.clone(), false);
-            }
-            feed.publish(text);
-        }
+    let out = Outlet {
+        feed: feed.clone(),
+        relay: svc.relay.clone(),
+        id,
     };
-    publish(status_frame(
-        &job,
-        Status::Running,
-        job.progress,
-        "starting",
-    ));
+    out.send(
+        status_frame(&job, Status::Running, job.progress, "starting"),
+        false,
+    );
     let slot: Slot = Arc::new(Mutex::new((job.progress, "starting".into())));
     let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary>>();
     let dir = svc.job_dir(id);
@@ -177,8 +170,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         }
     }
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
-    let feed2 = feed.clone();
-    let relay2 = relay.clone();
+    let out2 = out.clone();
     let tap = LiveTap(Arc::new(move |l: Live<'_>| {
         let v = match l {
             Live::Probe(p) => {
@@ -196,19 +188,11 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                 points,
                 structure,
             } => {
-                let text = particles_frame(time_s, points, structure);
-                if relay2.enabled() {
-                    relay2.send(id, text.clone(), true);
-                }
-                feed2.publish(text);
+                out2.send(particles_frame(time_s, points, structure), true);
                 return;
             }
         };
-        let text = v.to_string();
-        if relay2.enabled() {
-            relay2.send(id, text.clone(), false);
-        }
-        feed2.publish(text);
+        out2.send(v.to_string(), false);
     }));
     let slot2 = slot.clone();
     let spawned = std::thread::Builder::new()
@@ -257,7 +241,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                             rj.request_stop(StopReason::LostLease);
                         }
                         if (p, &m) != (last.0, &last.1) {
-                            publish(status_frame(&job, Status::Running, p, &m));
+                            out.send(status_frame(&job, Status::Running, p, &m), false);
                             last = (p, m);
                         }
                     }
@@ -339,14 +323,37 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         slot.lock().unwrap_or_else(|e| e.into_inner()).0
     };
     let last = status_frame(&job, status, progress, &msg);
-    if relay.enabled() {
-        relay.send(id, last.clone(), false);
-    }
     if status.is_final() {
+        out.relay(&last);
         feed.close(last);
         svc.hub.retire(id);
     } else {
-        feed.publish(last);
+        out.send(last, false);
+    }
+}
+
+/// Where a job's frames go: this node's feed and, on PostgreSQL, the other nodes.
+#[derive(Clone)]
+struct Outlet {
+    feed: Arc<super::live::Feed>,
+    relay: super::live::Relay,
+    id: uuid::Uuid,
+}
+
+impl Outlet {
+    /// Sends a frame to the other nodes only.
+    fn relay(&self, text: &str) {
+        if self.relay.enabled() {
+            self.relay.send(self.id, text.to_string(), false);
+        }
+    }
+
+    /// Publishes a frame here and sends it to the other nodes (`particles`: a particle frame).
+    fn send(&self, text: String, particles: bool) {
+        if self.relay.enabled() {
+            self.relay.send(self.id, text.clone(), particles);
+        }
+        self.feed.publish(text);
     }
 }
 
