@@ -76,6 +76,16 @@ pub(crate) async fn get(c: &reqwest::Client, url: &str) -> (u16, Value) {
     (code, r.json().await.unwrap_or(Value::Null))
 }
 
+/// The first PNG plot link of a results document.
+fn plot_link(res: &Value) -> String {
+    res.as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.ends_with("_png"))
+        .map(|(_, v)| v["href"].as_str().unwrap().to_string())
+        .expect("a plot link")
+}
+
 /// The body of a GET as text.
 pub(crate) async fn text(c: &reqwest::Client, url: impl reqwest::IntoUrl) -> String {
     c.get(url).send().await.unwrap().text().await.unwrap()
@@ -295,13 +305,7 @@ async fn story(database: Option<String>, tag: &str) {
         .unwrap();
     assert_eq!(part.status().as_u16(), 206);
     assert_eq!(part.bytes().await.unwrap().len(), 8);
-    let plot = res
-        .as_object()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.ends_with("_png"))
-        .map(|(_, v)| v["href"].as_str().unwrap().to_string())
-        .expect("a plot link");
+    let plot = plot_link(&res);
     let png = c.get(&plot).send().await.unwrap().bytes().await.unwrap();
     assert_eq!(&png[1..4], b"PNG");
 
@@ -1126,13 +1130,7 @@ async fn artifacts_in_object_storage_reach_an_api_node_without_the_data_director
     let csv = text(&c, format!("{b}/jobs/{id}/probes?f=csv")).await;
     let worker_csv = std::fs::read_to_string(worker.svc.job_dir(uid).join("probes.csv")).unwrap();
     assert_eq!(csv, worker_csv);
-    let plot = res
-        .as_object()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.ends_with("_png"))
-        .map(|(_, v)| v["href"].as_str().unwrap().to_string())
-        .expect("a plot link");
+    let plot = plot_link(&res);
     let png = c.get(&plot).send().await.unwrap().bytes().await.unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(

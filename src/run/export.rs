@@ -54,15 +54,6 @@ impl Format {
             Format::CsvLong => "text/csv; charset=utf-8",
         }
     }
-
-    /// A file name for the export of a run.
-    pub fn file_name(self) -> &'static str {
-        match self {
-            Format::PiXml => "probes.pi.xml",
-            Format::PiJson => "probes.pi.json",
-            Format::CsvLong => "probes.long.csv",
-        }
-    }
 }
 
 /// One time series: a probe at a location.
@@ -193,7 +184,8 @@ fn value_text(v: f64) -> String {
     }
 }
 
-fn xml_escape(s: &str) -> String {
+/// `s` with the XML special characters escaped (for text and attribute values).
+pub(crate) fn xml_escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")

@@ -183,12 +183,6 @@ pub fn read_series(path: &Path) -> Result<Vec<InputSeries>> {
 /// Writes a PI diagnostics file: `(level, text)` lines, level 0 fatal, 1 error, 2 warning,
 /// 3 info, 4 debug.
 pub fn write_diag(path: &Path, lines: &[(u8, String)]) -> Result<()> {
-    let esc = |s: &str| {
-        s.replace('&', "&amp;")
-            .replace('<', "&lt;")
-            .replace('>', "&gt;")
-            .replace('"', "&quot;")
-    };
     let mut x = String::from(
         "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<Diag xmlns=\"http://www.wldelft.nl/fews/PI\" \
          xmlns:xsi=\"http://www.w3.org/2001/XMLSchema-instance\" \
@@ -198,7 +192,7 @@ pub fn write_diag(path: &Path, lines: &[(u8, String)]) -> Result<()> {
     for (level, text) in lines {
         x.push_str(&format!(
             "  <line level=\"{level}\" description=\"{}\"/>\n",
-            esc(text)
+            export::xml_escape(text)
         ));
     }
     x.push_str("</Diag>\n");

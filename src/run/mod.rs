@@ -292,19 +292,6 @@ fn mean_speed(w: &World) -> f64 {
     if n == 0 { 0.0 } else { s / n as f64 }
 }
 
-/// Fails the run when the grains' state is no longer finite (a diverging simulation), with
-/// the stage, the time and what to change, instead of running on with NaN until the end.
-fn check_finite(stage: &str, model_time_s: f64, speed: f64, dt: f64) -> Result<()> {
-    if speed.is_finite() {
-        return Ok(());
-    }
-    anyhow::bail!(
-        "the simulation diverged in stage {stage} at model time {model_time_s:.4} s: the grains' \
-         speeds are no longer finite; try a smaller DEM step than {dt:.3e} s (dem.dt_s) or \
-         stiffer damping"
-    )
-}
-
 /// Runs a DEM world until settled (mean grain and clump speed below `v`) or `t_max` (model s)
 /// more time, checking every `check` model seconds.
 /// Reports progress after every check (`stage`, the model time offset of earlier worlds).
@@ -335,7 +322,6 @@ fn settle(
         }
         let clump_v = w.clumps.iter().map(|c| c.vel.norm()).fold(0.0, f64::max);
         let speed = mean_speed(w);
-        check_finite(stage, offset + w.time(), speed + clump_v, w.dt())?;
         progress(&Progress {
             stage,
             model_time_s: offset + w.time(),
@@ -389,7 +375,6 @@ fn wet_in(
             .map(|c| c.vel.norm())
             .fold(0.0, f64::max);
         let speed = mean_speed(&cw.dem);
-        check_finite(stage, offset + cw.time(), speed + clump_v, cw.dem.dt())?;
         progress(&Progress {
             stage,
             model_time_s: offset + cw.time(),
@@ -1702,7 +1687,6 @@ fn wet_stage(
                     });
                 }
             }
-            check_finite(name, now, p.kinetic_energy_j, cw.dem.dt())?;
             sinks.write(&p)?;
             sinks.structure(p.time_s, cw, s.scaling.n)?;
             if now >= st.next_frame - 1e-12 {

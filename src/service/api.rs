@@ -389,15 +389,8 @@ async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<V
         _ => return Err(no_process(&id)),
     };
     if id == SCREENING {
-        let schema: Value =
-            serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
         d["inputs"] = json!({
-            "scenario": {
-                "title": "Scenario document",
-                "description": "The scenario of levee-failure; its first structure is screened at the highest upstream level.",
-                "minOccurs": 1, "maxOccurs": 1,
-                "schema": schema,
-            },
+            "scenario": scenario_input("The scenario of levee-failure; its first structure is screened at the highest upstream level.")?,
             "prism_depth_m": {
                 "title": "Depth of Terzaghi's prism beside the toe (m)",
                 "description": "Half the base length by default.",
@@ -409,15 +402,8 @@ async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<V
             "screening": { "title": "The checks, their assumptions and the uplift profile", "schema": { "type": "object" } },
         });
     } else if id == FAILURE {
-        let schema: Value =
-            serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
         d["inputs"] = json!({
-            "scenario": {
-                "title": "Scenario document",
-                "description": "One levee scenario (see `levee preset --list` for examples).",
-                "minOccurs": 1, "maxOccurs": 1,
-                "schema": schema,
-            }
+            "scenario": scenario_input("One levee scenario (see `levee preset --list` for examples).")?,
         });
         d["outputs"] = json!({
             "summary": { "title": "Summary (summary.json)", "schema": { "type": "object" } },
@@ -439,6 +425,18 @@ async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<V
         d["outputs"] = Value::Object(outputs);
     }
     Ok(Json(d))
+}
+
+/// The `scenario` input of a process description, with the scenario schema.
+fn scenario_input(description: &str) -> ApiResult<Value> {
+    let schema: Value =
+        serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
+    Ok(json!({
+        "title": "Scenario document",
+        "description": description,
+        "minOccurs": 1, "maxOccurs": 1,
+        "schema": schema,
+    }))
 }
 
 /// The echo process's inputs (each comes back as the output of the same name).

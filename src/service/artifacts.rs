@@ -60,11 +60,6 @@ impl Artifacts {
         })
     }
 
-    /// The store's URL.
-    pub fn url(&self) -> &str {
-        &self.url
-    }
-
     fn object(&self, job: Uuid, rel: &str) -> ObjectPath {
         let mut p = self.prefix.clone();
         for part in ["jobs", &job.to_string()].into_iter().chain(rel.split('/')) {
