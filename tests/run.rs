@@ -113,6 +113,28 @@ fn tiny_levee_runs_and_writes_outputs() {
                 assert_eq!(names, ["x", "y", "z", "radius", "speed"]);
                 // one point per grain
                 assert_eq!(pc.data.len(), 100 * 20);
+                // positions and radii on a power-of-two step near 1/50 of the smallest
+                // radius (short float32 mantissas, which is what makes frames compress)
+                let f: Vec<f64> = pc
+                    .data
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64)
+                    .collect();
+                let r_min = f
+                    .chunks_exact(5)
+                    .map(|p| p[3])
+                    .fold(f64::INFINITY, f64::min);
+                let q = levee::run::frame_quantum(r_min).unwrap();
+                assert_eq!(q.log2().fract(), 0.0);
+                assert!(
+                    q <= r_min / 50.0 && q > r_min / 100.0,
+                    "step {q} for radius {r_min}"
+                );
+                for p in f.chunks_exact(5) {
+                    for x in &p[..4] {
+                        assert_eq!((x / q).fract(), 0.0, "{x} is not a multiple of {q}");
+                    }
+                }
                 clouds += 1;
                 continue;
             }

@@ -15,7 +15,7 @@
 //! step's first half kick and drift into one pass (bitwise the same result).
 //!
 //! Every parallel loop runs over the fixed chunks of
-//! [`crate::physics::dem::neighbor_grid::CHUNK`] particles and every float reduction adds
+//! [`crate::physics::dem::neighbor_grid::chunk_rows`] particles and every float reduction adds
 //! per-chunk partial sums in chunk order, so a world steps bitwise identically on any number of
 //! threads. Run it inside the rayon pool that should do the work (`pool.install(|| world.step())`).
 //! Non-finite state is caught at two points per step: the displacement check after the drift
@@ -29,7 +29,7 @@ use rayon::prelude::*;
 use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
 use crate::physics::counters::{Counters, lap};
 use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
-use crate::physics::dem::neighbor_grid::{CHUNK, MAX_PARTICLES, NeighborList};
+use crate::physics::dem::neighbor_grid::{MAX_PARTICLES, NeighborList, chunk_rows};
 use crate::physics::dem::pairs::pair_forces;
 use crate::physics::dem::particles::{
     Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
@@ -525,12 +525,13 @@ impl World {
         let g = self.params.gravity;
         let ps = &mut self.particles;
         let pos_at_build = &self.list.pos_at_build;
+        let chunk = chunk_rows(ps.len());
         ps.shape
-            .par_chunks_mut(CHUNK)
-            .zip(ps.motion.par_chunks_mut(CHUNK))
-            .zip(ps.load.par_chunks(CHUNK))
-            .zip(ps.clump.par_chunks(CHUNK))
-            .zip(pos_at_build.par_chunks(CHUNK))
+            .par_chunks_mut(chunk)
+            .zip(ps.motion.par_chunks_mut(chunk))
+            .zip(ps.load.par_chunks(chunk))
+            .zip(ps.clump.par_chunks(chunk))
+            .zip(pos_at_build.par_chunks(chunk))
             .map(|((((shape, motion), load), clump), built)| {
                 let mut m = 0.0f64;
                 for k in 0..shape.len() {
@@ -909,13 +910,14 @@ fn kick(
     h: f64,
     drift_dt: f64,
 ) -> (bool, f64) {
+    let chunk = chunk_rows(ps.len());
     ps.motion
-        .par_chunks_mut(CHUNK)
-        .zip(ps.load.par_chunks_mut(CHUNK))
-        .zip(ps.clump.par_chunks(CHUNK))
-        .zip(ps.shape.par_chunks_mut(CHUNK))
-        .zip(pos_at_build.par_chunks(CHUNK))
-        .zip(ps.id.par_chunks(CHUNK))
+        .par_chunks_mut(chunk)
+        .zip(ps.load.par_chunks_mut(chunk))
+        .zip(ps.clump.par_chunks(chunk))
+        .zip(ps.shape.par_chunks_mut(chunk))
+        .zip(pos_at_build.par_chunks(chunk))
+        .zip(ps.id.par_chunks(chunk))
         .map(|(((((motion, load), clump), shape), built), ids)| {
             let mut finite = true;
             let mut m = 0.0f64;

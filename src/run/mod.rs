@@ -458,9 +458,19 @@ struct Sinks {
 /// followed by `uplift_p0_kpa` … `uplift_p9_kpa`, the base profile upstream to downstream.
 pub const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination";
 
-/// Particle positions and radii in a frame are rounded to this fraction of the smallest
-/// grain's radius.
+/// Particle positions and radii in a frame are rounded to at most this fraction of the
+/// smallest grain's radius (see [`frame_quantum`]).
 const PARTICLE_QUANTUM: f64 = 50.0;
+
+/// The step (prototype m) to which a particle frame rounds positions and radii: the largest
+/// power of two not above 1/50 of the smallest grain's radius `r_min` (prototype m). A power
+/// of two, so that every rounded value has zeros in its low float32 mantissa bits, which the
+/// chunk compressor removes: an arbitrary step such as `r_min / 50` itself leaves a rounded
+/// value's mantissa full (a multiple of 1.7 mm is not short in binary), and el-shamy's frames
+/// took about 13 instead of about 10 bytes a grain. `None` where there is no grain.
+pub fn frame_quantum(r_min: f64) -> Option<f64> {
+    (r_min.is_finite() && r_min > 0.0).then(|| (r_min / PARTICLE_QUANTUM).log2().floor().exp2())
+}
 
 /// zstd level of the trajectory's chunks. Level 19 would take el-shamy's particle frames
 /// from about 13 to 11 bytes a grain, but the mcap crate's indexed chunk reader
@@ -701,19 +711,15 @@ impl Sinks {
     fn encode_particles(t_s: f64, w: &World, n: f64) -> Result<Vec<u8>> {
         let ps = &w.particles;
         let grain = |k: usize| ps.clump[k] == crate::physics::dem::particles::NO_CLUMP;
-        // Positions and radii are rounded to 1/50 of the smallest grain's radius, and speeds
-        // to 10 mantissa bits (3 significant digits): the dropped bits are noise to a viewer,
-        // and zeros compress: a frame of el-shamy takes about 13 instead of 18 bytes a grain.
+        // Positions and radii are rounded to a power of two near 1/50 of the smallest grain's
+        // radius, and speeds to 10 mantissa bits (3 significant digits): the dropped bits are
+        // noise to a viewer, and zeros compress.
         let r_min = (0..ps.len())
             .filter(|&k| grain(k))
-            .map(|k| ps.shape[k].radius)
+            .map(|k| ps.shape[k].radius * n)
             .fold(f64::INFINITY, f64::min);
-        let q = if r_min.is_finite() {
-            r_min * n / PARTICLE_QUANTUM
-        } else {
-            0.0
-        };
-        let round = |x: f64| if q > 0.0 { (x / q).round() * q } else { x };
+        let q = frame_quantum(r_min);
+        let round = |x: f64| q.map_or(x, |q| (x / q).round() * q);
         let mut data = Vec::with_capacity(ps.len() * 20);
         for k in (0..ps.len()).filter(|&k| grain(k)) {
             let s = ps.shape[k];

@@ -17,10 +17,19 @@ use crate::physics::dem::particles::{NO_CLUMP, ParticleSet, Shape};
 use crate::physics::math::{V3, ZERO, add, norm2, scale, sub};
 use crate::physics::params::Domain;
 
-/// Rows (particles) per work chunk. Fixed, never derived from the thread count: every parallel
-/// loop over particles uses these chunks, which is what makes results independent of the pool
-/// size.
-pub const CHUNK: usize = 1024;
+/// Rows (particles) per work chunk in a world of `n` particles: [`MAX_CHUNK`], or in a world of
+/// fewer than 8 × [`MAX_CHUNK`] particles an eighth of them rounded up to a multiple of 64,
+/// at least 256, so that a small world still has enough chunks to keep the threads busy (a
+/// world of 2,000 particles in chunks of 1,024 had one and a half chunks of work for two
+/// threads). A function of the particle count only, never of the thread count: every
+/// parallel loop over particles uses these chunks, which is what makes results independent of
+/// the pool size.
+pub fn chunk_rows(n: usize) -> usize {
+    n.div_ceil(8).next_multiple_of(64).clamp(256, MAX_CHUNK)
+}
+
+/// The largest work chunk (rows).
+pub const MAX_CHUNK: usize = 1024;
 
 /// Bits of a list entry that hold the partner index; the rest hold the periodic shift code.
 pub(crate) const INDEX_BITS: u32 = 25;
@@ -259,11 +268,12 @@ pub(crate) fn entries_by_chunk<'a, T>(
     row_start: &[u32],
     n: usize,
 ) -> Vec<&'a mut [T]> {
-    let nchunks = n.div_ceil(CHUNK);
+    let chunk = chunk_rows(n);
+    let nchunks = n.div_ceil(chunk);
     let mut out = Vec::with_capacity(nchunks);
     let mut rest = v;
     for c in 0..nchunks {
-        let len = (row_start[((c + 1) * CHUNK).min(n)] - row_start[c * CHUNK]) as usize;
+        let len = (row_start[((c + 1) * chunk).min(n)] - row_start[c * chunk]) as usize;
         let (a, b) = rest.split_at_mut(len);
         out.push(a);
         rest = b;
@@ -391,15 +401,16 @@ impl NeighborList {
         let clump = &ps.clump;
         let motion = &ps.motion;
         let start = &sc.start;
-        let nchunks = n.div_ceil(CHUNK);
+        let chunk = chunk_rows(n);
+        let nchunks = n.div_ceil(chunk);
         sc.built.resize_with(nchunks, Default::default);
         sc.built.truncate(nchunks);
         sc.built
             .par_iter_mut()
             .enumerate()
             .for_each(|(c, (counts, partners))| {
-                let lo = c * CHUNK;
-                let hi = (lo + CHUNK).min(n);
+                let lo = c * chunk;
+                let hi = (lo + chunk).min(n);
                 counts.clear();
                 partners.clear();
                 let mut stencil = Vec::with_capacity(27);
@@ -492,8 +503,8 @@ impl NeighborList {
             .zip(hist_slices.into_par_iter())
             .enumerate()
             .for_each(|(c, (cc, hist))| {
-                let lo = c * CHUNK;
-                let hi = (lo + CHUNK).min(n);
+                let lo = c * chunk;
+                let hi = (lo + chunk).min(n);
                 let base = row_start[lo] as usize;
                 cc.clear();
                 for i in lo..hi {

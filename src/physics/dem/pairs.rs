@@ -1,6 +1,6 @@
 //! The particle–particle force pass.
 //!
-//! Work is split into fixed chunks of [`CHUNK`] rows. For each chunk, in parallel:
+//! Work is split into fixed chunks of [`chunk_rows`] rows. For each chunk, in parallel:
 //!
 //! 1. *select*: walk the chunk's list entries, reading only positions and radii, and write the
 //!    touching ones into a compact array (branch-free: every entry is written, the count advances
@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use crate::physics::dem::contact::{PairParams, contact_force};
 use crate::physics::dem::neighbor_grid::{
-    CHUNK, ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, entries_by_chunk,
+    ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, chunk_rows, entries_by_chunk,
 };
 use crate::physics::dem::particles::{Load, ParticleSet};
 use crate::physics::math::{ZERO, add, axpy, cross, norm2, scale, sub};
@@ -181,14 +181,15 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     let shape = &ps.shape[..];
     let motion = &ps.motion[..];
     let material = &ps.material[..];
+    let chunk = chunk_rows(n);
     ps.load
-        .par_chunks_mut(CHUNK)
+        .par_chunks_mut(chunk)
         .zip(hist_slices.into_par_iter())
         .zip(chunks.par_iter_mut())
         .enumerate()
         .for_each(|(c, ((load, hist), cc))| {
-            let lo = c * CHUNK;
-            let hi = (lo + CHUNK).min(n);
+            let lo = c * chunk;
+            let hi = (lo + chunk).min(n);
             let base = row_start[lo] as usize;
             let ne = row_start[hi] as usize - base;
             let nxt = 1 - cc.cur;
