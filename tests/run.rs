@@ -249,6 +249,30 @@ fn tiny_levee_runs_and_writes_outputs() {
 }
 
 /// `levee preset --list` names the presets; every preset validates; an unknown name fails.
+/// The exit gradient probe on a known column of heads: a linear head profile in the soil
+/// (gradient i₀ = 0.3 upward) under hydrostatic free water at the tailwater level. The
+/// probe reads i₀ within 1e-12 wherever the ground falls within a cell (el-shamy's grid: 8
+/// cells of 1.325 m). The definition of sessions 1–4 (toe cell minus the cell above, over Δz)
+/// read 0.089 for the ground at 9.005 m.
+#[test]
+fn exit_gradient_reads_the_soils_gradient_at_the_toe() {
+    let (dz, tail, i0) = (1.325, 10.7, 0.3);
+    for ground in [8.0, 8.5, 9.005, 9.2] {
+        let heads: Vec<f64> = (0..8)
+            .map(|k| {
+                let z = (k as f64 + 0.5) * dz;
+                tail + i0 * (ground - z).max(0.0)
+            })
+            .collect();
+        let i = levee::run::exit_gradient(&heads, 0.0, dz, ground, Some(tail));
+        assert!((i - i0).abs() < 1e-12, "ground {ground}: {i}");
+        // without a tailwater over the ground the head there is interpolated; the free water's
+        // cell above holds the tailwater head, so the gradient can only come out smaller
+        let j = levee::run::exit_gradient(&heads, 0.0, dz, ground, None);
+        assert!(j <= i0 + 1e-12 && j > 0.5 * i0, "ground {ground}: {j}");
+    }
+}
+
 #[test]
 fn presets_list_and_validate() {
     let bin = env!("CARGO_BIN_EXE_levee");
@@ -572,4 +596,62 @@ fn slow_disk_delays_but_never_corrupts_the_trajectory() {
     // the pauses really happened (the run waited for the writer at the end)
     assert!(slow_wall > 0.003 * messages as f64, "{slow_wall} s");
     assert!(!base.join("slow/trajectory.mcap.partial").exists());
+}
+
+/// An abandoned run (a worker that lost its lease) writes nothing more and lets go of its
+/// files: stopped in the rise with the abandon flag up, it returns the stop, leaves no
+/// `trajectory.mcap`, no checkpoint of the rise, a partial trajectory that was not finished
+/// (no summary and closing magic: dropping the writer would have written them) and no file
+/// of its own open (the trajectory writer was leaked with its handle until session 5).
+#[test]
+fn an_abandoned_run_writes_nothing_more_and_closes_its_files() {
+    use levee::run::{RunOptions, Stop, run};
+    use levee::scenario::{Limits, Scenario};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let dir = std::env::temp_dir().join(format!("levee-abandon-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let bytes = std::fs::read(format!(
+        "{}/tests/data/tiny-levee.json",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let s = Scenario::parse(&bytes, &Limits::default()).unwrap();
+    let (flag, abandon) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicBool::new(false)),
+    );
+    let opts = RunOptions {
+        stop: Stop::abandoning(flag.clone(), abandon.clone()),
+        ..RunOptions::default()
+    };
+    let mut stopped_in_rise = false;
+    let res = run(&s, &dir, &opts, &mut |p| {
+        if p.stage == "rise" && !stopped_in_rise {
+            stopped_in_rise = true;
+            abandon.store(true, Ordering::SeqCst);
+            flag.store(true, Ordering::SeqCst);
+        }
+    });
+    let err = res.expect_err("the run was stopped");
+    assert!(
+        err.downcast_ref::<levee::run::Stopped>().is_some(),
+        "{err:#}"
+    );
+    assert!(!dir.join("trajectory.mcap").exists());
+    assert!(!dir.join("checkpoints/rise.ckpt").exists());
+    assert!(stopped_in_rise);
+    let data = std::fs::read(dir.join("trajectory.mcap.partial")).unwrap();
+    assert!(data.starts_with(b"\x89MCAP0\r\n"));
+    assert!(
+        !data.ends_with(b"\x89MCAP0\r\n"),
+        "the abandoned file was finished"
+    );
+    let open: Vec<_> = std::fs::read_dir("/proc/self/fd")
+        .unwrap()
+        .filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())
+        .filter(|p| p.starts_with(&dir))
+        .collect();
+    assert!(open.is_empty(), "still open: {open:?}");
+    std::fs::remove_dir_all(&dir).ok();
 }

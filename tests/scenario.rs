@@ -178,6 +178,53 @@ fn hydrograph_rules_and_levels() {
     assert!(report.contains("hydrograph length (s)"), "{report}");
 }
 
+/// A water level held on the top face must not lie below the fluid grid's top (the grid
+/// would clamp it to the top: a seepage face there, the water 0.5 m higher than asked in the
+/// quick-levee preset of session 4). Checked at the level's lowest: its initial value or a
+/// hydrograph's lowest point; a level at the top itself is accepted.
+#[test]
+fn top_face_levels_must_cover_the_fluid_grid() {
+    let base: serde_json::Value = serde_json::from_slice(&example("el-shamy")).unwrap();
+    let problems = |v: &serde_json::Value| match Scenario::parse(
+        &serde_json::to_vec(v).unwrap(),
+        &Limits::default(),
+    ) {
+        Ok(_) => Vec::new(),
+        Err(e) => e.0.into_iter().map(|p| (p.pointer, p.reason)).collect(),
+    };
+    let mut v = base.clone();
+    v["water_levels"]["downstream"]["initial_m"] = 10.5.into();
+    let p = problems(&v);
+    assert_eq!(p.len(), 1, "{p:?}");
+    assert_eq!(p[0].0, "/boundaries/1/level");
+    assert!(
+        p[0].1.contains("10.5 m") && p[0].1.contains("10.6 m"),
+        "{}",
+        p[0].1
+    );
+
+    let mut v = base.clone();
+    let up = v["water_levels"]["upstream"].as_object_mut().unwrap();
+    up.remove("rise_rate_pa_s");
+    up.remove("max_m");
+    up.insert(
+        "hydrograph".into(),
+        serde_json::json!([
+            { "time_s": 0.0, "level_m": 11.7 },
+            { "time_s": 100.0, "level_m": 10.0 },
+            { "time_s": 200.0, "level_m": 12.0 }
+        ]),
+    );
+    let p = problems(&v);
+    assert_eq!(p.len(), 1, "{p:?}");
+    assert_eq!(p[0].0, "/boundaries/0/level");
+    assert!(p[0].1.contains("10 m"), "{}", p[0].1);
+
+    let mut v = base;
+    v["water_levels"]["downstream"]["initial_m"] = 10.6.into();
+    assert!(problems(&v).is_empty());
+}
+
 /// Centrifuge factors at 100 g (DESIGN §2.4): model = prototype × factor.
 #[test]
 fn scaling_factors_at_100g() {

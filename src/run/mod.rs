@@ -187,7 +187,9 @@ pub struct ProbeSample {
     pub toe_porosity: f64,
     /// Critical gradient (G_s − 1)(1 − n) at the toe.
     pub critical_gradient_toe: f64,
-    /// Upward exit gradient at the toe.
+    /// Upward exit gradient at the toe: the head drop over the top cell height Δz of soil just
+    /// downstream of the structure, from Δz below the ground (interpolated between cell
+    /// centres) to the ground, where the head is the tailwater level; over Δz.
     pub exit_gradient_toe: f64,
     /// i_c / i (null when the flow at the toe is not upward).
     pub safety_factor: Option<f64>,
@@ -438,7 +440,9 @@ fn place_structures(s: &Scenario, w: &World, specs: &[SphereSpec]) -> Result<(Wo
 /// always means a finished file.
 struct Sinks {
     csv: BufWriter<File>,
-    mcap: mcap::Writer<BufWriter<File>>,
+    mcap: mcap::Writer<BufWriter<Fenced>>,
+    /// Set by [`Sinks::abandon`]: the trajectory file takes no more bytes.
+    fence: std::sync::Arc<std::sync::atomic::AtomicBool>,
     channel: u16,
     events: u16,
     log: u16,
@@ -452,6 +456,45 @@ struct Sinks {
     seq: u32,
     samples: u64,
     dir: std::path::PathBuf,
+}
+
+/// A file that refuses every write and seek once its fence is up: an abandoned run drops its
+/// trajectory writer (which finishes the file on drop, and whose buffer flushes on drop)
+/// without a byte more reaching the disk, and the file handle and buffers are freed.
+struct Fenced {
+    file: File,
+    fence: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Fenced {
+    fn check(&self) -> std::io::Result<()> {
+        if self.fence.load(std::sync::atomic::Ordering::SeqCst) {
+            Err(std::io::Error::other(
+                "the run was abandoned: no more output",
+            ))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+impl Write for Fenced {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.check()?;
+        self.file.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.check()?;
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for Fenced {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.check()?;
+        self.file.seek(pos)
+    }
 }
 
 /// Column names of `probes.csv` with their units,
@@ -536,7 +579,11 @@ impl Sinks {
             write!(csv, ",uplift_p{k}_kpa")?;
         }
         writeln!(csv)?;
-        let f = BufWriter::new(File::create(dir.join("trajectory.mcap.partial"))?);
+        let fence = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let f = BufWriter::new(Fenced {
+            file: File::create(dir.join("trajectory.mcap.partial"))?,
+            fence: fence.clone(),
+        });
         let mut mcap = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(ZSTD_LEVEL)
@@ -619,6 +666,7 @@ impl Sinks {
         Ok(Sinks {
             csv,
             mcap,
+            fence,
             channel,
             events,
             log,
@@ -911,12 +959,15 @@ impl Sinks {
     }
 
     /// Lets go of the files without writing what is buffered: the probe table's buffer is
-    /// dropped, and the trajectory writer (which would close the file on drop) is leaked with
-    /// its buffer and file handle, a few megabytes, once per abandoned attempt.
+    /// dropped, and the trajectory's file is fenced before its writer is dropped (the
+    /// writer's attempt to finish the file then fails at its first write).
     fn abandon(self) {
-        let Sinks { csv, mcap, .. } = self;
+        let Sinks {
+            csv, mcap, fence, ..
+        } = self;
         drop(csv.into_parts());
-        std::mem::forget(mcap);
+        fence.store(true, std::sync::atomic::Ordering::SeqCst);
+        drop(mcap);
     }
 
     fn finish(mut self) -> Result<()> {
@@ -1734,6 +1785,33 @@ fn wet_stage(
     }
 }
 
+/// The upward exit gradient over the top cell height `dz` of soil: the head drop from `dz`
+/// below the `ground` to the ground, over `dz`. `heads` are the heads of one column of cells
+/// of height `dz` from `z0` up (cell centres at `z0 + (k + ½) dz`), interpolated linearly
+/// between centres (and held beyond the first and last); the head at the ground is the
+/// `tailwater` level where one stands above it (the free water over the ground is
+/// hydrostatic), else interpolated too. All lengths in one unit. The value does not depend on
+/// where the ground falls within a cell. (Sessions 1–4 took the toe cell's head minus the next
+/// cell up's, over `dz`: a path partly through free water, which read 0.57 of this near
+/// el-shamy's first settlement.)
+pub fn exit_gradient(heads: &[f64], z0: f64, dz: f64, ground: f64, tailwater: Option<f64>) -> f64 {
+    let at = |z: f64| {
+        let top = heads.len() - 1;
+        let x = (z - (z0 + 0.5 * dz)) / dz;
+        if x <= 0.0 || top == 0 {
+            return heads[0];
+        }
+        if x >= top as f64 {
+            return heads[top];
+        }
+        let k = x.floor() as usize;
+        let w = x - k as f64;
+        (1.0 - w) * heads[k] + w * heads[k + 1]
+    };
+    let h_ground = tailwater.unwrap_or_else(|| at(ground));
+    (at(ground - dz) - h_ground) / dz
+}
+
 /// One probe sample (prototype units).
 #[allow(clippy::too_many_arguments)]
 fn probe(
@@ -1822,16 +1900,11 @@ fn probe(
     p.toe_porosity = por;
     p.critical_gradient_toe = (gs - 1.0) * (1.0 - por);
     let head = |c: usize| f.pressure[c] / (rho * grav);
-    // the head above the toe cell: the next cell up, or the downstream level (model m) at
-    // the top face half a cell above
-    let (h_above, dz) = if toe[2] + 1 < g.dims[2] {
-        let mut ab = toe;
-        ab[2] += 1;
-        (head(g.index(ab)), g.cell[2])
-    } else {
-        (dnl / n, 0.5 * g.cell[2])
-    };
-    let i_exit = (head(tc) - h_above) / dz;
+    let column: Vec<f64> = (0..g.dims[2])
+        .map(|k| head(g.index([toe[0], toe[1], k])))
+        .collect();
+    let tailwater = (dnl.is_finite() && dnl / n >= ground).then_some(dnl / n);
+    let i_exit = exit_gradient(&column, g.lo[2], g.cell[2], ground, tailwater);
     p.exit_gradient_toe = i_exit;
     p.safety_factor = (i_exit > 0.0).then(|| p.critical_gradient_toe / i_exit);
     // structure motion

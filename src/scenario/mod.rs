@@ -373,7 +373,8 @@ impl Scenario {
                 bad(
                     "/fluid_grid/height_m",
                     format!(
-                        "the grid must reach above the deposit ({deposit_top} m) by at least                          one layer of free water"
+                        "the grid must reach above the deposit ({deposit_top} m) by at least \
+                         one layer of free water"
                     ),
                 );
             }
@@ -391,6 +392,29 @@ impl Scenario {
                     &format!("/boundaries/{i}/level"),
                     format!("no water level named {:?} (defined: {names:?})", b.level),
                 );
+            }
+            // A top-face level below the grid's top would be a seepage face at the top (the
+            // fluid clamps the boundary's water level to the face): the water would stand at
+            // the grid's top, not where the scenario says, with every head too large.
+            if let (Some(g), Some(w)) = (&spec.fluid_grid, spec.water_levels.get(&b.level))
+                && b.face == "z_max"
+            {
+                let top = g.height_m.unwrap_or(d.height_m);
+                let lowest = w.hydrograph.as_ref().map_or(w.initial_m, |h| {
+                    h.iter().map(|p| p.level_m).fold(f64::INFINITY, f64::min)
+                });
+                if lowest < top {
+                    bad(
+                        &format!("/boundaries/{i}/level"),
+                        format!(
+                            "water level {:?} goes down to {lowest} m, below the top of the fluid \
+                             grid ({top} m) that this boundary holds at it: the grid must lie \
+                             under the water (a top face above its level acts as a seepage face \
+                             at the grid's top); lower /fluid_grid/height_m to at most {lowest} m",
+                            b.level
+                        ),
+                    );
+                }
             }
             if let (Some(f), Some(t)) = (b.from_m, b.to_m) {
                 for k in 0..2 {
