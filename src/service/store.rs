@@ -150,10 +150,9 @@ pub struct JobFilter {
 /// What a heartbeat learns.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Heartbeat {
-    /// The worker still holds the job under its attempt.
+    /// The worker still holds the job under its attempt (false once it was dismissed, which
+    /// ends the running status at once, or taken over by another worker).
     pub owned: bool,
-    /// A client asked to dismiss the job.
-    pub dismiss_requested: bool,
 }
 
 /// How a worker's attempt ended.
@@ -597,7 +596,7 @@ impl JobStore for SqlStore {
         let now = now_ms();
         let row = sqlx::query(
             "UPDATE jobs SET lease_until_ms = $1, progress = $2, message = $3, updated_ms = $4 \
-             WHERE id = $5 AND attempt = $6 AND status = 'running' RETURNING dismiss_requested",
+             WHERE id = $5 AND attempt = $6 AND status = 'running' RETURNING id",
         )
         .bind(now + lease.as_millis() as i64)
         .bind(progress)
@@ -607,15 +606,8 @@ impl JobStore for SqlStore {
         .bind(attempt)
         .fetch_optional(&self.pool)
         .await?;
-        Ok(match row {
-            Some(r) => Heartbeat {
-                owned: true,
-                dismiss_requested: r.try_get::<i64, _>("dismiss_requested")? != 0,
-            },
-            None => Heartbeat {
-                owned: false,
-                dismiss_requested: false,
-            },
+        Ok(Heartbeat {
+            owned: row.is_some(),
         })
     }
 
