@@ -11,6 +11,14 @@ fn example(name: &str) -> Vec<u8> {
     .unwrap()
 }
 
+/// Replaces the upstream level's rise by a hydrograph.
+fn upstream_hydrograph(v: &mut serde_json::Value, points: serde_json::Value) {
+    let up = v["water_levels"]["upstream"].as_object_mut().unwrap();
+    up.remove("rise_rate_pa_s");
+    up.remove("max_m");
+    up.insert("hydrograph".into(), points);
+}
+
 fn pointers(bytes: &[u8]) -> Vec<String> {
     let err = Scenario::parse(bytes, &Limits::default()).expect_err("invalid");
     err.0.into_iter().map(|p| p.pointer).collect()
@@ -153,11 +161,8 @@ fn hydrograph_rules_and_levels() {
     ] {
         assert!(p.contains(&want), "{want:?} missing from {p:?}");
     }
-    let up = v["water_levels"]["upstream"].as_object_mut().unwrap();
-    up.remove("rise_rate_pa_s");
-    up.remove("max_m");
-    up.insert(
-        "hydrograph".into(),
+    upstream_hydrograph(
+        &mut v,
         serde_json::json!([
             { "time_s": 0.0, "level_m": 10.7 },
             { "time_s": 100.0, "level_m": 12.7 },
@@ -204,11 +209,8 @@ fn top_face_levels_must_cover_the_fluid_grid() {
     );
 
     let mut v = base.clone();
-    let up = v["water_levels"]["upstream"].as_object_mut().unwrap();
-    up.remove("rise_rate_pa_s");
-    up.remove("max_m");
-    up.insert(
-        "hydrograph".into(),
+    upstream_hydrograph(
+        &mut v,
         serde_json::json!([
             { "time_s": 0.0, "level_m": 11.7 },
             { "time_s": 100.0, "level_m": 10.0 },
