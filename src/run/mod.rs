@@ -509,15 +509,16 @@ const PARTICLE_QUANTUM: f64 = 50.0;
 /// power of two not above 1/50 of the smallest grain's radius `r_min` (prototype m). A power
 /// of two, so that every rounded value has zeros in its low float32 mantissa bits, which the
 /// chunk compressor removes: an arbitrary step such as `r_min / 50` itself leaves a rounded
-/// value's mantissa full (a multiple of 1.7 mm is not short in binary), and el-shamy's frames
-/// took about 13 instead of about 10 bytes a grain. `None` where there is no grain.
+/// value's mantissa full (a multiple of 1.7 mm is not short in binary): el-shamy's frames took
+/// 13.2 instead of 11.4 bytes a grain (BENCHMARKS.md). `None` where there is no grain.
 pub fn frame_quantum(r_min: f64) -> Option<f64> {
     (r_min.is_finite() && r_min > 0.0).then(|| (r_min / PARTICLE_QUANTUM).log2().floor().exp2())
 }
 
-/// zstd level of the trajectory's chunks. Level 19 would take el-shamy's particle frames
-/// from about 13 to 11 bytes a grain, but the mcap crate's indexed chunk reader
-/// (`Summary::stream_chunk`) then returns only part of a chunk's messages, so the default stays.
+/// zstd level of the trajectory's chunks. Level 19 would shrink the particle frames further
+/// (session 4: 13.4 to 11.3 bytes a grain with the old rounding), but the mcap crate's indexed
+/// chunk reader (`Summary::stream_chunk`) then returns only part of a chunk's messages, so the
+/// default stays.
 pub const ZSTD_LEVEL: u32 = 3;
 
 /// Points of the base pressure profile.
@@ -1792,9 +1793,12 @@ fn wet_stage(
 /// `tailwater` level where one stands above it (the free water over the ground is
 /// hydrostatic), else interpolated too. All lengths in one unit. The value does not depend on
 /// where the ground falls within a cell. (Sessions 1–4 took the toe cell's head minus the next
-/// cell up's, over `dz`: a path partly through free water, which read 0.57 of this near
-/// el-shamy's first settlement.)
+/// cell up's, over `dz`: a path partly through free water, which read about 0.57 of this in
+/// el-shamy's rise up to a head difference of 1.5 m.) NaN for an empty column.
 pub fn exit_gradient(heads: &[f64], z0: f64, dz: f64, ground: f64, tailwater: Option<f64>) -> f64 {
+    if heads.is_empty() {
+        return f64::NAN;
+    }
     let at = |z: f64| {
         let top = heads.len() - 1;
         let x = (z - (z0 + 0.5 * dz)) / dz;

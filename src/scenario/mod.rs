@@ -395,7 +395,7 @@ impl Scenario {
             }
             // A top-face level below the grid's top would be a seepage face at the top (the
             // fluid clamps the boundary's water level to the face): the water would stand at
-            // the grid's top, not where the scenario says, with every head too large.
+            // the grid's top, higher than the scenario says.
             if let (Some(g), Some(w)) = (&spec.fluid_grid, spec.water_levels.get(&b.level))
                 && b.face == "z_max"
             {
