@@ -484,6 +484,11 @@ async fn service_rejects_bad_input_and_queues_nothing() {
         .await
         .unwrap();
     assert_eq!(r.status().as_u16(), 413);
+    assert_eq!(
+        r.headers().get("connection").map(|v| v.as_bytes()),
+        Some(&b"close"[..]),
+        "the unread body's connection is closed, not pooled"
+    );
     let e: Value = r.json().await.unwrap();
     assert!(e["type"].as_str().unwrap().contains("payload-too-large"));
 
