@@ -302,3 +302,52 @@ fn a_clump_crossing_a_periodic_axis_many_times() {
         );
     }
 }
+
+/// A box of members with a square cross-section (two equal principal moments, so any pair of
+/// axes in that plane is principal) keeps the world axes as its body frame, and the box of
+/// its members' extent in that frame is the structure's own box, within 1e-12 m. (The eigen
+/// solver alone turned the body frame of this clump by 156° about x, and the box grew by 16 %
+/// across.)
+#[test]
+fn a_square_section_clump_keeps_the_world_axes() {
+    use levee::physics::clump::Clump;
+    let (n, size, r) = ([8usize, 4, 4], [0.04, 0.02, 0.02], 0.0025);
+    let mut spheres = Vec::new();
+    for k in 0..n[2] {
+        for j in 0..n[1] {
+            for i in 0..n[0] {
+                let c = [i, j, k];
+                spheres.push(MemberSphere {
+                    pos: Vector3::from_fn(|a, _| {
+                        0.1 + (c[a] as f64 + 0.5) * size[a] / n[a] as f64
+                    }),
+                    radius: r,
+                });
+            }
+        }
+    }
+    let c = Clump::from_spheres(&spheres, 2000.0);
+    assert!(
+        c.orientation.angle() < 1e-12,
+        "body frame turned {:?}",
+        c.orientation.scaled_axis()
+    );
+    for a in 0..3 {
+        let lo = c.members.iter().map(|m| m.offset[a] - r).fold(f64::INFINITY, f64::min);
+        let hi = c.members.iter().map(|m| m.offset[a] + r).fold(f64::NEG_INFINITY, f64::max);
+        assert!(((hi - lo) - size[a]).abs() < 1e-12, "axis {a}: {} m", hi - lo);
+    }
+    // the principal moments, in world-axis order: Σ m_k (0.4 r² + |d|² − d_a²)
+    let mk = c.mass / spheres.len() as f64;
+    for a in 0..3 {
+        let i: f64 = spheres
+            .iter()
+            .map(|s| {
+                let d = s.pos - c.pos;
+                mk * (0.4 * r * r + d.norm_squared() - d[a] * d[a])
+            })
+            .sum();
+        assert!(rel(c.inertia[a], i) < 1e-12, "axis {a}: {} vs {i}", c.inertia[a]);
+    }
+    assert!(rel(c.inertia[1], c.inertia[2]) < 1e-12, "the two equal moments");
+}

@@ -848,7 +848,7 @@ fn coupled_determinism_across_threads() {
 /// The water's load on a structure under seepage: a box-shaped clump resting on a frozen
 /// permeable layer with the water 20 mm above its base upstream and 10 mm downstream. Its
 /// vertical load equals the integral of the fluid's pressure along its base (the profile of
-/// the grid cells under it), its horizontal load the difference of the two hydrostatic
+/// the grid cells under it, linear between their centres), its horizontal load the difference of the two hydrostatic
 /// thrusts W ρ g (h_u² − h_d²)/2 on its sides, and its moment about the centre of mass the sum
 /// of the moments of both, all within 1e-3 (relative to the uplift × base length for the
 /// moment).
@@ -928,26 +928,32 @@ fn structure_load_under_seepage() {
     let (hu, hd) = (top + 0.02, top + 0.01);
     w.fluid.set_level(0, hu);
     w.fluid.set_level(1, hd);
-    for _ in 0..30 {
+    for k in 0..30 {
         w.step().unwrap();
+        let c = &w.dem.clumps[0];
+        eprintln!("{k} pos {:?} rot {:?} F {:?} open min {:?}", c.pos, c.orientation.scaled_axis(), w.body_pressure_load(0).0, w.fluid.open().iter().cloned().fold(1.0, f64::min));
     }
     let c = &w.dem.clumps[0];
     let (f, m) = w.body_pressure_load(0);
     let rho_g = 1000.0 * G;
     let width = h;
-    // base: the pore pressure of the cells under it, each over its length
+    // base: the pore pressure of the top row of cells under it, interpolated linearly between
+    // the cells' centres along x, integrated along it (midpoint rule, 1000 points a cell)
     let zb = top;
+    let cell_p = |i: usize| w.fluid.pressure[w.fluid.grid().index([i, 0, nz - 1])] - rho_g * zb;
     let mut uplift = 0.0;
     let mut m_base = 0.0;
-    for i in b0..b1 {
-        let p = w.fluid.pressure[w.fluid.grid().index([i, 0, nz - 1])] - rho_g * zb;
-        let fz = p * h * width;
-        let xc = (i as f64 + 0.5) * h;
+    let points = 1000 * (b1 - b0);
+    for s in 0..points {
+        let x = x1 + (s as f64 + 0.5) / points as f64 * (x2 - x1);
+        let t = x / h - 0.5;
+        let i = t.floor() as usize;
+        let p = (1.0 - (t - i as f64)) * cell_p(i) + (t - i as f64) * cell_p(i + 1);
+        let fz = p * (x2 - x1) / points as f64 * width;
         uplift += fz;
         // torque about y of an upward force at x: −(x − x_c) F_z, with the arm from the box's
-        // middle (the body has slid a few µm on the bed; its samples moved with it and still
-        // fall in the same cells)
-        m_base -= (xc - 0.5 * (x1 + x2)) * fz;
+        // middle (the body has slid a few µm on the bed; its samples moved with it)
+        m_base -= (x - 0.5 * (x1 + x2)) * fz;
     }
     // sides: hydrostatic, upstream pushes +x, downstream −x; torque about y: (z − z_c) F_x
     let thrust = |hw: f64| 0.5 * rho_g * hw * hw * width;
@@ -977,7 +983,12 @@ fn structure_load_under_seepage() {
     );
     // nothing across the strip: the body's rotation about z is below 1e-6 rad, so the side
     // thrusts tilt into y by less than 1e-6 of themselves
-    assert!(f.y.abs() < 1e-6 * uplift, "F_y {:.3e} N", f.y);
+    assert!(
+        f.y.abs() < 1e-6 * uplift,
+        "F_y {:.3e} N, uplift {uplift:.3e} N, rotation {:?}",
+        f.y,
+        c.orientation.scaled_axis()
+    );
     assert!(m.x.abs() < 1e-6 * uplift * hs, "M_x {:.3e} N·m", m.x);
 }
 
@@ -1054,9 +1065,16 @@ fn porosity_under_a_structure_is_the_beds() {
     let w = CoupledWorld::new(dem, fl, 1).unwrap();
     let g = *w.fluid.grid();
     let n_at = |i: usize, k: usize| w.fluid.porosity[g.index([i, 0, k])];
-    // the masked cells: row 3 (30–40 mm) under the box
-    assert!(!w.fluid.active()[g.index([5, 0, 3])]);
-    assert!(w.fluid.active()[g.index([1, 0, 3])]);
+    // the covered cells: row 3 (30–40 mm) under the box is open below the base (0.4), row 4
+    // (40–50 mm) is closed
+    for k in 0..6 {
+        eprintln!("row {k}: {:?}", (0..10).map(|i| w.fluid.open()[g.index([i, 0, k])]).collect::<Vec<_>>());
+    }
+    eprintln!("{:?} {:?} {:?}", w.dem.clumps[0].pos, w.dem.clumps[0].orientation, w.body_boxes()[0]);
+    let o = w.fluid.open()[g.index([5, 0, 3])];
+    assert!((o - 0.4).abs() < 1e-12, "open {o}");
+    assert!(!w.fluid.active()[g.index([5, 0, 4])]);
+    assert_eq!(w.fluid.open()[g.index([1, 0, 3])], 1.0);
     let away = n_at(1, 2);
     assert!(
         (away - (1.0 - std::f64::consts::PI / 6.0)).abs() < 0.03,
@@ -1070,3 +1088,229 @@ fn porosity_under_a_structure_is_the_beds() {
         );
     }
 }
+
+/// The open shares of an aligned box (a structure's base cutting cells at arbitrary places):
+/// each cell's and face's share is the exact overlap, within 1e-12, however the box's faces
+/// fall between the samples; each cell's weight support share matches a direct 48³-point
+/// integration of its trilinear weight outside the box within 1e-3.
+#[test]
+fn body_cover_of_an_aligned_box_is_exact() {
+    use levee::physics::coupling::{BodyBox, body_cover};
+    use nalgebra::{UnitQuaternion, Vector3};
+    let grid = FluidGrid::over([0.0; 3], [0.1, 0.02, 0.06], [10, 1, 6]);
+    // across the strip the box reaches past the walls by more than half a sample (a face
+    // plane within half a sample of the box's face reads a share on the ramp)
+    let (lo, hi) = ([0.0321, -0.003, 0.0337], [0.07147, 0.023, 0.05413]);
+    let centre = Vector3::from_fn(|a, _| 0.5 * (lo[a] + hi[a]));
+    let b = BodyBox {
+        lo: Vector3::from_fn(|a, _| lo[a] - centre[a]),
+        hi: Vector3::from_fn(|a, _| hi[a] - centre[a]),
+    };
+    let cover = body_cover(&grid, &[(centre, UnitQuaternion::identity(), b)]);
+    let overlap = |a: usize, x0: f64, x1: f64| (x1.min(hi[a]) - x0.max(lo[a])).max(0.0);
+    let mut partial = 0;
+    for c in 0..grid.cells() {
+        let cc = grid.coords(c);
+        let mut covered = 1.0;
+        for a in 0..3 {
+            let x0 = grid.lo[a] + cc[a] as f64 * grid.cell[a];
+            covered *= overlap(a, x0, x0 + grid.cell[a]) / grid.cell[a];
+        }
+        assert!(
+            (cover.cells[c] - (1.0 - covered)).abs() < 1e-12,
+            "cell {cc:?}: open {} vs exact {}",
+            cover.cells[c],
+            1.0 - covered
+        );
+        partial += (covered > 0.0 && covered < 1.0) as usize;
+    }
+    assert!(partial >= 8, "{partial} cells cut by the box");
+    for a in 0..3 {
+        let fd = grid.face_dims(a);
+        for f in 0..fd[0] * fd[1] * fd[2] {
+            let fc = [f % fd[0], (f / fd[0]) % fd[1], f / (fd[0] * fd[1])];
+            let x = grid.lo[a] + fc[a] as f64 * grid.cell[a];
+            let mut covered = if x > lo[a] && x < hi[a] { 1.0 } else { 0.0 };
+            for u in (0..3).filter(|&u| u != a) {
+                let x0 = grid.lo[u] + fc[u] as f64 * grid.cell[u];
+                covered *= overlap(u, x0, x0 + grid.cell[u]) / grid.cell[u];
+            }
+            let open = cover.faces[a][grid.face_index(a, fc)];
+            assert!(
+                (open - (1.0 - covered)).abs() < 1e-12,
+                "face {a} {fc:?}: open {open} vs exact {}",
+                1.0 - covered
+            );
+        }
+    }
+    // the weight support: ∫ w_c outside the box over V, integrated directly
+    let m = 48usize;
+    let mut reach = vec![0.0; grid.cells()];
+    for c in 0..grid.cells() {
+        let cc = grid.coords(c);
+        for s in 0..m * m * m {
+            let sub = [s % m, (s / m) % m, s / (m * m)];
+            let p: [f64; 3] = std::array::from_fn(|a| {
+                grid.lo[a] + (cc[a] as f64 + (sub[a] as f64 + 0.5) / m as f64) * grid.cell[a]
+            });
+            if (0..3).all(|a| p[a] > lo[a] && p[a] < hi[a]) {
+                continue;
+            }
+            for (k, w) in grid.weights(p) {
+                reach[k] += w / (m * m * m) as f64;
+            }
+        }
+    }
+    let mut worst = 0.0f64;
+    for c in 0..grid.cells() {
+        worst = worst.max((cover.kernel[c] - reach[c]).abs());
+    }
+    assert!(worst < 1e-3, "weight support share off by {worst:.2e}");
+    assert!(
+        reach.iter().any(|&r| r > 0.05 && r < 0.95),
+        "the box cuts some supports"
+    );
+}
+
+/// Seepage under a structure that moves across the cells: the discharge through the
+/// downstream water face changes smoothly with the structure's position, for a box aligned
+/// with the grid and for one tilted by 2°, where masking whole cells by their centres (the
+/// sessions 1–5 mask) makes it jump. The structure, 8.4 cells long and embedded 0.6 cells in
+/// a 24 × 8 permeable layer, moves 1.2 cells downstream in steps of 0.05 cells. Smooth: no
+/// step's change is more than 3 × the median change; the centre mask's largest change is
+/// over 10 × the shares' largest. Each moving step also conserves mass: the water pushed
+/// aside by the body, `V Δθ n / Δt`, leaves through the water faces within 1e-6.
+#[test]
+fn flow_changes_continuously_as_a_structure_moves() {
+    use levee::physics::coupling::{BodyBox, body_cover};
+    use nalgebra::{UnitQuaternion, Vector3};
+    let h = 4e-3;
+    let (nx, nz) = (24usize, 8usize);
+    let hi = [nx as f64 * h, h, nz as f64 * h];
+    let grid = FluidGrid::over([0.0; 3], hi, [nx, 1, nz]);
+    let patches = vec![
+        Patch::top_x(f64::NEG_INFINITY, 12.0 * h, 0),
+        Patch::top_x(12.0 * h, f64::INFINITY, 1),
+    ];
+    let params = FluidParams {
+        viscosity: 0.1,
+        tolerance: 1e-12,
+        advection: false,
+        ..FluidParams::default()
+    };
+    let new_fluid = || {
+        let mut f = Fluid::new(grid, params, G, patches.clone()).unwrap();
+        f.set_level(0, hi[2] + 0.02);
+        f.set_level(1, hi[2] + 0.01);
+        for c in 0..grid.cells() {
+            f.porosity[c] = 0.4;
+            f.diameter[c] = 2e-3;
+        }
+        f.accept_porosity();
+        f
+    };
+    let (len, depth) = (8.4 * h, 0.6 * h);
+    let body = |x0: f64, tilt_deg: f64| {
+        let centre = Vector3::new(x0 + 0.5 * len, 0.5 * h, hi[2] - depth + 0.5 * 3.0 * h);
+        let b = BodyBox {
+            lo: Vector3::new(-0.5 * len, -h, -1.5 * h),
+            hi: Vector3::new(0.5 * len, h, 1.5 * h),
+        };
+        let q = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), tilt_deg.to_radians());
+        (centre, q, b)
+    };
+    let discharge = |f: &Fluid| -> f64 {
+        (12..nx)
+            .map(|i| {
+                let fi = grid.face_index(2, [i, 0, nz]);
+                f.flux[2][fi] * f.face_open(2)[fi] * grid.face_area(2)
+            })
+            .sum()
+    };
+    let x_start = 7.3 * h;
+    let positions: Vec<f64> = (0..=24).map(|k| x_start + 0.05 * h * k as f64).collect();
+    for tilt in [0.0, 2.0] {
+        let mut shares = Vec::new();
+        let mut centres = Vec::new();
+        for &x0 in &positions {
+            let bodies = [body(x0, tilt)];
+            let cover = body_cover(&grid, &bodies);
+            let mut f = new_fluid();
+            f.set_open(&cover.cells, &cover.faces);
+            f.accept_porosity();
+            for _ in 0..4 {
+                f.step(1.0).unwrap();
+            }
+            shares.push(discharge(&f));
+            // the centre mask: a cell is closed when its centre is inside the box
+            let (c, q, b) = bodies[0];
+            let active: Vec<bool> = (0..grid.cells())
+                .map(|k| {
+                    let l = q.inverse_transform_vector(
+                        &(Vector3::from(grid.centre(grid.coords(k))) - c),
+                    );
+                    !(0..3).all(|a| l[a] > b.lo[a] && l[a] < b.hi[a])
+                })
+                .collect();
+            let mut f = new_fluid();
+            f.set_active(&active);
+            f.accept_porosity();
+            for _ in 0..4 {
+                f.step(1.0).unwrap();
+            }
+            centres.push(discharge(&f));
+        }
+        let changes =
+            |v: &[f64]| -> Vec<f64> { v.windows(2).map(|w| (w[1] - w[0]).abs()).collect() };
+        let mut ds = changes(&shares);
+        let dc = changes(&centres);
+        let largest = ds.iter().cloned().fold(0.0, f64::max);
+        ds.sort_by(f64::total_cmp);
+        let median = ds[ds.len() / 2];
+        let largest_centre = dc.iter().cloned().fold(0.0, f64::max);
+        eprintln!(
+            "tilt {tilt}°: Q {:.4e}..{:.4e} m³/s; largest change {largest:.3e}, median {median:.3e}; centre mask largest {largest_centre:.3e}",
+            shares[0],
+            shares[shares.len() - 1]
+        );
+        assert!(
+            largest <= 3.0 * median,
+            "tilt {tilt}°: largest change {largest:.3e} vs median {median:.3e}"
+        );
+        assert!(
+            largest_centre > 10.0 * largest,
+            "tilt {tilt}°: the centre mask's largest change {largest_centre:.3e} vs {largest:.3e}"
+        );
+    }
+
+    // mass: the body moves 0.05 cells down in one short step
+    let mut f = new_fluid();
+    let a = body(x_start, 0.0);
+    let cover = body_cover(&grid, &[a]);
+    f.set_open(&cover.cells, &cover.faces);
+    f.accept_porosity();
+    for _ in 0..4 {
+        f.step(1.0).unwrap();
+    }
+    let (mut c, q, b) = a;
+    c.z -= 0.05 * h;
+    let cover = body_cover(&grid, &[(c, q, b)]);
+    f.set_open(&cover.cells, &cover.faces);
+    let r = f.step(1e-3).unwrap();
+    let pushed: f64 = (0..grid.cells())
+        .map(|k| (f.open()[k] - 1.0).min(0.0))
+        .sum::<f64>();
+    assert!(pushed < 0.0);
+    assert!(
+        r.pore_volume_rate < -1e-9,
+        "the body pushes water out: {:.3e} m³/s",
+        r.pore_volume_rate
+    );
+    assert!(
+        (r.boundary_outflow + r.pore_volume_rate).abs() <= 1e-6 * r.pore_volume_rate.abs(),
+        "outflow {:.6e} vs pore volume rate {:.6e} m³/s",
+        r.boundary_outflow,
+        r.pore_volume_rate
+    );
+}
+

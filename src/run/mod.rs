@@ -1816,6 +1816,33 @@ pub fn exit_gradient(heads: &[f64], z0: f64, dz: f64, ground: f64, tailwater: Op
     (at(ground - dz) - h_ground) / dz
 }
 
+/// The columns of cells (x indices, weights summing to one) whose linear interpolation gives
+/// the value at `x` in the row of cell `toe`: the two whose centres bracket `x`, or the
+/// nearer alone beyond the outermost centres or where the other is inactive.
+fn toe_columns(
+    g: &crate::physics::fluid::FluidGrid,
+    active: &[bool],
+    x: f64,
+    toe: [usize; 3],
+) -> Vec<(usize, f64)> {
+    let s = (x - g.lo[0]) / g.cell[0] - 0.5;
+    let n = g.dims[0];
+    if n == 1 || s <= 0.0 {
+        return vec![(0, 1.0)];
+    }
+    if s >= (n - 1) as f64 {
+        return vec![(n - 1, 1.0)];
+    }
+    let i = s.floor() as usize;
+    let w = s - i as f64;
+    let on = |i: usize| active[g.index([i, toe[1], toe[2]])];
+    match (on(i), on(i + 1)) {
+        (true, false) => vec![(i, 1.0)],
+        (false, true) => vec![(i + 1, 1.0)],
+        _ => vec![(i, 1.0 - w), (i + 1, w)],
+    }
+}
+
 /// One probe sample (prototype units).
 #[allow(clippy::too_many_arguments)]
 fn probe(
@@ -1892,20 +1919,30 @@ fn probe(
     p.uplift_profile_kpa = profile;
     // per metre of levee, prototype: force per unit length scales as 1/N
     p.uplift_kn_per_m = uplift * n / 1000.0;
-    // toe: the cell just downstream of the structure, just below the ground
+    // toe: half a cell downstream of the structure, just below the ground, interpolated
+    // between the two columns of cells around it (so the probe does not jump from one column
+    // to the next as the structure moves)
     let x_down = pts.iter().cloned().fold(f64::NEG_INFINITY, f64::max) + 0.5 * len_body / 10.0;
     let toe = g.cell_of([
         x_down + 0.5 * g.cell[0],
         0.5 * g.hi()[1],
         ground - 0.5 * g.cell[2],
     ]);
-    let tc = g.index(toe);
-    let por = f.porosity[tc];
+    let columns = toe_columns(&g, f.active(), x_down + 0.5 * g.cell[0], toe);
+    let por: f64 = columns
+        .iter()
+        .map(|&(i, w)| w * f.porosity[g.index([i, toe[1], toe[2]])])
+        .sum();
     p.toe_porosity = por;
     p.critical_gradient_toe = (gs - 1.0) * (1.0 - por);
     let head = |c: usize| f.pressure[c] / (rho * grav);
     let column: Vec<f64> = (0..g.dims[2])
-        .map(|k| head(g.index([toe[0], toe[1], k])))
+        .map(|k| {
+            columns
+                .iter()
+                .map(|&(i, w)| w * head(g.index([i, toe[1], k])))
+                .sum()
+        })
         .collect();
     let tailwater = (dnl.is_finite() && dnl / n >= ground).then_some(dnl / n);
     let i_exit = exit_gradient(&column, g.lo[2], g.cell[2], ground, tailwater);

@@ -68,7 +68,8 @@ pub struct MemberSphere {
 impl Clump {
     /// A clump of the given spheres of one density (kg/m³), at rest. Mass and inertia are the
     /// members' sums (overlapping members count their overlap twice, as in PFC's clumps built
-    /// from pebbles); the body frame is the principal frame.
+    /// from pebbles); the body frame is the principal frame (the world frame where that is
+    /// principal).
     pub fn from_spheres(spheres: &[MemberSphere], density: f64) -> Clump {
         let masses: Vec<f64> = spheres
             .iter()
@@ -86,7 +87,22 @@ impl Clump {
             inertia += Matrix3::identity() * (0.4 * m * s.radius * s.radius)
                 + (Matrix3::identity() * d.dot(&d) - d * d.transpose()) * m;
         }
-        let eig = SymmetricEigen::new(inertia);
+        // Where the world axes are already principal (a box-shaped structure), keep them: with
+        // two equal moments (a square cross-section) the eigen solver may return any pair of
+        // axes in their plane, and a body frame turned in it makes the box of the members'
+        // extent in that frame larger than the structure and turned.
+        let off = inertia[(0, 1)]
+            .abs()
+            .max(inertia[(0, 2)].abs())
+            .max(inertia[(1, 2)].abs());
+        let eig = if off <= 1e-12 * inertia.trace() {
+            SymmetricEigen {
+                eigenvectors: Matrix3::identity(),
+                eigenvalues: inertia.diagonal(),
+            }
+        } else {
+            SymmetricEigen::new(inertia)
+        };
         let mut axes = eig.eigenvectors;
         if axes.determinant() < 0.0 {
             axes.set_column(2, &(-axes.column(2)));

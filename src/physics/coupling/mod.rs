@@ -8,9 +8,14 @@
 //!    the porosity `n`), the mean solid velocity and the Sauter mean diameter `Σd³/Σd²`, each
 //!    particle spread over the eight nearest cell centres with trilinear (cloud-in-cell)
 //!    weights, so a particle crossing a face changes the fields continuously. Clump members are
-//!    not soil: the cells whose centres lie inside a clump's box are masked as impervious, and
-//!    the shares of masked cells are dropped (the soil in a masked cell is not moved into the
-//!    cells below, which would leave them with the porosity of a much denser bed).
+//!    not soil: a clump's box is impervious, and covers a share of the cells and faces it cuts
+//!    ([`Fluid::set_open`]; the shares sampled on [`COVER_SAMPLES`]³ points per cell with an
+//!    edge ramp one sample wide, exact for a box aligned with the grid and continuous in the
+//!    box's pose, so the flow does not jump as the structure moves). A cell's porosity is its
+//!    solid over the open volume its weights reach (`∫ w_c` outside the bodies), so the soil
+//!    beside a body reads the porosity it has; the shares of inactive cells are dropped (the
+//!    soil in them is not moved into the cells below, which would leave them with the porosity
+//!    of a much denser bed).
 //! 2. **Fluid step** ([`Fluid::step`]) with `∂n/∂t` from the change since the last step.
 //! 3. **Forces** on each particle, with the same weights renormalised over the active cells (a
 //!    grain next to or inside a masked cell feels the flow of the active cells around it): its
@@ -30,9 +35,12 @@
 
 pub mod drag;
 
+/// Sample points per cell edge for the share of a cell (and face) a body covers.
+pub const COVER_SAMPLES: usize = 8;
+
 use std::time::{Duration, Instant};
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::physics::counters::lap;
 use crate::physics::dem::particles::NO_CLUMP;
@@ -40,6 +48,18 @@ use crate::physics::error::PhysicsError;
 use crate::physics::fluid::{Face, Fluid, StepReport};
 use crate::physics::math::{V3, ZERO};
 use crate::physics::world::World;
+
+/// The shares of the fluid grid that the clumps' boxes leave open, each 0–1.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cover {
+    /// Open share of each cell's volume.
+    pub cells: Vec<f64>,
+    /// Open share of each cell's weight support: `∫ w_c dV` outside the bodies over the cell
+    /// volume, with `w_c` the trilinear weight of the cell's centre ([`crate::physics::fluid::FluidGrid::weights`]).
+    pub kernel: Vec<f64>,
+    /// Open share of each face's area, per axis (indexed as [`crate::physics::fluid::FluidGrid::face_index`]).
+    pub faces: [Vec<f64>; 3],
+}
 
 /// A clump's box in its body frame (from its members' extent).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -207,23 +227,26 @@ impl CoupledWorld {
         self.load_scale
     }
 
-    /// Whether a world point lies inside a clump's box.
-    fn inside_body(&self, p: V3) -> bool {
-        let p = Vector3::from(p);
-        self.dem.clumps.iter().zip(&self.boxes).any(|(c, b)| {
-            let l = c.orientation.inverse_transform_vector(&(p - c.pos));
-            (0..3).all(|a| l[a] > b.lo[a] && l[a] < b.hi[a])
-        })
+    /// The share of each cell, of each cell's weight support and of each face that the
+    /// clumps' boxes leave open ([`Cover`]).
+    pub fn cover(&self) -> Cover {
+        let bodies: Vec<_> = self
+            .dem
+            .clumps
+            .iter()
+            .zip(&self.boxes)
+            .map(|(c, b)| (c.pos, c.orientation, *b))
+            .collect();
+        body_cover(self.fluid.grid(), &bodies)
     }
 
-    /// Step 1: mask, porosity, solid velocity and diameter per cell from the particles.
+    /// Step 1: open shares, porosity, solid velocity and diameter per cell from the particles.
     fn average(&mut self) {
         let g = *self.fluid.grid();
         let nc = g.cells();
-        let active: Vec<bool> = (0..nc)
-            .map(|c| !self.inside_body(g.centre(g.coords(c))))
-            .collect();
-        self.fluid.set_active(&active);
+        let cover = self.cover();
+        self.fluid.set_open(&cover.cells, &cover.faces);
+        let active = self.fluid.active().to_vec();
         let mut solid = vec![0.0; nc];
         let mut mom = vec![ZERO; nc];
         let mut d3 = vec![0.0; nc];
@@ -256,7 +279,12 @@ impl CoupledWorld {
         }
         let vol = g.volume();
         for c in 0..nc {
-            self.fluid.porosity[c] = 1.0 - solid[c] / vol;
+            let reach = cover.kernel[c] * vol;
+            self.fluid.porosity[c] = if reach > 0.0 {
+                1.0 - solid[c] / reach
+            } else {
+                1.0
+            };
             if solid[c] > 0.0 {
                 self.fluid.solid_velocity[c] = std::array::from_fn(|a| mom[c][a] / solid[c]);
                 self.fluid.diameter[c] = d3[c] / d2[c];
@@ -313,7 +341,8 @@ impl CoupledWorld {
     }
 
     /// Pore pressure (not piezometric) at a point on a body's face with outward normal `n`: the
-    /// fluid's, from the first active cell outward of the point; above the grid, the
+    /// fluid's, interpolated over the active cells around the first point outward of the face
+    /// that has any (half a cell out, then a cell, …); above the grid, the
     /// hydrostatic pressure of the water level of the top-face patch over the point just
     /// outside the face (zero where no level covers it, or above the water).
     pub fn face_pressure(&self, x: Vector3<f64>, n: Vector3<f64>) -> f64 {
@@ -328,9 +357,12 @@ impl CoupledWorld {
             if !inside {
                 break;
             }
-            let c = g.index(g.cell_of([q[0], q[1], q[2]]));
-            if self.fluid.active()[c] {
-                return self.fluid.pressure[c] - rho * grav * x[2];
+            // interpolated over the active cells around the point, so that the load changes
+            // continuously as the body moves over the cells
+            let w = active_weights(g, self.fluid.active(), [q[0], q[1], q[2]]);
+            if w.iter().any(|&(_, x)| x > 0.0) {
+                let p: f64 = w.iter().map(|&(c, x)| x * self.fluid.pressure[c]).sum();
+                return p - rho * grav * x[2];
             }
         }
         // above (or beside) the grid: the water level over the point just outside the face
@@ -386,6 +418,139 @@ impl CoupledWorld {
             }
         }
         (force, torque)
+    }
+}
+
+/// The share of each cell, of each cell's weight support and of each face of grid `g` that
+/// the boxes (each a centre, an orientation and a box in the body frame) leave open: each point
+/// of [`COVER_SAMPLES`]³ per cell (and ² per face) counts as covered by the product over the
+/// box's axes of a ramp from 0 half a sample outside the face to 1 half a sample inside. For
+/// a box aligned with the grid the cell shares are exact wherever its faces lie, and so are
+/// the face shares except on a face of the grid within half a sample of a parallel face of
+/// the box (which reads a share on the ramp); for any box they change continuously with its
+/// pose.
+pub fn body_cover(
+    g: &crate::physics::fluid::FluidGrid,
+    bodies: &[(Vector3<f64>, UnitQuaternion<f64>, BodyBox)],
+) -> Cover {
+    let g = *g;
+    let s = COVER_SAMPLES;
+    let mut cells = vec![1.0; g.cells()];
+    let mut kernel = vec![1.0; g.cells()];
+    let mut faces: [Vec<f64>; 3] = std::array::from_fn(|a| {
+        let d = g.face_dims(a);
+        vec![1.0; d[0] * d[1] * d[2]]
+    });
+    let step: [f64; 3] = std::array::from_fn(|a| g.cell[a] / s as f64);
+    let per_cell = 1.0 / (s * s * s) as f64;
+    let per_face = 1.0 / (s * s) as f64;
+    for &(pos, orientation, ref b) in bodies {
+        let rot = orientation.to_rotation_matrix();
+        // the ramp of each body axis is one sample wide along the world axis nearest it
+        let ramp: [f64; 3] = std::array::from_fn(|a| {
+            let d = rot.matrix().column(a);
+            let w = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs()));
+            step[w.unwrap_or(a)]
+        });
+        // the covered share of a point: 1 inside, 0 outside, linear across one sample
+        // width at each face (a product over the axes, so that a tensor grid of samples
+        // integrates an aligned box exactly)
+        let inside = |p: [f64; 3]| {
+            let l = orientation.inverse_transform_vector(&(Vector3::from(p) - pos));
+            let mut f = 1.0;
+            for a in 0..3 {
+                let d = (l[a] - b.lo[a]).min(b.hi[a] - l[a]);
+                f *= (d / ramp[a] + 0.5).clamp(0.0, 1.0);
+                if f == 0.0 {
+                    break;
+                }
+            }
+            f
+        };
+        // the cells the box (grown by a ramp) can reach
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for m in 0..8 {
+            let corner = Vector3::from_fn(|a, _| if m >> a & 1 == 1 { b.hi[a] } else { b.lo[a] });
+            let w = pos + orientation.transform_vector(&corner);
+            for a in 0..3 {
+                lo[a] = lo[a].min(w[a]);
+                hi[a] = hi[a].max(w[a]);
+            }
+        }
+        let range: [Option<(usize, usize)>; 3] = std::array::from_fn(|a| {
+            let pad = ramp.iter().cloned().fold(0.0, f64::max);
+            let i0 = ((lo[a] - pad - g.lo[a]) / g.cell[a]).floor();
+            let i1 = ((hi[a] + pad - g.lo[a]) / g.cell[a]).floor();
+            let n = g.dims[a] as f64;
+            (i1 >= 0.0 && i0 < n).then(|| (i0.max(0.0) as usize, i1.min(n - 1.0) as usize))
+        });
+        let [Some(rx), Some(ry), Some(rz)] = range else {
+            continue;
+        };
+        let rs = [rx, ry, rz];
+        for k in rz.0..=rz.1 {
+            for j in ry.0..=ry.1 {
+                for i in rx.0..=rx.1 {
+                    let cell = g.index([i, j, k]);
+                    let base = [i, j, k];
+                    let mut covered = 0.0;
+                    for m in 0..s * s * s {
+                        let sub = [m % s, (m / s) % s, m / (s * s)];
+                        let p: [f64; 3] = std::array::from_fn(|a| {
+                            g.lo[a]
+                                + (base[a] as f64 + (sub[a] as f64 + 0.5) / s as f64) * g.cell[a]
+                        });
+                        let f = inside(p);
+                        if f == 0.0 {
+                            continue;
+                        }
+                        covered += f;
+                        for (cc, w) in g.weights(p) {
+                            kernel[cc] -= f * w * per_cell;
+                        }
+                    }
+                    cells[cell] -= covered * per_cell;
+                }
+            }
+        }
+        for (a, face) in faces.iter_mut().enumerate() {
+            let (u, v) = ((a + 1) % 3, (a + 2) % 3);
+            let fd = g.face_dims(a);
+            let mut fr = rs;
+            fr[a].1 = (fr[a].1 + 1).min(fd[a] - 1);
+            for k in fr[2].0..=fr[2].1 {
+                for j in fr[1].0..=fr[1].1 {
+                    for i in fr[0].0..=fr[0].1 {
+                        let f = [i, j, k];
+                        let mut covered = 0.0;
+                        for m in 0..s * s {
+                            let mut p = [0.0; 3];
+                            p[a] = g.lo[a] + f[a] as f64 * g.cell[a];
+                            p[u] = g.lo[u]
+                                + (f[u] as f64 + ((m % s) as f64 + 0.5) / s as f64) * g.cell[u];
+                            p[v] = g.lo[v]
+                                + (f[v] as f64 + ((m / s) as f64 + 0.5) / s as f64) * g.cell[v];
+                            covered += inside(p);
+                        }
+                        face[g.face_index(a, f)] -= covered * per_face;
+                    }
+                }
+            }
+        }
+    }
+    for x in cells.iter_mut().chain(kernel.iter_mut()) {
+        *x = x.clamp(0.0, 1.0);
+    }
+    for face in faces.iter_mut() {
+        for x in face.iter_mut() {
+            *x = x.clamp(0.0, 1.0);
+        }
+    }
+    Cover {
+        cells,
+        kernel,
+        faces,
     }
 }
 

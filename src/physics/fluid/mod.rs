@@ -35,11 +35,21 @@
 //! # Boundaries and the solid mask
 //! Every face of the box is no-flux unless a [`Patch`] gives part of it a water level, where the
 //! pressure is hydrostatic above the face: `P = ρ g max(H, z_face)` (a face above the water
-//! is at atmospheric pressure). Cells covered by an impervious body (the structure) are
-//! inactive ([`Fluid::set_active`]): no flow crosses their faces. Without any water-level face
-//! the pressure is fixed to zero in the first active cell (a closed box).
+//! is at atmospheric pressure). An impervious body (the structure) covers a share of some
+//! cells and faces ([`Fluid::set_open`]): each face carries flow through its open share of
+//! area only, and each cell stores water in its open share of volume, so the mass balance
+//! is `Σ_f α_f A_f q_f + V ∂(θ n)/∂t = 0` with `α` the open share of a face and `θ` of a
+//! cell (`∂θ/∂t` is the water a moving body pushes aside). The shares change continuously
+//! as a body moves, so the flow does too; a cell open by less than [`MIN_OPEN`] is inactive
+//! and no flow crosses its faces. Without any water-level face the pressure is fixed to zero
+//! in the first active cell (a closed box).
 
 pub mod solver;
+
+/// Open share of a cell's volume below which the cell is inactive (taken out of the pressure
+/// system): such a sliver carries almost no flow, and keeping it would only worsen the
+/// system's conditioning.
+pub const MIN_OPEN: f64 = 0.02;
 
 use crate::physics::coupling::drag::DragLaw;
 use crate::physics::error::PhysicsError;
@@ -299,7 +309,7 @@ pub struct StepReport {
     pub solve: SolveReport,
     /// Net volume flow out through the water-level faces (m³/s).
     pub boundary_outflow: f64,
-    /// Rate of change of the pore volume of the active cells, `Σ V ∂n/∂t` (m³/s).
+    /// Rate of change of the pore volume of the active cells, `Σ V ∂(θ n)/∂t` (m³/s).
     pub pore_volume_rate: f64,
     /// Largest advective Courant number `|u| Δt / h` over the faces.
     pub courant: f64,
@@ -324,6 +334,16 @@ pub struct Fluid {
     pub diameter: Vec<f64>,
     /// Whether each cell carries flow (false under an impervious body).
     active: Vec<bool>,
+    /// Share of each cell's volume outside impervious bodies (0–1).
+    #[serde(default)]
+    open: Vec<f64>,
+    /// `open` at the last step, for the pore volume's rate of change.
+    #[serde(default)]
+    open_old: Vec<f64>,
+    /// Share of each face's area outside impervious bodies, per axis (0 on the faces of an
+    /// inactive cell).
+    #[serde(default)]
+    face_open: [Vec<f64>; 3],
     /// Piezometric pressure `p + ρ g z` per cell (Pa).
     pub pressure: Vec<f64>,
     /// Superficial velocity on the faces normal to each axis (m/s).
@@ -426,6 +446,9 @@ impl Fluid {
             solid_velocity: vec![[0.0; 3]; nc],
             diameter: vec![0.0; nc],
             active: vec![true; nc],
+            open: vec![1.0; nc],
+            open_old: vec![1.0; nc],
+            face_open: std::array::from_fn(|a| vec![1.0; nf(a)]),
             pressure: vec![0.0; nc],
             flux: std::array::from_fn(|a| vec![0.0; nf(a)]),
             beta_per_solid: vec![0.0; nc],
@@ -489,9 +512,65 @@ impl Fluid {
         &self.active
     }
 
-    /// Sets which cells carry flow; the faces of inactive cells get zero flux.
+    /// Sets which cells carry flow, each wholly open or wholly closed; the faces of inactive
+    /// cells get zero flux.
     pub fn set_active(&mut self, active: &[bool]) {
-        self.active.copy_from_slice(active);
+        let cells: Vec<f64> = active.iter().map(|&a| a as u8 as f64).collect();
+        let faces = std::array::from_fn(|a| vec![1.0; self.flux[a].len()]);
+        self.set_open(&cells, &faces);
+    }
+
+    /// Sets the open (not body-covered) share of each cell's volume and of each face's area
+    /// (each 0–1, faces indexed as [`FluidGrid::face_index`]). A cell open by less than
+    /// [`MIN_OPEN`] becomes inactive and its faces are closed.
+    ///
+    /// # Panics
+    /// If a slice's length does not match the grid.
+    pub fn set_open(&mut self, cells: &[f64], faces: &[Vec<f64>; 3]) {
+        let g = self.grid;
+        let nc = g.cells();
+        assert_eq!(cells.len(), nc, "one open share per cell");
+        self.open.clear();
+        self.open.extend(cells.iter().map(|&t| t.clamp(0.0, 1.0)));
+        self.active.clear();
+        self.active.extend(self.open.iter().map(|&t| t > MIN_OPEN));
+        if self.open_old.len() != nc {
+            // a checkpoint written before the shares were kept
+            self.open_old.clone_from(&self.open);
+        }
+        for a in 0..3 {
+            assert_eq!(
+                faces[a].len(),
+                self.flux[a].len(),
+                "one open share per face"
+            );
+            self.face_open[a].clear();
+            self.face_open[a].extend(faces[a].iter().map(|&t| t.clamp(0.0, 1.0)));
+            let fd = g.face_dims(a);
+            for k in 0..fd[2] {
+                for j in 0..fd[1] {
+                    for i in 0..fd[0] {
+                        let f = [i, j, k];
+                        let (lo, hi) = face_cells(&g, a, f);
+                        let shut = lo.is_some_and(|c| !self.active[g.index(c)])
+                            || hi.is_some_and(|c| !self.active[g.index(c)]);
+                        if shut {
+                            self.face_open[a][g.face_index(a, f)] = 0.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Open share of each cell's volume (1 away from bodies).
+    pub fn open(&self) -> &[f64] {
+        &self.open
+    }
+
+    /// Open share of the area of each face normal to axis `a`.
+    pub fn face_open(&self, a: usize) -> &[f64] {
+        &self.face_open[a]
     }
 
     /// Makes the current porosity the reference of the next `∂n/∂t` (call once the porosity of
@@ -502,6 +581,7 @@ impl Fluid {
             *n = n.clamp(nmin, 1.0);
         }
         self.porosity_old.copy_from_slice(&self.porosity);
+        self.open_old.clone_from(&self.open);
     }
 
     /// Piezometric pressure of the water level of a boundary face element at height `z` (Pa).
@@ -524,8 +604,8 @@ impl Fluid {
     }
 
     /// The pressure gradient at each cell centre (Pa/m): the mean of the gradients on its two
-    /// faces along each axis, a closed face (no flux, or next to an inactive cell) counting
-    /// as zero gradient, a water-level face using its boundary value half a cell away.
+    /// faces along each axis, a closed face (no flux, wholly covered by a body, or next to an
+    /// inactive cell) counting as zero gradient, a water-level face using its boundary value half a cell away.
     pub fn pressure_gradient(&self) -> Vec<V3> {
         let g = &self.grid;
         let mut out = vec![[0.0; 3]; g.cells()];
@@ -538,16 +618,13 @@ impl Fluid {
                 let h = g.cell[a];
                 let mut sum = 0.0;
                 for up in [false, true] {
-                    let nb = neighbour(g, c, a, up);
-                    let grad = match nb {
-                        Some(n) => {
-                            let nl = g.index(n);
-                            if self.active[nl] {
-                                (self.pressure[nl] - self.pressure[cl]) / h
-                            } else {
-                                0.0
-                            }
-                        }
+                    let mut f = c;
+                    f[a] += up as usize;
+                    if self.face_open[a][g.face_index(a, f)] == 0.0 {
+                        continue;
+                    }
+                    let grad = match neighbour(g, c, a, up) {
+                        Some(n) => (self.pressure[g.index(n)] - self.pressure[cl]) / h,
                         None => match self.level_at(a, up, c) {
                             Some(_) => (self.dirichlet(a, up, c) - self.pressure[cl]) / (0.5 * h),
                             None => 0.0,
@@ -637,8 +714,7 @@ impl Fluid {
                         let f = [i, j, k];
                         let fl = g.face_index(a, f);
                         let (lo, hi) = face_cells(&g, a, f);
-                        let open = lo.is_none_or(|c| self.active[g.index(c)])
-                            && hi.is_none_or(|c| self.active[g.index(c)]);
+                        let open = self.face_open[a][fl] > 0.0;
                         let boundary_level = match (lo, hi) {
                             (None, Some(c)) => self.level_at(a, false, c),
                             (Some(c), None) => self.level_at(a, true, c),
@@ -686,24 +762,25 @@ impl Fluid {
             }
         }
 
-        // Assemble: Σ_f A_f K_f (P_c − P_nb) = −V Δn/Δt − Σ_out A_f r_f/a_f + Dirichlet terms.
+        // Assemble: Σ_f α_f A_f K_f (P_c − P_nb) = −V Δ(θn)/Δt − Σ_out α_f A_f r_f/a_f +
+        // Dirichlet terms.
         let vol = g.volume();
         let mut any_dirichlet = false;
+        let mut pore_rate = 0.0;
         for c in 0..nc {
             self.matrix.diag[c] = 0.0;
             for a in 0..3 {
                 self.matrix.low[a][c] = 0.0;
             }
-            self.rhs[c] = -vol * (self.porosity[c] - self.porosity_old[c]) / dt;
-        }
-        let mut pore_rate = 0.0;
-        for c in 0..nc {
+            let rate = vol
+                * (self.open[c] * self.porosity[c] - self.open_old[c] * self.porosity_old[c])
+                / dt;
+            self.rhs[c] = -rate;
             if self.active[c] {
-                pore_rate += vol * (self.porosity[c] - self.porosity_old[c]) / dt;
+                pore_rate += rate;
             }
         }
         for a in 0..3 {
-            let area = g.face_area(a);
             let h = g.cell[a];
             let fd = g.face_dims(a);
             for k in 0..fd[2] {
@@ -716,6 +793,7 @@ impl Fluid {
                             continue;
                         }
                         let ra = self.r_over_a[a][fl];
+                        let area = g.face_area(a) * self.face_open[a][fl];
                         match face_cells(&g, a, f) {
                             (Some(lo), Some(hi)) => {
                                 let (l, u) = (g.index(lo), g.index(hi));
@@ -789,10 +867,9 @@ impl Fluid {
             )));
         }
 
-        // Face fluxes from the new pressure.
+        // Face fluxes from the new pressure (superficial velocity through the open share).
         let mut outflow = 0.0;
         for a in 0..3 {
-            let area = g.face_area(a);
             let h = g.cell[a];
             let fd = g.face_dims(a);
             for k in 0..fd[2] {
@@ -806,6 +883,7 @@ impl Fluid {
                             continue;
                         }
                         let ra = self.r_over_a[a][fl];
+                        let area = g.face_area(a) * self.face_open[a][fl];
                         let q = match face_cells(&g, a, f) {
                             (Some(lo), Some(hi)) => {
                                 ra - ia * (self.pressure[g.index(hi)] - self.pressure[g.index(lo)])
@@ -831,6 +909,7 @@ impl Fluid {
             }
         }
         self.porosity_old.copy_from_slice(&self.porosity);
+        self.open_old.clone_from(&self.open);
         Ok(StepReport {
             solve,
             boundary_outflow: outflow,
