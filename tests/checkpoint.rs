@@ -66,6 +66,7 @@ fn scene() -> CoupledWorld {
         material: MaterialId(0),
         vel: [0.0; 3],
         angvel: [0.0; 3],
+        planar: None,
     });
     let dem = b.build().unwrap();
     let grid = FluidGrid::over([0.0; 3], [hi[0], hi[1], 0.04], [4, 1, 4]);

@@ -26,6 +26,7 @@ fn clump_world(
         material: MaterialId(0),
         vel,
         angvel,
+        planar: None,
     });
     for w in walls {
         b.add_wall(*w);
@@ -268,6 +269,7 @@ fn a_clump_crossing_a_periodic_axis_many_times() {
         material: MaterialId(0),
         vel: [0.0, 2.0, 0.0],
         angvel: [0.0; 3],
+        planar: None,
     });
     // a row of spheres 0.5 mm from the members' path (inside the neighbour skin)
     let row: Vec<[f64; 3]> = [-0.015, -0.005, 0.005, 0.015]
@@ -318,9 +320,7 @@ fn a_square_section_clump_keeps_the_world_axes() {
             for i in 0..n[0] {
                 let c = [i, j, k];
                 spheres.push(MemberSphere {
-                    pos: Vector3::from_fn(|a, _| {
-                        0.1 + (c[a] as f64 + 0.5) * size[a] / n[a] as f64
-                    }),
+                    pos: Vector3::from_fn(|a, _| 0.1 + (c[a] as f64 + 0.5) * size[a] / n[a] as f64),
                     radius: r,
                 });
             }
@@ -332,10 +332,18 @@ fn a_square_section_clump_keeps_the_world_axes() {
         "body frame turned {:?}",
         c.orientation.scaled_axis()
     );
-    for a in 0..3 {
-        let lo = c.members.iter().map(|m| m.offset[a] - r).fold(f64::INFINITY, f64::min);
-        let hi = c.members.iter().map(|m| m.offset[a] + r).fold(f64::NEG_INFINITY, f64::max);
-        assert!(((hi - lo) - size[a]).abs() < 1e-12, "axis {a}: {} m", hi - lo);
+    for (a, &len) in size.iter().enumerate() {
+        let lo = c
+            .members
+            .iter()
+            .map(|m| m.offset[a] - r)
+            .fold(f64::INFINITY, f64::min);
+        let hi = c
+            .members
+            .iter()
+            .map(|m| m.offset[a] + r)
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert!(((hi - lo) - len).abs() < 1e-12, "axis {a}: {} m", hi - lo);
     }
     // the principal moments, in world-axis order: Σ m_k (0.4 r² + |d|² − d_a²)
     let mk = c.mass / spheres.len() as f64;
@@ -347,7 +355,104 @@ fn a_square_section_clump_keeps_the_world_axes() {
                 mk * (0.4 * r * r + d.norm_squared() - d[a] * d[a])
             })
             .sum();
-        assert!(rel(c.inertia[a], i) < 1e-12, "axis {a}: {} vs {i}", c.inertia[a]);
+        assert!(
+            rel(c.inertia[a], i) < 1e-12,
+            "axis {a}: {} vs {i}",
+            c.inertia[a]
+        );
     }
-    assert!(rel(c.inertia[1], c.inertia[2]) < 1e-12, "the two equal moments");
+    assert!(
+        rel(c.inertia[1], c.inertia[2]) < 1e-12,
+        "the two equal moments"
+    );
+}
+
+/// A clump held to plane motion (normal y, as a structure across a periodic strip) under an
+/// external load with components along and about every axis: it does not move along y nor
+/// turn about x or z (below 1e-15), and within the plane it accelerates and spins as a free
+/// body, `a = F/M` and `α_y = T_y/I_y` within 1e-9 relative. A clump whose y axis is not
+/// principal is refused with a message naming the axis.
+#[test]
+fn a_planar_clump_moves_in_its_plane_only() {
+    let props = ContactProps::linear(1e5, 1e5, 0.5, Damping::Restitution(0.5));
+    let build = |spheres: Vec<MemberSphere>| {
+        let mut b = WorldBuilder::new(
+            params(Some(5e-5), [0.0; 3], 1.0),
+            ContactTable::single(props),
+        );
+        b.add_clump(ClumpSpec {
+            spheres,
+            density: 2650.0,
+            material: MaterialId(0),
+            vel: [0.0; 3],
+            angvel: [0.0; 3],
+            planar: Some(1),
+        });
+        b.build()
+    };
+    // a 3 × 2 × 2 block of members: principal axes along the world's
+    let mut block = Vec::new();
+    for k in 0..2 {
+        for j in 0..2 {
+            for i in 0..3 {
+                block.push(MemberSphere {
+                    pos: Vector3::new(
+                        0.2 + 4e-3 * i as f64,
+                        0.2 + 4e-3 * j as f64,
+                        0.2 + 4e-3 * k as f64,
+                    ),
+                    radius: 2e-3,
+                });
+            }
+        }
+    }
+    let mut w = build(block).unwrap();
+    let id = levee::physics::clump::ClumpId(0);
+    let c = w.clump_mut(id);
+    let (m, iy, y0) = (c.mass, c.inertia[1], c.pos.y);
+    c.ext_force = Vector3::new(1e-3, 2e-3, -1e-3);
+    c.ext_torque = Vector3::new(3e-6, 1e-6, -2e-6);
+    w.run(1).unwrap();
+    let c = &w.clumps[0];
+    let (t0, v0, w0) = (w.time(), c.vel, c.angular_velocity().y);
+    w.run(1000).unwrap();
+    let c = &w.clumps[0];
+    let dt = w.time() - t0;
+    assert!(
+        (c.pos.y - y0).abs() < 1e-15 && c.vel.y == 0.0,
+        "y {}",
+        c.pos.y - y0
+    );
+    let om = c.angular_velocity();
+    assert!(om.x.abs() < 1e-15 && om.z.abs() < 1e-15, "ω {om:?}");
+    let turn = c.orientation.scaled_axis();
+    assert!(
+        turn.x.abs() < 1e-15 && turn.z.abs() < 1e-15,
+        "turned {turn:?}"
+    );
+    assert!(turn.y.abs() > 1e-6, "it did turn about y: {turn:?}");
+    for (a, f) in [(0, 1e-3), (2, -1e-3)] {
+        let acc = (c.vel[a] - v0[a]) / dt;
+        assert!(rel(acc, f / m) < 1e-9, "axis {a}: {acc} vs {}", f / m);
+    }
+    let alpha = (om.y - w0) / dt;
+    assert!(rel(alpha, 1e-6 / iy) < 1e-9, "α_y {alpha} vs {}", 1e-6 / iy);
+
+    // an L of three members: no principal axis along y
+    let l = vec![
+        MemberSphere {
+            pos: Vector3::new(0.2, 0.2, 0.2),
+            radius: 2e-3,
+        },
+        MemberSphere {
+            pos: Vector3::new(0.204, 0.2, 0.2),
+            radius: 2e-3,
+        },
+        MemberSphere {
+            pos: Vector3::new(0.2, 0.204, 0.2),
+            radius: 2e-3,
+        },
+    ];
+    let e = build(l).unwrap_err().to_string();
+    assert!(e.contains("clump 0") && e.contains("principal axis"), "{e}");
 }

@@ -534,6 +534,7 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
                 material: MaterialId(1),
                 vel: [0.0, 0.0, -1.0],
                 angvel: [0.0, 3.0, 0.0],
+                planar: None,
             });
             let m = MaterialId(0);
             b.add_wall(Wall::new([0.0; 3], [1.0, 0.0, 0.0], m));

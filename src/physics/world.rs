@@ -89,6 +89,10 @@ pub struct ClumpSpec {
     pub vel: V3,
     /// Initial angular velocity (rad/s, world frame).
     pub angvel: V3,
+    /// Hold the clump to plane motion: the world axis normal to the plane (it then moves
+    /// only across that axis and turns only about it). The axis must be a principal axis.
+    #[serde(default)]
+    pub planar: Option<usize>,
 }
 
 /// Collects the parts of a world and checks them.
@@ -270,6 +274,20 @@ impl WorldBuilder {
             }
             check_mat(spec.material, &format!("clump {c}"))?;
             let mut body = Clump::from_spheres(&spec.spheres, spec.density);
+            if let Some(a) = spec.planar {
+                let principal = a < 3
+                    && (0..3).any(|k| {
+                        let e = body.orientation.transform_vector(&Vector3::ith_axis(k));
+                        (e[a].abs() - 1.0).abs() < 1e-9
+                    });
+                if !principal {
+                    return bad(format!(
+                        "clump {c}: plane motion about axis {a} needs a principal axis along it \
+                         (axes 0–2; a body symmetric about that plane)"
+                    ));
+                }
+            }
+            body.planar = spec.planar;
             body.vel = to_na(spec.vel);
             body.set_angular_velocity(to_na(spec.angvel));
             min_mass = min_mass.min(body.mass);

@@ -129,6 +129,7 @@ fn clump_momentum(steps: u64) -> anyhow::Result<Case> {
         material: Default::default(),
         vel: [0.0; 3],
         angvel: [20.0, 7.0, -13.0],
+        planar: None,
     });
     let mut w = b.build()?;
     let l = |w: &World| {

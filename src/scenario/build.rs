@@ -379,6 +379,9 @@ pub fn structure_clump(s: &Scenario, i: usize, base: f64) -> ClumpSpec {
         material: MaterialId(0),
         vel: [0.0; 3],
         angvel: [0.0; 3],
+        // across a periodic strip the structure is a plane-strain section: nothing resists
+        // its turning about z or x, or sliding along the strip, but its own images
+        planar: s.spec.domain.periodic_width.then_some(1),
     }
 }
 

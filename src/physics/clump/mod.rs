@@ -54,6 +54,10 @@ pub struct Clump {
     pub force: Vector3<f64>,
     /// Total torque of the last evaluation about the centre (N·m).
     pub torque: Vector3<f64>,
+    /// The world axis normal to the plane the clump moves in, if it is held to plane motion
+    /// (a structure across a periodic strip: it moves in x and z and turns about y only).
+    #[serde(default)]
+    pub planar: Option<usize>,
 }
 
 /// A member sphere as given to [`Clump::from_spheres`]: centre in the world frame (m), radius (m).
@@ -128,6 +132,7 @@ impl Clump {
             ext_torque: Vector3::zeros(),
             force: Vector3::zeros(),
             torque: Vector3::zeros(),
+            planar: None,
         }
     }
 
@@ -161,10 +166,19 @@ impl Clump {
         self.pos + self.orientation.transform_vector(&m.offset)
     }
 
-    /// Half kick: `v += h F / M`, `L_b += h Rᵀ T`, with the stored total load.
+    /// Half kick: `v += h F / M`, `L_b += h Rᵀ T`, with the stored total load; a planar clump
+    /// then keeps only its velocity in the plane and its spin about the plane's normal.
     pub(crate) fn kick(&mut self, h: f64) {
         self.vel += self.force * (h / self.mass);
         self.ang_mom_body += self.orientation.inverse_transform_vector(&self.torque) * h;
+        if let Some(a) = self.planar {
+            self.vel[a] = 0.0;
+            let mut w = self.angular_velocity();
+            for k in (0..3).filter(|&k| k != a) {
+                w[k] = 0.0;
+            }
+            self.set_angular_velocity(w);
+        }
     }
 
     /// Drift: free rotation by the splitting, and translation, over `dt`.

@@ -13,10 +13,11 @@
 //!    edge ramp one sample wide, exact for a box aligned with the grid and continuous in the
 //!    box's pose, so the flow does not jump as the structure moves). A cell's porosity is its
 //!    solid over the open volume its weights reach (`∫ w_c` outside the bodies), so the soil
-//!    beside a body reads the porosity it has; the shares of inactive cells are dropped (the
-//!    soil in them is not moved into the cells below, which would leave them with the porosity
-//!    of a much denser bed).
-//! 2. **Fluid step** ([`Fluid::step`]) with `∂n/∂t` from the change since the last step.
+//!    beside a body reads the porosity it has, and no share is moved from one cell to another
+//!    (moving the shares of covered cells into the cells below would leave them with the
+//!    porosity of a much denser bed).
+//! 2. **Fluid step** ([`Fluid::step`]) with the storage `∂s/∂t` from the change of each
+//!    cell's grain share `s` (solid over cell volume) since the last step.
 //! 3. **Forces** on each particle, with the same weights renormalised over the active cells (a
 //!    grain next to or inside a masked cell feels the flow of the active cells around it): its
 //!    volume share of the cells' drag,
@@ -246,7 +247,6 @@ impl CoupledWorld {
         let nc = g.cells();
         let cover = self.cover();
         self.fluid.set_open(&cover.cells, &cover.faces);
-        let active = self.fluid.active().to_vec();
         let mut solid = vec![0.0; nc];
         let mut mom = vec![ZERO; nc];
         let mut d3 = vec![0.0; nc];
@@ -260,13 +260,13 @@ impl CoupledWorld {
             let v = ps.motion[k].vel;
             let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
             let d = 2.0 * s.radius;
-            // plain trilinear shares, the shares of masked cells dropped: moving them into the
-            // active neighbours would pack the soil under a structure's footprint into the
+            // plain trilinear shares, in every cell: moving the shares of covered cells into
+            // their neighbours would pack the soil under a structure's footprint into the
             // cells below it (a porosity near the floor value, a bed that hardly lets water
             // through under the base)
             let w = g.weights(s.pos);
             for &(c, wt) in &w {
-                if wt == 0.0 || !active[c] {
+                if wt == 0.0 {
                     continue;
                 }
                 solid[c] += wt * vp;
@@ -279,6 +279,7 @@ impl CoupledWorld {
         }
         let vol = g.volume();
         for c in 0..nc {
+            self.fluid.grain_share[c] = solid[c] / vol;
             let reach = cover.kernel[c] * vol;
             self.fluid.porosity[c] = if reach > 0.0 {
                 1.0 - solid[c] / reach
@@ -423,27 +424,50 @@ impl CoupledWorld {
 
 /// The share of each cell, of each cell's weight support and of each face of grid `g` that
 /// the boxes (each a centre, an orientation and a box in the body frame) leave open: each point
-/// of [`COVER_SAMPLES`]³ per cell (and ² per face) counts as covered by the product over the
-/// box's axes of a ramp from 0 half a sample outside the face to 1 half a sample inside. For
-/// a box aligned with the grid the cell shares are exact wherever its faces lie, and so are
-/// the face shares except on a face of the grid within half a sample of a parallel face of
-/// the box (which reads a share on the ramp); for any box they change continuously with its
-/// pose.
+/// of [`COVER_SAMPLES`]³ per cell counts as covered by the product over the box's axes of a
+/// ramp from 0 half a sample outside the face to 1 half a sample inside. A face's share is
+/// that of its control volume (from the centre of the cell on one side to that of the cell on
+/// the other; the inner half on the grid's walls). For a box aligned with the grid the cell
+/// and face shares are exact wherever its faces lie; for any box they change continuously with
+/// its pose.
 pub fn body_cover(
     g: &crate::physics::fluid::FluidGrid,
     bodies: &[(Vector3<f64>, UnitQuaternion<f64>, BodyBox)],
 ) -> Cover {
     let g = *g;
     let s = COVER_SAMPLES;
-    let mut cells = vec![1.0; g.cells()];
-    let mut kernel = vec![1.0; g.cells()];
-    let mut faces: [Vec<f64>; 3] = std::array::from_fn(|a| {
-        let d = g.face_dims(a);
-        vec![1.0; d[0] * d[1] * d[2]]
-    });
+    let nc = g.cells();
+    let mut cells = vec![1.0; nc];
+    let mut kernel = vec![1.0; nc];
+    // covered share of the lower and upper half of each cell along each axis
+    let mut halves = vec![[[0.0f64; 2]; 3]; nc];
     let step: [f64; 3] = std::array::from_fn(|a| g.cell[a] / s as f64);
     let per_cell = 1.0 / (s * s * s) as f64;
-    let per_face = 1.0 / (s * s) as f64;
+    // 1-D shares of a whole cell's samples in the weights of the cells before, at and after
+    // it, per axis and cell: a wholly covered cell takes their products from the supports
+    let table: [Vec<[f64; 3]>; 3] = std::array::from_fn(|a| {
+        let n = g.dims[a];
+        (0..n)
+            .map(|i| {
+                let mut t = [0.0; 3];
+                for m in 0..s {
+                    let x = (i as f64 + (m as f64 + 0.5) / s as f64) - 0.5;
+                    // as FluidGrid::weights: folded onto the end cells beyond their centres
+                    if n == 1 || x <= 0.0 {
+                        t[1 - i] += 1.0 / s as f64;
+                    } else if x >= (n - 1) as f64 {
+                        t[n - i] += 1.0 / s as f64;
+                    } else {
+                        let lo = x.floor() as usize;
+                        let w = x - lo as f64;
+                        t[1 + lo - i] += (1.0 - w) / s as f64;
+                        t[2 + lo - i] += w / s as f64;
+                    }
+                }
+                t
+            })
+            .collect()
+    });
     for &(pos, orientation, ref b) in bodies {
         let rot = orientation.to_rotation_matrix();
         // the ramp of each body axis is one sample wide along the world axis nearest it
@@ -452,11 +476,12 @@ pub fn body_cover(
             let w = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs()));
             step[w.unwrap_or(a)]
         });
+        let local = |p: [f64; 3]| orientation.inverse_transform_vector(&(Vector3::from(p) - pos));
         // the covered share of a point: 1 inside, 0 outside, linear across one sample
         // width at each face (a product over the axes, so that a tensor grid of samples
         // integrates an aligned box exactly)
         let inside = |p: [f64; 3]| {
-            let l = orientation.inverse_transform_vector(&(Vector3::from(p) - pos));
+            let l = local(p);
             let mut f = 1.0;
             for a in 0..3 {
                 let d = (l[a] - b.lo[a]).min(b.hi[a] - l[a]);
@@ -478,8 +503,8 @@ pub fn body_cover(
                 hi[a] = hi[a].max(w[a]);
             }
         }
+        let pad = ramp.iter().cloned().fold(0.0, f64::max);
         let range: [Option<(usize, usize)>; 3] = std::array::from_fn(|a| {
-            let pad = ramp.iter().cloned().fold(0.0, f64::max);
             let i0 = ((lo[a] - pad - g.lo[a]) / g.cell[a]).floor();
             let i1 = ((hi[a] + pad - g.lo[a]) / g.cell[a]).floor();
             let n = g.dims[a] as f64;
@@ -488,13 +513,56 @@ pub fn body_cover(
         let [Some(rx), Some(ry), Some(rz)] = range else {
             continue;
         };
-        let rs = [rx, ry, rz];
         for k in rz.0..=rz.1 {
             for j in ry.0..=ry.1 {
                 for i in rx.0..=rx.1 {
-                    let cell = g.index([i, j, k]);
                     let base = [i, j, k];
+                    let cell = g.index(base);
+                    // the cell's extent along each body axis, from its corners
+                    let mut span = [[f64::INFINITY, f64::NEG_INFINITY]; 3];
+                    for m in 0..8 {
+                        let corner: [f64; 3] = std::array::from_fn(|a| {
+                            g.lo[a] + (base[a] + (m >> a & 1)) as f64 * g.cell[a]
+                        });
+                        let l = local(corner);
+                        for a in 0..3 {
+                            span[a][0] = span[a][0].min(l[a]);
+                            span[a][1] = span[a][1].max(l[a]);
+                        }
+                    }
+                    let outside = (0..3).any(|a| {
+                        span[a][1] <= b.lo[a] - 0.5 * ramp[a]
+                            || span[a][0] >= b.hi[a] + 0.5 * ramp[a]
+                    });
+                    if outside {
+                        continue;
+                    }
+                    let within = (0..3).all(|a| {
+                        span[a][0] >= b.lo[a] + 0.5 * ramp[a]
+                            && span[a][1] <= b.hi[a] - 0.5 * ramp[a]
+                    });
+                    if within {
+                        cells[cell] -= 1.0;
+                        halves[cell] = [[1.0; 2]; 3];
+                        for d in 0..27 {
+                            let off = [d % 3, (d / 3) % 3, d / 9];
+                            let mut w = 1.0;
+                            let mut to = [0usize; 3];
+                            for a in 0..3 {
+                                w *= table[a][base[a]][off[a]];
+                                if w == 0.0 {
+                                    break;
+                                }
+                                to[a] = base[a] + off[a] - 1;
+                            }
+                            if w != 0.0 {
+                                kernel[g.index(to)] -= w;
+                            }
+                        }
+                        continue;
+                    }
                     let mut covered = 0.0;
+                    let mut half = [[0.0; 2]; 3];
                     for m in 0..s * s * s {
                         let sub = [m % s, (m / s) % s, m / (s * s)];
                         let p: [f64; 3] = std::array::from_fn(|a| {
@@ -506,46 +574,55 @@ pub fn body_cover(
                             continue;
                         }
                         covered += f;
+                        for a in 0..3 {
+                            half[a][(2 * sub[a] >= s) as usize] += f;
+                        }
                         for (cc, w) in g.weights(p) {
                             kernel[cc] -= f * w * per_cell;
                         }
                     }
                     cells[cell] -= covered * per_cell;
-                }
-            }
-        }
-        for (a, face) in faces.iter_mut().enumerate() {
-            let (u, v) = ((a + 1) % 3, (a + 2) % 3);
-            let fd = g.face_dims(a);
-            let mut fr = rs;
-            fr[a].1 = (fr[a].1 + 1).min(fd[a] - 1);
-            for k in fr[2].0..=fr[2].1 {
-                for j in fr[1].0..=fr[1].1 {
-                    for i in fr[0].0..=fr[0].1 {
-                        let f = [i, j, k];
-                        let mut covered = 0.0;
-                        for m in 0..s * s {
-                            let mut p = [0.0; 3];
-                            p[a] = g.lo[a] + f[a] as f64 * g.cell[a];
-                            p[u] = g.lo[u]
-                                + (f[u] as f64 + ((m % s) as f64 + 0.5) / s as f64) * g.cell[u];
-                            p[v] = g.lo[v]
-                                + (f[v] as f64 + ((m / s) as f64 + 0.5) / s as f64) * g.cell[v];
-                            covered += inside(p);
+                    for a in 0..3 {
+                        for h in 0..2 {
+                            halves[cell][a][h] =
+                                (halves[cell][a][h] + 2.0 * half[a][h] * per_cell).min(1.0);
                         }
-                        face[g.face_index(a, f)] -= covered * per_face;
                     }
                 }
             }
         }
     }
+    // a face's share is that of its control volume, from the centre of the cell on one side
+    // to the centre of the cell on the other (the inner half on the grid's walls): the upper
+    // half of the one and the lower half of the other, so it changes as smoothly as the cells'
+    // shares while a body's face passes the face's plane
+    let faces: [Vec<f64>; 3] = std::array::from_fn(|a| {
+        let fd = g.face_dims(a);
+        let mut v = vec![1.0; fd[0] * fd[1] * fd[2]];
+        for k in 0..fd[2] {
+            for j in 0..fd[1] {
+                for i in 0..fd[0] {
+                    let f = [i, j, k];
+                    let mut sum = 0.0;
+                    let mut parts = 0.0;
+                    if f[a] > 0 {
+                        let mut c = f;
+                        c[a] -= 1;
+                        sum += halves[g.index(c)][a][1];
+                        parts += 1.0;
+                    }
+                    if f[a] < g.dims[a] {
+                        sum += halves[g.index(f)][a][0];
+                        parts += 1.0;
+                    }
+                    v[g.face_index(a, f)] = (1.0 - sum / parts).clamp(0.0, 1.0);
+                }
+            }
+        }
+        v
+    });
     for x in cells.iter_mut().chain(kernel.iter_mut()) {
         *x = x.clamp(0.0, 1.0);
-    }
-    for face in faces.iter_mut() {
-        for x in face.iter_mut() {
-            *x = x.clamp(0.0, 1.0);
-        }
     }
     Cover {
         cells,

@@ -36,12 +36,13 @@
 //! Every face of the box is no-flux unless a [`Patch`] gives part of it a water level, where the
 //! pressure is hydrostatic above the face: `P = ρ g max(H, z_face)` (a face above the water
 //! is at atmospheric pressure). An impervious body (the structure) covers a share of some
-//! cells and faces ([`Fluid::set_open`]): each face carries flow through its open share of
-//! area only, and each cell stores water in its open share of volume, so the mass balance
-//! is `Σ_f α_f A_f q_f + V ∂(θ n)/∂t = 0` with `α` the open share of a face and `θ` of a
-//! cell (`∂θ/∂t` is the water a moving body pushes aside). The shares change continuously
-//! as a body moves, so the flow does too; a cell open by less than [`MIN_OPEN`] is inactive
-//! and no flow crosses its faces. Without any water-level face the pressure is fixed to zero
+//! cells and faces ([`Fluid::set_open`]): each face carries flow through its open share `α`
+//! of area only. The shares change continuously as a body moves, so the flow does too; a
+//! cell open by less than [`MIN_OPEN`] is inactive and no flow crosses its faces. The water a
+//! cell stores changes with the grains in it, [`Fluid::grain_share`] `s`, so the mass
+//! balance is `Σ_f α_f A_f q_f = V ∂s/∂t`. The body's own motion pushes no water: it rests
+//! on the grains by contact overlaps, whose jitter would otherwise pump water in and out of
+//! the cells under it; the water the grains it pushes aside displace is in their share. Without any water-level face the pressure is fixed to zero
 //! in the first active cell (a closed box).
 
 pub mod solver;
@@ -309,7 +310,7 @@ pub struct StepReport {
     pub solve: SolveReport,
     /// Net volume flow out through the water-level faces (m³/s).
     pub boundary_outflow: f64,
-    /// Rate of change of the pore volume of the active cells, `Σ V ∂(θ n)/∂t` (m³/s).
+    /// Rate of change of the pore volume of the active cells, `−Σ V ∂s/∂t` (m³/s).
     pub pore_volume_rate: f64,
     /// Largest advective Courant number `|u| Δt / h` over the faces.
     pub courant: f64,
@@ -337,9 +338,12 @@ pub struct Fluid {
     /// Share of each cell's volume outside impervious bodies (0–1).
     #[serde(default)]
     open: Vec<f64>,
-    /// `open` at the last step, for the pore volume's rate of change.
+    /// Share of each cell's volume held by grains, `s` (–): its rate is the storage term.
+    /// Without grains (a fluid on its own) it stays 0 and the porosity is set directly.
     #[serde(default)]
-    open_old: Vec<f64>,
+    pub grain_share: Vec<f64>,
+    #[serde(default)]
+    grain_share_old: Vec<f64>,
     /// Share of each face's area outside impervious bodies, per axis (0 on the faces of an
     /// inactive cell).
     #[serde(default)]
@@ -447,7 +451,8 @@ impl Fluid {
             diameter: vec![0.0; nc],
             active: vec![true; nc],
             open: vec![1.0; nc],
-            open_old: vec![1.0; nc],
+            grain_share: vec![0.0; nc],
+            grain_share_old: vec![0.0; nc],
             face_open: std::array::from_fn(|a| vec![1.0; nf(a)]),
             pressure: vec![0.0; nc],
             flux: std::array::from_fn(|a| vec![0.0; nf(a)]),
@@ -534,10 +539,6 @@ impl Fluid {
         self.open.extend(cells.iter().map(|&t| t.clamp(0.0, 1.0)));
         self.active.clear();
         self.active.extend(self.open.iter().map(|&t| t > MIN_OPEN));
-        if self.open_old.len() != nc {
-            // a checkpoint written before the shares were kept
-            self.open_old.clone_from(&self.open);
-        }
         for a in 0..3 {
             assert_eq!(
                 faces[a].len(),
@@ -581,7 +582,7 @@ impl Fluid {
             *n = n.clamp(nmin, 1.0);
         }
         self.porosity_old.copy_from_slice(&self.porosity);
-        self.open_old.clone_from(&self.open);
+        self.grain_share_old.clone_from(&self.grain_share);
     }
 
     /// Piezometric pressure of the water level of a boundary face element at height `z` (Pa).
@@ -762,19 +763,22 @@ impl Fluid {
             }
         }
 
-        // Assemble: Σ_f α_f A_f K_f (P_c − P_nb) = −V Δ(θn)/Δt − Σ_out α_f A_f r_f/a_f +
+        // Assemble: Σ_f α_f A_f K_f (P_c − P_nb) = V Δs/Δt − Σ_out α_f A_f r_f/a_f +
         // Dirichlet terms.
         let vol = g.volume();
         let mut any_dirichlet = false;
         let mut pore_rate = 0.0;
+        if self.grain_share.len() != nc || self.grain_share_old.len() != nc {
+            // a checkpoint written before the grain share was kept: no storage this step
+            self.grain_share.resize(nc, 0.0);
+            self.grain_share_old.clone_from(&self.grain_share);
+        }
         for c in 0..nc {
             self.matrix.diag[c] = 0.0;
             for a in 0..3 {
                 self.matrix.low[a][c] = 0.0;
             }
-            let rate = vol
-                * (self.open[c] * self.porosity[c] - self.open_old[c] * self.porosity_old[c])
-                / dt;
+            let rate = -vol * (self.grain_share[c] - self.grain_share_old[c]) / dt;
             self.rhs[c] = -rate;
             if self.active[c] {
                 pore_rate += rate;
@@ -909,7 +913,7 @@ impl Fluid {
             }
         }
         self.porosity_old.copy_from_slice(&self.porosity);
-        self.open_old.clone_from(&self.open);
+        self.grain_share_old.clone_from(&self.grain_share);
         Ok(StepReport {
             solve,
             boundary_outflow: outflow,
