@@ -443,25 +443,40 @@ pub fn body_cover(
     let mut halves = vec![[[0.0f64; 2]; 3]; nc];
     let step: [f64; 3] = std::array::from_fn(|a| g.cell[a] / s as f64);
     let per_cell = 1.0 / (s * s * s) as f64;
-    // 1-D shares of a whole cell's samples in the weights of the cells before, at and after
-    // it, per axis and cell: a wholly covered cell takes their products from the supports
-    let table: [Vec<[f64; 3]>; 3] = std::array::from_fn(|a| {
+    // the trilinear weights (as FluidGrid::weights, folded onto the end cells beyond their
+    // centres) of each sample position along each axis: two cells, as offsets 0–2 from the
+    // cell before the sample's, and their weights
+    let sample_weights: [Vec<Vec<[(usize, f64); 2]>>; 3] = std::array::from_fn(|a| {
         let n = g.dims[a];
         (0..n)
             .map(|i| {
+                (0..s)
+                    .map(|m| {
+                        let x = (i as f64 + (m as f64 + 0.5) / s as f64) - 0.5;
+                        if n == 1 || x <= 0.0 {
+                            [(1 - i, 1.0), (1 - i, 0.0)]
+                        } else if x >= (n - 1) as f64 {
+                            [(n - i, 1.0), (n - i, 0.0)]
+                        } else {
+                            let lo = x.floor() as usize;
+                            let w = x - lo as f64;
+                            [(1 + lo - i, 1.0 - w), (2 + lo - i, w)]
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    });
+    // 1-D shares of a whole cell's samples in the weights of the cells before, at and after
+    // it, per axis and cell: a wholly covered cell takes their products from the supports
+    let table: [Vec<[f64; 3]>; 3] = std::array::from_fn(|a| {
+        sample_weights[a]
+            .iter()
+            .map(|subs| {
                 let mut t = [0.0; 3];
-                for m in 0..s {
-                    let x = (i as f64 + (m as f64 + 0.5) / s as f64) - 0.5;
-                    // as FluidGrid::weights: folded onto the end cells beyond their centres
-                    if n == 1 || x <= 0.0 {
-                        t[1 - i] += 1.0 / s as f64;
-                    } else if x >= (n - 1) as f64 {
-                        t[n - i] += 1.0 / s as f64;
-                    } else {
-                        let lo = x.floor() as usize;
-                        let w = x - lo as f64;
-                        t[1 + lo - i] += (1.0 - w) / s as f64;
-                        t[2 + lo - i] += w / s as f64;
+                for pair in subs {
+                    for &(o, w) in pair {
+                        t[o] += w / s as f64;
                     }
                 }
                 t
@@ -563,6 +578,8 @@ pub fn body_cover(
                     }
                     let mut covered = 0.0;
                     let mut half = [[0.0; 2]; 3];
+                    // the samples' weights in the 3 × 3 × 3 cells around this one
+                    let mut reach = [0.0; 27];
                     for m in 0..s * s * s {
                         let sub = [m % s, (m / s) % s, m / (s * s)];
                         let p: [f64; 3] = std::array::from_fn(|a| {
@@ -577,8 +594,25 @@ pub fn body_cover(
                         for a in 0..3 {
                             half[a][(2 * sub[a] >= s) as usize] += f;
                         }
-                        for (cc, w) in g.weights(p) {
-                            kernel[cc] -= f * w * per_cell;
+                        let [wx, wy, wz] =
+                            std::array::from_fn(|a| sample_weights[a][base[a]][sub[a]]);
+                        for (oz, vz) in wz {
+                            for (oy, vy) in wy {
+                                let fyz = f * vz * vy;
+                                for (ox, vx) in wx {
+                                    reach[ox + 3 * oy + 9 * oz] += fyz * vx;
+                                }
+                            }
+                        }
+                    }
+                    for (d, &r) in reach.iter().enumerate() {
+                        if r != 0.0 {
+                            let to = [
+                                base[0] + d % 3 - 1,
+                                base[1] + (d / 3) % 3 - 1,
+                                base[2] + d / 9 - 1,
+                            ];
+                            kernel[g.index(to)] -= r * per_cell;
                         }
                     }
                     cells[cell] -= covered * per_cell;
