@@ -422,6 +422,10 @@ impl CoupledWorld {
     }
 }
 
+/// The trilinear weights of a sample along one axis: two cells (as offsets 0–2 from the cell
+/// before the sample's) and their weights.
+type AxisWeights = [(usize, f64); 2];
+
 /// The share of each cell, of each cell's weight support and of each face of grid `g` that
 /// the boxes (each a centre, an orientation and a box in the body frame) leave open: each point
 /// of [`COVER_SAMPLES`]³ per cell counts as covered by the product over the box's axes of a
@@ -446,7 +450,7 @@ pub fn body_cover(
     // the trilinear weights (as FluidGrid::weights, folded onto the end cells beyond their
     // centres) of each sample position along each axis: two cells, as offsets 0–2 from the
     // cell before the sample's, and their weights
-    let sample_weights: [Vec<Vec<[(usize, f64); 2]>>; 3] = std::array::from_fn(|a| {
+    let sample_weights: [Vec<Vec<AxisWeights>>; 3] = std::array::from_fn(|a| {
         let n = g.dims[a];
         (0..n)
             .map(|i| {
