@@ -5,7 +5,8 @@
 //! behind an 8-byte magic and a format version. Everything that influences later steps is in
 //! it: particle records in their current storage order, the neighbour list with its contact
 //! history and touching sets, wall contacts, clumps, the fluid fields (including the previous
-//! porosity for ∂n/∂t and the last pressure, the solver's warm start). Rebuild scratch space,
+//! grain share for the storage term, the open shares and the last pressure, the solver's warm
+//! start). Rebuild scratch space,
 //! which every rebuild overwrites, is left out. Files are written to a temporary name and
 //! renamed, so a checkpoint file is always complete.
 
@@ -17,7 +18,7 @@ use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever a physics type's fields change.
-pub const VERSION: u32 = 3;
+pub const VERSION: u32 = 4;
 
 /// Encodes a state.
 pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>> {

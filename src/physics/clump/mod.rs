@@ -56,7 +56,6 @@ pub struct Clump {
     pub torque: Vector3<f64>,
     /// The world axis normal to the plane the clump moves in, if it is held to plane motion
     /// (a structure across a periodic strip: it moves in x and z and turns about y only).
-    #[serde(default)]
     pub planar: Option<usize>,
 }
 

@@ -19,7 +19,7 @@
 //! 2. **Fluid step** ([`Fluid::step`]) with the storage `∂s/∂t` from the change of each
 //!    cell's grain share `s` (solid over cell volume) since the last step.
 //! 3. **Forces** on each particle, with the same weights renormalised over the active cells (a
-//!    grain next to or inside a masked cell feels the flow of the active cells around it): its
+//!    grain next to or inside an inactive cell feels the flow of the active cells around it): its
 //!    volume share of the cells' drag,
 //!    `f V_p / (1 − n) = V_p β/(1 − n) (u − v_s)`, plus the pressure-gradient force `−V_p ∇p`
 //!    (with `∇p = ∇P − ρ g`, it includes the buoyancy `ρ g V_p`). Their sum over the particles
@@ -56,9 +56,11 @@ pub struct Cover {
     /// Open share of each cell's volume.
     pub cells: Vec<f64>,
     /// Open share of each cell's weight support: `∫ w_c dV` outside the bodies over the cell
-    /// volume, with `w_c` the trilinear weight of the cell's centre ([`crate::physics::fluid::FluidGrid::weights`]).
+    /// volume, with `w_c` the trilinear weight of the cell's centre
+    /// ([`crate::physics::fluid::FluidGrid::weights`]).
     pub kernel: Vec<f64>,
-    /// Open share of each face's area, per axis (indexed as [`crate::physics::fluid::FluidGrid::face_index`]).
+    /// Open share of each face's control volume (centre to centre), per axis, indexed as
+    /// [`crate::physics::fluid::FluidGrid::face_index`].
     pub faces: [Vec<f64>; 3],
 }
 

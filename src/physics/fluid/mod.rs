@@ -42,8 +42,9 @@
 //! cell stores changes with the grains in it, [`Fluid::grain_share`] `s`, so the mass
 //! balance is `Σ_f α_f A_f q_f = V ∂s/∂t`. The body's own motion pushes no water: it rests
 //! on the grains by contact overlaps, whose jitter would otherwise pump water in and out of
-//! the cells under it; the water the grains it pushes aside displace is in their share. Without any water-level face the pressure is fixed to zero
-//! in the first active cell (a closed box).
+//! the cells under it; the water the grains it pushes aside displace is in their share.
+//! Without any water-level face the pressure is fixed to zero in the first active cell (a
+//! closed box).
 
 pub mod solver;
 
@@ -336,17 +337,13 @@ pub struct Fluid {
     /// Whether each cell carries flow (false under an impervious body).
     active: Vec<bool>,
     /// Share of each cell's volume outside impervious bodies (0–1).
-    #[serde(default)]
     open: Vec<f64>,
     /// Share of each cell's volume held by grains, `s` (–): its rate is the storage term.
     /// Without grains (a fluid on its own) it stays 0 and the porosity is set directly.
-    #[serde(default)]
     pub grain_share: Vec<f64>,
-    #[serde(default)]
     grain_share_old: Vec<f64>,
     /// Share of each face's area outside impervious bodies, per axis (0 on the faces of an
     /// inactive cell).
-    #[serde(default)]
     face_open: [Vec<f64>; 3],
     /// Piezometric pressure `p + ρ g z` per cell (Pa).
     pub pressure: Vec<f64>,
@@ -574,8 +571,8 @@ impl Fluid {
         &self.face_open[a]
     }
 
-    /// Makes the current porosity the reference of the next `∂n/∂t` (call once the porosity of
-    /// the initial state is set, so that the first step sees no spurious change).
+    /// Makes the current porosity and grain share the reference of the next step's storage
+    /// (call once the initial state is set, so that the first step sees no spurious change).
     pub fn accept_porosity(&mut self) {
         let nmin = self.params.porosity_min;
         for n in self.porosity.iter_mut() {
@@ -606,7 +603,8 @@ impl Fluid {
 
     /// The pressure gradient at each cell centre (Pa/m): the mean of the gradients on its two
     /// faces along each axis, a closed face (no flux, wholly covered by a body, or next to an
-    /// inactive cell) counting as zero gradient, a water-level face using its boundary value half a cell away.
+    /// inactive cell) counting as zero gradient, a water-level face using its boundary value
+    /// half a cell away.
     pub fn pressure_gradient(&self) -> Vec<V3> {
         let g = &self.grid;
         let mut out = vec![[0.0; 3]; g.cells()];
@@ -768,11 +766,6 @@ impl Fluid {
         let vol = g.volume();
         let mut any_dirichlet = false;
         let mut pore_rate = 0.0;
-        if self.grain_share.len() != nc || self.grain_share_old.len() != nc {
-            // a checkpoint written before the grain share was kept: no storage this step
-            self.grain_share.resize(nc, 0.0);
-            self.grain_share_old.clone_from(&self.grain_share);
-        }
         for c in 0..nc {
             self.matrix.diag[c] = 0.0;
             for a in 0..3 {
