@@ -449,25 +449,16 @@ pub fn body_cover(
     let mut halves = vec![[[0.0f64; 2]; 3]; nc];
     let step: [f64; 3] = std::array::from_fn(|a| g.cell[a] / s as f64);
     let per_cell = 1.0 / (s * s * s) as f64;
-    // the trilinear weights (as FluidGrid::weights, folded onto the end cells beyond their
-    // centres) of each sample position along each axis: two cells, as offsets 0–2 from the
-    // cell before the sample's, and their weights
+    // the trilinear weights ([`FluidGrid::axis_weights`]) of each sample position along each
+    // axis: two cells, as offsets 0–2 from the cell before the sample's, and their weights
     let sample_weights: [Vec<Vec<AxisWeights>>; 3] = std::array::from_fn(|a| {
-        let n = g.dims[a];
-        (0..n)
+        (0..g.dims[a])
             .map(|i| {
                 (0..s)
                     .map(|m| {
                         let x = (i as f64 + (m as f64 + 0.5) / s as f64) - 0.5;
-                        if n == 1 || x <= 0.0 {
-                            [(1 - i, 1.0), (1 - i, 0.0)]
-                        } else if x >= (n - 1) as f64 {
-                            [(n - i, 1.0), (n - i, 0.0)]
-                        } else {
-                            let lo = x.floor() as usize;
-                            let w = x - lo as f64;
-                            [(1 + lo - i, 1.0 - w), (2 + lo - i, w)]
-                        }
+                        let (lo, hi, t) = g.axis_weights(a, x);
+                        [(1 + lo - i, 1.0 - t), (1 + hi - i, t)]
                     })
                     .collect()
             })

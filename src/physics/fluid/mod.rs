@@ -141,6 +141,21 @@ impl FluidGrid {
         })
     }
 
+    /// The one-axis part of [`FluidGrid::weights`] at `s`, the position along axis `a` in
+    /// cells from the first centre: the cells below and above and the weight `t` of the one
+    /// above (`1 − t` below); folded onto the end cell beyond the outermost centres.
+    pub fn axis_weights(&self, a: usize, s: f64) -> (usize, usize, f64) {
+        let n = self.dims[a];
+        if n == 1 || s <= 0.0 {
+            (0, 0, 0.0)
+        } else if s >= (n - 1) as f64 {
+            (n - 1, n - 1, 0.0)
+        } else {
+            let i = s.floor();
+            (i as usize, i as usize + 1, s - i)
+        }
+    }
+
     /// Trilinear (cloud-in-cell) weights of the cell centres around `p`: up to eight cells and
     /// weights summing to one. Along an axis where `p` lies outside the outermost centres the
     /// weight folds onto the boundary cell, so nothing is lost at the walls.
@@ -149,22 +164,7 @@ impl FluidGrid {
         let mut hi = [0usize; 3];
         let mut t = [0.0; 3];
         for a in 0..3 {
-            let s = (p[a] - self.lo[a]) / self.cell[a] - 0.5;
-            let n = self.dims[a];
-            if n == 1 || s <= 0.0 {
-                lo[a] = 0;
-                hi[a] = 0;
-                t[a] = 0.0;
-            } else if s >= (n - 1) as f64 {
-                lo[a] = n - 1;
-                hi[a] = n - 1;
-                t[a] = 0.0;
-            } else {
-                let i = s.floor();
-                lo[a] = i as usize;
-                hi[a] = lo[a] + 1;
-                t[a] = s - i;
-            }
+            (lo[a], hi[a], t[a]) = self.axis_weights(a, (p[a] - self.lo[a]) / self.cell[a] - 0.5);
         }
         let mut out = [(0usize, 0.0); 8];
         for (m, o) in out.iter_mut().enumerate() {
@@ -329,7 +329,6 @@ pub struct Fluid {
     face_level: [Vec<Option<usize>>; 6],
     /// Porosity per cell (–), clamped.
     pub porosity: Vec<f64>,
-    porosity_old: Vec<f64>,
     /// Mean solid velocity per cell (m/s).
     pub solid_velocity: Vec<V3>,
     /// Mean (Sauter) particle diameter per cell (m); 0 where there is no solid.
@@ -443,7 +442,6 @@ impl Fluid {
             levels: vec![0.0; nlevels],
             face_level,
             porosity: vec![1.0; nc],
-            porosity_old: vec![1.0; nc],
             solid_velocity: vec![[0.0; 3]; nc],
             diameter: vec![0.0; nc],
             active: vec![true; nc],
@@ -578,7 +576,6 @@ impl Fluid {
         for n in self.porosity.iter_mut() {
             *n = n.clamp(nmin, 1.0);
         }
-        self.porosity_old.copy_from_slice(&self.porosity);
         self.grain_share_old.clone_from(&self.grain_share);
     }
 
@@ -905,7 +902,6 @@ impl Fluid {
                 }
             }
         }
-        self.porosity_old.copy_from_slice(&self.porosity);
         self.grain_share_old.clone_from(&self.grain_share);
         Ok(StepReport {
             solve,
