@@ -2,22 +2,25 @@
 //! three worker processes (`levee worker`) share a database and a data directory; one worker is
 //! killed with SIGKILL in the middle of a job.
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
 use serde_json::{Value, json};
 
+use crate::common::KillOnDrop;
 use crate::service::{get, pg_database, pg_drop, scratch, submit, tiny, wait_status};
 
-fn levee(args: &[&str], dir: &std::path::Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args(args)
-        .arg("--data-dir")
-        .arg(dir)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
+fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
+    KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_levee"))
+            .args(args)
+            .arg("--data-dir")
+            .arg(dir)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
 }
 
 /// Twelve jobs through one API node and three workers; one worker is SIGKILLed while its job
@@ -41,7 +44,7 @@ fn twelve_jobs_on_three_workers_survive_a_sigkill() {
     };
     let base = format!("http://127.0.0.1:{port}");
     let bind = format!("127.0.0.1:{port}");
-    let mut api = levee(
+    let api = levee(
         &[
             "serve",
             "--workers",
@@ -70,7 +73,7 @@ fn twelve_jobs_on_three_workers_survive_a_sigkill() {
         "--checkpoint-interval-s",
         "0.2",
     ];
-    let mut workers: Vec<Child> = (0..3).map(|_| levee(&worker_args, &dir)).collect();
+    let mut workers: Vec<KillOnDrop> = (0..3).map(|_| levee(&worker_args, &dir)).collect();
 
     let mut s = tiny();
     s["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(200);
@@ -204,11 +207,8 @@ fn twelve_jobs_on_three_workers_survive_a_sigkill() {
             }
         }
     });
-    for mut w in workers {
-        let _ = w.kill();
-        let _ = w.wait();
-    }
-    let _ = api.kill();
-    let _ = api.wait();
+    // the processes go before their database does
+    drop(workers);
+    drop(api);
     rt.block_on(pg_drop(&name));
 }

@@ -484,16 +484,18 @@ fn killed_run_is_recoverable() {
     let long = dir.join("long.json");
     std::fs::write(&long, serde_json::to_vec(&v).unwrap()).unwrap();
     let out = dir.join("out");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args([
-            "run",
-            long.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = crate::common::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_levee"))
+            .args([
+                "run",
+                long.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     // wait until the first 64 probe samples of the wet stages have been flushed
     let partial = out.join("trajectory.mcap.partial");
     let t0 = std::time::Instant::now();

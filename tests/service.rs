@@ -729,7 +729,7 @@ fn sigkill_and_restart_lose_no_job() {
     };
     let base = format!("http://127.0.0.1:{port}");
     let start = || {
-        std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
             .args([
                 "serve",
                 "--bind",
@@ -741,7 +741,8 @@ fn sigkill_and_restart_lose_no_job() {
             .arg(&dir)
             .stderr(std::process::Stdio::null())
             .spawn()
-            .unwrap()
+            .unwrap();
+        crate::common::KillOnDrop(child)
     };
     let rt = tokio::runtime::Runtime::new().unwrap();
     let c = reqwest::Client::new();
@@ -771,7 +772,7 @@ fn sigkill_and_restart_lose_no_job() {
     });
     child.kill().unwrap();
     child.wait().unwrap();
-    let mut child = start();
+    let child = start();
     ready(&c);
     rt.block_on(async {
         let (_, j) = get(&c, &format!("{base}/jobs/{}", ids[2])).await;
@@ -784,8 +785,7 @@ fn sigkill_and_restart_lose_no_job() {
             assert_eq!(j["progress"], 100);
         }
     });
-    child.kill().unwrap();
-    child.wait().unwrap();
+    drop(child);
 }
 
 /// `/jobs/{id}/foxglove` speaks the Foxglove WebSocket protocol: the subprotocol is

@@ -34,17 +34,20 @@ def server():
             stderr=subprocess.DEVNULL,
         )
         base = f"http://127.0.0.1:{port}"
-        t = time.time()
-        while True:
-            try:
-                requests.get(base + "/healthz", timeout=1)
-                break
-            except requests.ConnectionError:
-                assert time.time() - t < 20, "the server starts"
-                time.sleep(0.05)
-        yield base
-        proc.terminate()
-        proc.wait(timeout=15)
+        try:
+            t = time.time()
+            while True:
+                try:
+                    requests.get(base + "/healthz", timeout=1)
+                    break
+                except requests.ConnectionError:
+                    assert time.time() - t < 20, "the server starts"
+                    time.sleep(0.05)
+            yield base
+        finally:
+            # also when the server failed to start or a test failed: leave no server behind
+            proc.terminate()
+            proc.wait(timeout=15)
 
 
 def tiny() -> dict:
