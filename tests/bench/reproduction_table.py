@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The figures REPRODUCTION.md puts beside the paper's, read from a run's outputs.
 
-    python3 tests/bench/reproduction_table.py DIR
+    python3 tests/bench/reproduction_table.py DIR [HEAD]
 
 DIR is a `levee run` output folder of the el-shamy preset (summary.json and probes.csv; a
 run still going is read as far as its probe table goes). Heads are H, the upstream level minus
@@ -10,7 +10,9 @@ ground, so this script reads H from the probe table at the same time instead.
 
 It prints the paper's quantities, the state at the paper's heads (2.6, 4.0 and 4.1 m), and the
 largest change of each probe from one sample to the next during the rise (a step of the grid,
-as in session 5's run, shows there as one jump far above the others).
+as in session 5's run, shows there as one jump far above the others). With HEAD, the same
+again for the samples below that head difference only (before a failure, say), each change
+with the grains' kinetic energy at its sample (a slip of the structure shows there).
 """
 
 import csv
@@ -114,22 +116,29 @@ def main() -> None:
             print(f"  stage {st['stage']}: {st.get('wall_s', st)}")
 
     print("largest change from one rise sample to the next:")
+    changes(rise)
+    if len(sys.argv) > 2:
+        h = float(sys.argv[2])
+        print(f"the same below H = {h} m:")
+        changes([r for r in rise if num(r, "head_difference_m") < h])
+
+
+def changes(rise: list[dict]) -> None:
     for k in COLUMNS:
         steps = [
             (abs(num(b, k) - num(a, k)), b)
             for a, b in zip(rise, rise[1:])
             if math.isfinite(num(a, k)) and math.isfinite(num(b, k))
         ]
-        if not steps:
+        if len(steps) < 2:
             continue
         steps.sort(key=lambda x: -x[0])
         med = sorted(x[0] for x in steps)[len(steps) // 2]
         big, r = steps[0]
         print(
             f"  {k}: {big:.4g} at H = {num(r, 'head_difference_m'):.3f} m "
-            f"(second {steps[1][0]:.4g}, median {med:.3g})"
-            if len(steps) > 1
-            else f"  {k}: {big:.4g}"
+            f"(kinetic energy {num(r, 'kinetic_energy_j'):.2g} J; "
+            f"second {steps[1][0]:.4g}, median {med:.3g})"
         )
 
 
