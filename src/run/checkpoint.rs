@@ -6,9 +6,8 @@
 //! it: particle records in their current storage order, the neighbour list with its contact
 //! history and touching sets, wall contacts, clumps, the fluid fields (including the previous
 //! grain share for the storage term, the open shares and the last pressure, the solver's warm
-//! start). Rebuild scratch space,
-//! which every rebuild overwrites, is left out. Files are written to a temporary name and
-//! renamed, so a checkpoint file is always complete.
+//! start). Rebuild scratch space, which every rebuild overwrites, is left out. Files are written
+//! to a temporary name and renamed, so a checkpoint file is always complete.
 
 use std::path::Path;
 

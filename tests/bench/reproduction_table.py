@@ -99,19 +99,8 @@ def main() -> None:
         print(f"at H = {h} m:", line(r) if r else "not reached")
     print("last sample:", line(rise[-1]))
     if s:
-        keys = [
-            "first_settlement_head_m",
-            "failure_head_m",
-            "initial_critical_gradient_toe",
-            "safety_factor_at_first_settlement",
-            "min_safety_factor",
-            "min_safety_factor_head_m",
-            "final_settlement_m",
-            "final_tilt_deg",
-            "dem_steps",
-            "wall_time_s",
-        ]
-        print("summary.json:", {k: s.get(k) for k in keys})
+        # its scalar fields (DESIGN §3.1 and the run's counts)
+        print("summary.json:", {k: v for k, v in s.items() if not isinstance(v, (list, dict))})
         for st in s.get("stages", []):
             print(f"  stage {st['stage']}: {st.get('wall_s', st)}")
 
