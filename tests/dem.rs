@@ -427,7 +427,19 @@ fn step_above_stability_limit_is_refused() {
         }
         other => panic!("expected a refusal, got {:?}", other.map(|w| w.dt())),
     }
-    assert!(settle_world(&init, 9.81, 2e-5, 1e-3).is_ok());
+    let mut w = settle_world(&init, 9.81, 2e-5, 1e-3).unwrap();
+    // a changed step (a step study from one saved state) is held to the same limit
+    let limit = w.stability_limit();
+    match w.set_dt(1.01 * limit) {
+        Err(PhysicsError::TimeStepTooLarge { dt, limit: l, .. }) => {
+            assert_eq!((dt, l), (1.01 * limit, limit));
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    assert_eq!(w.dt(), 2e-5);
+    w.set_dt(1e-5).unwrap();
+    w.step().unwrap();
+    assert_eq!((w.dt(), w.time()), (1e-5, 1e-5));
 }
 
 /// Invalid inputs are refused with a message that names them.

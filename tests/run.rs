@@ -310,7 +310,8 @@ fn run_levee(args: &[&str]) -> serde_json::Value {
 /// same final state (hash of every particle's position and velocity) and writes the same
 /// probes.csv, byte for byte, as an uninterrupted run. A second scenario with a faster rise
 /// starts from the first run's saved `place_structure` stage (`--from`): it reuses the
-/// settled deposit (the same stages before the water) and rises faster.
+/// settled deposit (the same stages before the water) and rises faster; a third starts there
+/// with half the DEM step (a step study), which it takes.
 #[test]
 fn resume_and_start_from_a_saved_stage() {
     let base = std::env::temp_dir().join(format!("levee-resume-{}", std::process::id()));
@@ -378,6 +379,35 @@ fn resume_and_start_from_a_saved_stage() {
     // 0.2 m at 1000 Pa/s: 1.96 s prototype, 0.196 s model; twice as fast: half of it
     assert!((rise(&full) - 0.196).abs() < 0.01, "rise {}", rise(&full));
     assert!((rise(&other) - 0.098).abs() < 0.01, "rise {}", rise(&other));
+
+    // a step study: the same deposit, half the DEM step and twice the substeps (the same
+    // fluid step) from the seepage stage on
+    let dt = full["dem_dt_s"].as_f64().unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+    v["dem"]["dt_s"] = (0.5 * dt).into();
+    v["dem"]["fluid_substeps"] = 40.into();
+    let half = base.join("half.json");
+    std::fs::write(&half, serde_json::to_vec(&v).unwrap()).unwrap();
+    let d = base.join("d");
+    let fine = run_levee(&[
+        "run",
+        half.to_str().unwrap(),
+        "--out",
+        d.to_str().unwrap(),
+        "--from",
+        &saved,
+    ]);
+    assert_eq!(fine["dem_dt_s"].as_f64().unwrap(), 0.5 * dt);
+    assert_eq!(fine["fluid_steps"], full["fluid_steps"]);
+    // DEM steps after the saved stage: twice as many
+    let before = (full["stages"][2]["model_time_end_s"].as_f64().unwrap() / dt).round();
+    let after = |s: &serde_json::Value| s["dem_steps"].as_f64().unwrap() - before;
+    let ratio = after(&fine) / after(&full);
+    assert!(
+        (ratio - 2.0).abs() < 0.01,
+        "DEM steps after the saved stage: ratio {ratio}"
+    );
     std::fs::remove_dir_all(&base).ok();
 }
 

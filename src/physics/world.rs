@@ -757,6 +757,25 @@ impl World {
         self.stability_limit
     }
 
+    /// Changes the time step from the next step on (s), for a study of the step from one saved
+    /// state. Refused above the stability limit the world was built with.
+    pub fn set_dt(&mut self, dt: f64) -> Result<(), PhysicsError> {
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "time step must be positive, got {dt}"
+            )));
+        }
+        if dt > self.stability_limit {
+            return Err(PhysicsError::TimeStepTooLarge {
+                dt,
+                limit: self.stability_limit,
+                detail: "the limit of this world's lightest, stiffest contact".to_string(),
+            });
+        }
+        self.dt = dt;
+        Ok(())
+    }
+
     /// Verlet skin (m).
     pub fn skin(&self) -> f64 {
         self.skin

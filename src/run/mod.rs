@@ -1265,6 +1265,33 @@ pub(crate) struct RunState {
     specs: Vec<SphereSpec>,
 }
 
+/// The scenario's DEM step, where it gives one, and its fluid substeps, for a run that starts
+/// from a checkpoint made with others (a study of the step from one settled deposit). The
+/// automatic step is left as the checkpoint has it: the same grains give the same step, and a
+/// resumed run must go on bitwise as it was.
+fn apply_steps(st: &mut RunState, s: &Scenario) -> Result<()> {
+    let sub = s.spec.dem.fluid_substeps;
+    let dt = s.spec.dem.dt_s;
+    match &mut st.phase {
+        Phase::Dry(w) => {
+            if let Some(dt) = dt.filter(|&dt| dt != w.dt()) {
+                w.set_dt(dt)?;
+            }
+        }
+        Phase::Wet(c) => {
+            let dt = dt.unwrap_or(c.dem.dt());
+            if dt != c.dem.dt() || sub != c.substeps() {
+                c.set_steps(dt, sub)?;
+            }
+        }
+        Phase::Moving => {}
+    }
+    if let Some(dt) = dt {
+        st.summary.dem_dt_s = dt;
+    }
+    Ok(())
+}
+
 /// How to run.
 #[derive(Clone, Debug, Default)]
 pub struct RunOptions {
@@ -1306,7 +1333,7 @@ pub fn run(
     let t_model = |t: f64| s.scaling.time_to_model(t);
     let mut st: RunState = match &opts.from {
         Some(p) => {
-            let st: RunState = checkpoint::load(p)?;
+            let mut st: RunState = checkpoint::load(p)?;
             let n = build::grains(s).len();
             if st.specs.len() != n {
                 anyhow::bail!(
@@ -1315,6 +1342,7 @@ pub fn run(
                     st.specs.len(),
                 );
             }
+            apply_steps(&mut st, s).with_context(|| format!("starting from {}", p.display()))?;
             st
         }
         None => {

@@ -516,10 +516,12 @@ fn frames() -> f64 {
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Dem {
-    /// Model DEM step (s); automatic when absent.
+    /// Model DEM step (s); automatic when absent. A run started from another run's checkpoint
+    /// (`levee run --from`) takes a given step from there on (a study of the step from one
+    /// settled deposit); the automatic step stays the checkpoint's.
     #[serde(default)]
     pub dt_s: Option<f64>,
-    /// DEM steps per fluid step.
+    /// DEM steps per fluid step (also taken from there on by a run started from a checkpoint).
     #[serde(default = "substeps")]
     pub fluid_substeps: u32,
 }

@@ -42,8 +42,10 @@ pub const COVER_SAMPLES: usize = 8;
 use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
+use rayon::prelude::*;
 
 use crate::physics::counters::lap;
+use crate::physics::dem::neighbor_grid::chunk_rows;
 use crate::physics::dem::particles::NO_CLUMP;
 use crate::physics::error::PhysicsError;
 use crate::physics::fluid::{Face, Fluid, StepReport};
@@ -168,6 +170,19 @@ impl CoupledWorld {
     /// The fluid step (s).
     pub fn fluid_dt(&self) -> f64 {
         self.substeps as f64 * self.dem.dt()
+    }
+
+    /// Changes the DEM step (s) and the DEM steps per fluid step from the next fluid step on
+    /// (see [`World::set_dt`]).
+    pub fn set_steps(&mut self, dem_dt: f64, substeps: u32) -> Result<(), PhysicsError> {
+        if substeps == 0 {
+            return Err(PhysicsError::InvalidParameter(
+                "fluid substeps must be at least 1".to_string(),
+            ));
+        }
+        self.dem.set_dt(dem_dt)?;
+        self.substeps = substeps;
+        Ok(())
     }
 
     /// Simulated time (s).
@@ -305,31 +320,41 @@ impl CoupledWorld {
         let grav = self.fluid.gravity();
         let grad = self.fluid.pressure_gradient();
         let u = self.fluid.cell_velocity();
-        let active = self.fluid.active().to_vec();
+        let active = self.fluid.active();
+        let beta = &self.fluid.beta_per_solid;
+        let scale = self.load_scale;
         let ps = &self.dem.particles;
-        for k in 0..ps.len() {
-            let id = ps.id[k].0 as usize;
-            if ps.clump[k] != NO_CLUMP {
-                self.forces[id] = ZERO;
-                continue;
-            }
-            let s = ps.shape[k];
-            let v = ps.motion[k].vel;
-            let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
-            let mut f = ZERO;
-            for &(c, wt) in &active_weights(&g, &active, s.pos) {
-                if wt == 0.0 {
-                    continue;
+        // Each particle's force on its own (by persistent id, in parallel): the same
+        // arithmetic whatever the split.
+        let chunk = chunk_rows(self.forces.len());
+        self.forces
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(c, out)| {
+                for (o, force) in out.iter_mut().enumerate() {
+                    let k = ps.index_of[c * chunk + o] as usize;
+                    if ps.clump[k] != NO_CLUMP {
+                        *force = ZERO;
+                        continue;
+                    }
+                    let s = ps.shape[k];
+                    let v = ps.motion[k].vel;
+                    let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+                    let mut f = ZERO;
+                    for &(c, wt) in &active_weights(&g, active, s.pos) {
+                        if wt == 0.0 {
+                            continue;
+                        }
+                        let b = beta[c];
+                        for a in 0..3 {
+                            f[a] += wt * (b * (u[c][a] - v[a]) - grad[c][a]);
+                        }
+                    }
+                    // −V_p ∇p with ∇p = ∇P − ρ g (g along −z): the buoyancy is +ρ g V_p in z
+                    f[2] += rho * grav;
+                    *force = std::array::from_fn(|a| scale * vp * f[a]);
                 }
-                let b = self.fluid.beta_per_solid[c];
-                for a in 0..3 {
-                    f[a] += wt * (b * (u[c][a] - v[a]) - grad[c][a]);
-                }
-            }
-            // −V_p ∇p with ∇p = ∇P − ρ g (g along −z): the buoyancy is +ρ g V_p in z
-            f[2] += rho * grav;
-            self.forces[id] = std::array::from_fn(|a| self.load_scale * vp * f[a]);
-        }
+            });
         self.dem.set_particle_forces(self.forces.clone())?;
 
         // Clumps: pressure over the faces of their boxes.

@@ -281,9 +281,6 @@ pub(crate) fn entries_by_chunk<'a, T>(
     out
 }
 
-/// Shift code of "no periodic shift" (the shift per axis is in −2..=2, coded base 5).
-const NO_SHIFT: u32 = 2 * 25 + 2 * 5 + 2;
-
 fn shift_code(s: [i64; 3]) -> u32 {
     assert!(
         s.iter().all(|x| x.abs() <= 2),
@@ -414,57 +411,104 @@ impl NeighborList {
                 counts.clear();
                 partners.clear();
                 let mut stencil = Vec::with_capacity(27);
-                let mut last_cell = usize::MAX;
-                for i in lo..hi {
-                    let si = shapes[i];
-                    let ci = grid.coord(si.pos);
+                let mut cands = Candidates::default();
+                let mut keep: Vec<u8> = Vec::new();
+                // Rows in the same cell (consecutive in storage) share their stencil: its
+                // candidates are gathered once for the group, in stencil order and ascending
+                // within each cell, and each row keeps those after it and in range. A row's
+                // entries are thus the same, in the same order, as a per-row walk of the
+                // stencil would give.
+                let mut i = lo;
+                while i < hi {
+                    let ci = grid.coord(shapes[i].pos);
                     let lin = grid.linear(ci);
-                    if lin != last_cell {
-                        grid.stencil(ci, &mut stencil);
-                        last_cell = lin;
+                    let mut g1 = i + 1;
+                    while g1 < hi && grid.cell_of(shapes[g1].pos) == lin {
+                        g1 += 1;
                     }
-                    let before = partners.len();
-                    let frozen_i = motion[i].inv_mass == 0.0;
+                    grid.stencil(ci, &mut stencil);
+                    cands.clear();
                     for &(q, im) in &stencil {
-                        let shift: V3 = std::array::from_fn(|a| im[a] as f64 * len[a]);
                         let (a, b) = (start[q] as usize, start[q + 1] as usize);
                         let a = a.max(i + 1);
-                        if simple && im == [0; 3] && a < b {
-                            // No exclusions and no image: write every candidate, keep the
-                            // ones in range (branch-free; the test is unpredictable).
-                            let base = partners.len();
-                            partners.resize(base + (b - a), 0);
-                            let mut cnt = base;
-                            for j in a..b {
-                                let sj = shapes[j];
-                                let d = sub(sj.pos, si.pos);
-                                let r = si.radius + sj.radius + skin;
-                                partners[cnt] = j as u32 | (NO_SHIFT << INDEX_BITS);
-                                cnt += (norm2(d) < r * r) as usize;
-                            }
-                            partners.truncate(cnt);
+                        if a >= b {
                             continue;
                         }
-                        let im_i = image(i);
-                        for j in a..b {
-                            let sj = shapes[j];
-                            let d = sub(add(sj.pos, shift), si.pos);
-                            let r = si.radius + sj.radius + skin;
-                            // exclusions tested only for the few candidates in range
-                            if norm2(d) < r * r
-                                && !(clump[i] != NO_CLUMP && clump[i] == clump[j])
-                                && !(frozen_i && motion[j].inv_mass == 0.0)
-                            {
-                                // the shift the kernel adds to the stored (unwrapped) positions
-                                let im_j = image(j);
-                                let s: [i64; 3] = std::array::from_fn(|a| {
-                                    im[a] + im_j[a] as i64 - im_i[a] as i64
-                                });
-                                partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
-                            }
+                        let shift: V3 = std::array::from_fn(|a| im[a] as f64 * len[a]);
+                        let code = shift_code(im) << INDEX_BITS;
+                        let im8: [i8; 3] = std::array::from_fn(|a| im[a] as i8);
+                        for (j, sj) in shapes.iter().enumerate().take(b).skip(a) {
+                            let p = add(sj.pos, shift);
+                            cands.x.push(p[0]);
+                            cands.y.push(p[1]);
+                            cands.z.push(p[2]);
+                            cands.r.push(sj.radius);
+                            cands.j.push(j as u32);
+                            cands.code.push(code | j as u32);
+                            cands.im.push(im8);
                         }
                     }
-                    counts.push((partners.len() - before) as u32);
+                    for i in i..g1 {
+                        let si = shapes[i];
+                        let before = partners.len();
+                        if simple {
+                            // No exclusions and no clump members (whose images would add to
+                            // the cell's): test every candidate (straight-line code over
+                            // the candidate arrays), then keep the ones after the row and in
+                            // range (branch-free: every entry written, the count advanced
+                            // for the kept ones; the test is unpredictable).
+                            let [xi, yi, zi] = si.pos;
+                            let ri = si.radius;
+                            keep.clear();
+                            keep.extend(
+                                cands
+                                    .x
+                                    .iter()
+                                    .zip(&cands.y)
+                                    .zip(&cands.z)
+                                    .zip(&cands.r)
+                                    .zip(&cands.j)
+                                    .map(|((((&x, &y), &z), &rj), &j)| {
+                                        let (dx, dy, dz) = (x - xi, y - yi, z - zi);
+                                        let r = ri + rj + skin;
+                                        ((dx * dx + dy * dy + dz * dz < r * r) & (j as usize > i))
+                                            as u8
+                                    }),
+                            );
+                            partners.resize(before + keep.len(), 0);
+                            let out = &mut partners[before..];
+                            let mut cnt = 0usize;
+                            for (&k, &e) in keep.iter().zip(&cands.code) {
+                                out[cnt] = e;
+                                cnt += k as usize;
+                            }
+                            partners.truncate(before + cnt);
+                        } else {
+                            let frozen_i = motion[i].inv_mass == 0.0;
+                            let im_i = image(i);
+                            for k in 0..cands.j.len() {
+                                let j = cands.j[k] as usize;
+                                let d = sub([cands.x[k], cands.y[k], cands.z[k]], si.pos);
+                                let r = si.radius + cands.r[k] + skin;
+                                // exclusions tested only for the few candidates in range
+                                if j > i
+                                    && norm2(d) < r * r
+                                    && !(clump[i] != NO_CLUMP && clump[i] == clump[j])
+                                    && !(frozen_i && motion[j].inv_mass == 0.0)
+                                {
+                                    // the shift the kernel adds to the stored (unwrapped)
+                                    // positions
+                                    let im_j = image(j);
+                                    let s: [i64; 3] = std::array::from_fn(|a| {
+                                        cands.im[k][a] as i64 + im_j[a] as i64 - im_i[a] as i64
+                                    });
+                                    partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
+                                }
+                            }
+                        }
+                        counts.push((partners.len() - before) as u32);
+                    }
+                    i = g1;
                 }
             });
         self.row_start.clear();
@@ -598,6 +642,35 @@ impl NeighborList {
     pub(crate) fn separation(&self, ps: &ParticleSet, i: usize, k: usize) -> (usize, V3) {
         let (j, s) = self.partner_of(k);
         (j, sub(add(ps.shape[j].pos, s), ps.shape[i].pos))
+    }
+}
+
+/// The neighbour candidates of a group of rows, in columns: the particles of the stencil's
+/// cells, at their positions under each cell's periodic image.
+#[derive(Default)]
+struct Candidates {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    r: Vec<f64>,
+    /// Storage index.
+    j: Vec<u32>,
+    /// The list entry of a particle without an image of its own: the index with the cell's
+    /// periodic shift code.
+    code: Vec<u32>,
+    /// The cell's periodic image (periods per axis).
+    im: Vec<[i8; 3]>,
+}
+
+impl Candidates {
+    fn clear(&mut self) {
+        self.x.clear();
+        self.y.clear();
+        self.z.clear();
+        self.r.clear();
+        self.j.clear();
+        self.code.clear();
+        self.im.clear();
     }
 }
 
