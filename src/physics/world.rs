@@ -344,13 +344,7 @@ impl WorldBuilder {
         let pair = self.contacts.compile();
         let (limit, detail) = stability_limit(&pair, hertz, min_mass, min_radius, mobile > 1);
         let dt = match p.dt {
-            Some(dt) if !(dt.is_finite() && dt > 0.0) => {
-                return bad(format!("time step must be positive, got {dt}"));
-            }
-            Some(dt) if dt > limit => {
-                return Err(PhysicsError::TimeStepTooLarge { dt, limit, detail });
-            }
-            Some(dt) => dt,
+            Some(dt) => checked_dt(dt, limit, || detail)?,
             None => AUTO_DT_SAFETY * limit,
         };
         let ratio = pair.iter().any(|q| q.uses_ratio());
@@ -383,6 +377,24 @@ impl WorldBuilder {
         world.counters.reset();
         Ok(world)
     }
+}
+
+/// A requested time step, if it is positive and at most `limit` (`detail`: which contact sets
+/// the limit, for the message).
+fn checked_dt(dt: f64, limit: f64, detail: impl FnOnce() -> String) -> Result<f64, PhysicsError> {
+    if !(dt.is_finite() && dt > 0.0) {
+        return Err(PhysicsError::InvalidParameter(format!(
+            "time step must be positive, got {dt}"
+        )));
+    }
+    if dt > limit {
+        return Err(PhysicsError::TimeStepTooLarge {
+            dt,
+            limit,
+            detail: detail(),
+        });
+    }
+    Ok(dt)
 }
 
 /// The stability limit of the lightest contact (s) and a sentence saying which it is.
@@ -760,19 +772,9 @@ impl World {
     /// Changes the time step from the next step on (s), for a study of the step from one saved
     /// state. Refused above the stability limit the world was built with.
     pub fn set_dt(&mut self, dt: f64) -> Result<(), PhysicsError> {
-        if !(dt.is_finite() && dt > 0.0) {
-            return Err(PhysicsError::InvalidParameter(format!(
-                "time step must be positive, got {dt}"
-            )));
-        }
-        if dt > self.stability_limit {
-            return Err(PhysicsError::TimeStepTooLarge {
-                dt,
-                limit: self.stability_limit,
-                detail: "the limit of this world's lightest, stiffest contact".to_string(),
-            });
-        }
-        self.dt = dt;
+        self.dt = checked_dt(dt, self.stability_limit, || {
+            "the limit of this world's lightest, stiffest contact".to_string()
+        })?;
         Ok(())
     }
 

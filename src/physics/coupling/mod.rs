@@ -118,11 +118,7 @@ impl CoupledWorld {
     /// Couples `dem` and `fluid`, one fluid step every `substeps` DEM steps. The DEM gravity must
     /// point along −z; the fluid takes its magnitude.
     pub fn new(dem: World, fluid: Fluid, substeps: u32) -> Result<Self, PhysicsError> {
-        if substeps == 0 {
-            return Err(PhysicsError::InvalidParameter(
-                "fluid substeps must be at least 1".into(),
-            ));
-        }
+        check_substeps(substeps)?;
         let g = dem.params().gravity;
         if g[0] != 0.0 || g[1] != 0.0 || g[2] > 0.0 {
             return Err(PhysicsError::InvalidParameter(format!(
@@ -175,11 +171,7 @@ impl CoupledWorld {
     /// Changes the DEM step (s) and the DEM steps per fluid step from the next fluid step on
     /// (see [`World::set_dt`]).
     pub fn set_steps(&mut self, dem_dt: f64, substeps: u32) -> Result<(), PhysicsError> {
-        if substeps == 0 {
-            return Err(PhysicsError::InvalidParameter(
-                "fluid substeps must be at least 1".to_string(),
-            ));
-        }
+        check_substeps(substeps)?;
         self.dem.set_dt(dem_dt)?;
         self.substeps = substeps;
         Ok(())
@@ -685,6 +677,15 @@ pub fn body_cover(
         kernel,
         faces,
     }
+}
+
+fn check_substeps(substeps: u32) -> Result<(), PhysicsError> {
+    if substeps == 0 {
+        return Err(PhysicsError::InvalidParameter(
+            "fluid substeps must be at least 1".into(),
+        ));
+    }
+    Ok(())
 }
 
 /// Trilinear weights of `p`, renormalised over the active cells (a particle next to an

@@ -445,7 +445,9 @@ impl NeighborList {
                             cands.r.push(sj.radius);
                             cands.j.push(j as u32);
                             cands.code.push(code | j as u32);
-                            cands.im.push(im8);
+                            if !simple {
+                                cands.im.push(im8);
+                            }
                         }
                     }
                     for i in i..g1 {
@@ -658,7 +660,8 @@ struct Candidates {
     /// The list entry of a particle without an image of its own: the index with the cell's
     /// periodic shift code.
     code: Vec<u32>,
-    /// The cell's periodic image (periods per axis).
+    /// The cell's periodic image (periods per axis); only where some pairs are excluded or
+    /// clump members carry images of their own (the branchy path).
     im: Vec<[i8; 3]>,
 }
 
