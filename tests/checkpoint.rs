@@ -123,7 +123,8 @@ fn resume_is_bitwise_identical() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A file that is not a checkpoint, or of another format version, is refused clearly.
+/// A file that is not a checkpoint, of another format version, or whose state does not decode,
+/// is refused clearly.
 #[test]
 fn bad_checkpoints_are_refused() {
     let err = checkpoint::from_bytes::<CoupledWorld>(b"hello world, not a checkpoint")
@@ -136,4 +137,13 @@ fn bad_checkpoints_are_refused() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("format 99"), "{err}");
+    // the right header over a state cut short (or written by a build with other fields)
+    let bytes = checkpoint::to_bytes(&scene()).unwrap();
+    let err = checkpoint::from_bytes::<CoupledWorld>(&bytes[..bytes.len() / 2])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("damaged or cut short") && err.contains("re-run the stage"),
+        "{err}"
+    );
 }

@@ -11,7 +11,7 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
@@ -36,7 +36,15 @@ pub fn from_bytes<T: DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     if v != VERSION {
         bail!("checkpoint format {v}, this levee reads format {VERSION}");
     }
-    postcard::from_bytes(&bytes[12..]).context("decoding the checkpoint")
+    postcard::from_bytes(&bytes[12..]).map_err(|e| {
+        anyhow!(
+            "decoding the checkpoint ({e}): the file is damaged or cut short, or it was \
+             written by a levee build whose state types differ from this one's although the \
+             format number is the same (this is levee {}, format {VERSION}); re-run the stage \
+             that wrote it with this build",
+            env!("CARGO_PKG_VERSION")
+        )
+    })
 }
 
 /// Writes a state to `path` atomically (temporary file, then rename).
