@@ -343,21 +343,27 @@ fn resume_and_start_from_a_saved_stage() {
     assert_eq!(counts(a), counts(b));
 
     // a parameter study: the same deposit, a rise twice as fast
-    let mut v: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
-    v["water_levels"]["upstream"]["rise_rate_pa_s"] = 2000.into();
-    let fast = base.join("fast.json");
-    std::fs::write(&fast, serde_json::to_vec(&v).unwrap()).unwrap();
-    let c = base.join("c");
     let saved = format!("{a}/checkpoints/place_structure.ckpt");
-    let other = run_levee(&[
-        "run",
-        fast.to_str().unwrap(),
-        "--out",
-        c.to_str().unwrap(),
-        "--from",
-        &saved,
-    ]);
+    // the scenario with one change, run from the saved stage into base/NAME
+    let variant = |name: &str, change: &dyn Fn(&mut serde_json::Value)| {
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+        change(&mut v);
+        let file = base.join(format!("{name}.json"));
+        std::fs::write(&file, serde_json::to_vec(&v).unwrap()).unwrap();
+        let out = base.join(name);
+        run_levee(&[
+            "run",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--from",
+            &saved,
+        ])
+    };
+    let other = variant("fast", &|v| {
+        v["water_levels"]["upstream"]["rise_rate_pa_s"] = 2000.into()
+    });
     let names = |s: &serde_json::Value| -> Vec<String> {
         s["stages"]
             .as_array()
@@ -383,21 +389,10 @@ fn resume_and_start_from_a_saved_stage() {
     // a step study: the same deposit, half the DEM step and twice the substeps (the same
     // fluid step) from the seepage stage on
     let dt = full["dem_dt_s"].as_f64().unwrap();
-    let mut v: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
-    v["dem"]["dt_s"] = (0.5 * dt).into();
-    v["dem"]["fluid_substeps"] = 40.into();
-    let half = base.join("half.json");
-    std::fs::write(&half, serde_json::to_vec(&v).unwrap()).unwrap();
-    let d = base.join("d");
-    let fine = run_levee(&[
-        "run",
-        half.to_str().unwrap(),
-        "--out",
-        d.to_str().unwrap(),
-        "--from",
-        &saved,
-    ]);
+    let fine = variant("half", &|v| {
+        v["dem"]["dt_s"] = (0.5 * dt).into();
+        v["dem"]["fluid_substeps"] = 40.into();
+    });
     assert_eq!(fine["dem_dt_s"].as_f64().unwrap(), 0.5 * dt);
     assert_eq!(fine["fluid_steps"], full["fluid_steps"]);
     // DEM steps after the saved stage: twice as many
