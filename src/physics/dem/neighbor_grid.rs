@@ -3,9 +3,10 @@
 //!
 //! At every rebuild the particles are re-sorted into cell order (the slowest cell axis is the
 //! longest box axis, so a particle's partners sit within about one slab of it in storage), the
-//! list is built, and the history of every pair still listed is carried over by persistent
-//! particle id. A rebuild is due when any particle has moved more than half the skin since the
-//! last one.
+//! list is built, and the history of every pair still listed is carried over: the old list is
+//! kept aside and each touching pair looked up in it through the re-sort's order (new storage
+//! index to old). A rebuild is due when any particle has moved more than half the skin since
+//! the last one.
 //!
 //! Periodic images are resolved once per rebuild: each entry stores, beside the partner index,
 //! the code of the periodic shift to add to the partner's position, so the force kernel needs no
@@ -125,6 +126,18 @@ impl CellGrid {
     fn linear(&self, c: [usize; 3]) -> usize {
         let [a, b, d] = self.order;
         (c[a] * self.dims[b] + c[b]) * self.dims[d] + c[d]
+    }
+
+    /// The cell coordinates of a linear cell index (the inverse of [`CellGrid::linear`]).
+    #[inline]
+    fn unlinear(&self, lin: usize) -> [usize; 3] {
+        let [a, b, d] = self.order;
+        let mut c = [0usize; 3];
+        c[d] = lin % self.dims[d];
+        let t = lin / self.dims[d];
+        c[b] = t % self.dims[b];
+        c[a] = t / self.dims[b];
+        c
     }
 
     #[inline]
@@ -257,8 +270,9 @@ struct RebuildScratch {
     wrapped: Vec<Shape>,
     /// Each chunk's row lengths and partners.
     built: Vec<(Vec<u32>, Vec<u32>)>,
-    /// History by persistent id.
-    old: HistoryById,
+    /// The list of the previous build (rows, partners and history in the storage order before
+    /// the re-sort), for carrying the history over.
+    old: OldList,
 }
 
 /// Splits per-entry data (such as the history) into the runs owned by each chunk's rows, so
@@ -315,9 +329,16 @@ impl NeighborList {
             })
             .collect();
 
-        // Old history keyed by persistent id, so that it survives the permutation.
+        // The old list is kept aside (its history is looked up through the re-sort's order);
+        // the new one is built into the buffers of the one before it.
         let mut sc = std::mem::take(&mut self.scratch);
-        self.history_by_id(ps, &mut sc.old);
+        std::mem::swap(&mut self.row_start, &mut sc.old.row_start);
+        std::mem::swap(&mut self.partner, &mut sc.old.partner);
+        std::mem::swap(&mut self.hist, &mut sc.old.hist);
+        if sc.old.row_start.len() != n + 1 {
+            // The first build: nothing to carry.
+            sc.old.row_start.clear();
+        }
 
         // Wrap free particles into the box. Clump members are placed from their body's pose
         // and keep their position; `image` counts the periods that bring each into the box.
@@ -398,6 +419,7 @@ impl NeighborList {
         let clump = &ps.clump;
         let motion = &ps.motion;
         let start = &sc.start;
+        let (cells, order) = (&sc.cells, &sc.order);
         let chunk = chunk_rows(n);
         let nchunks = n.div_ceil(chunk);
         sc.built.resize_with(nchunks, Default::default);
@@ -420,13 +442,10 @@ impl NeighborList {
                 // stencil would give.
                 let mut i = lo;
                 while i < hi {
-                    let ci = grid.coord(shapes[i].pos);
-                    let lin = grid.linear(ci);
-                    let mut g1 = i + 1;
-                    while g1 < hi && grid.cell_of(shapes[g1].pos) == lin {
-                        g1 += 1;
-                    }
-                    grid.stencil(ci, &mut stencil);
+                    // The group: the rest of row i's cell in this chunk (the sort's cells).
+                    let lin = cells[order[i] as usize] as usize;
+                    let g1 = (start[lin + 1] as usize).min(hi);
+                    grid.stencil(grid.unlinear(lin), &mut stencil);
                     cands.clear();
                     for &(q, im) in &stencil {
                         let (a, b) = (start[q] as usize, start[q + 1] as usize);
@@ -437,17 +456,17 @@ impl NeighborList {
                         let shift: V3 = std::array::from_fn(|a| im[a] as f64 * len[a]);
                         let code = shift_code(im) << INDEX_BITS;
                         let im8: [i8; 3] = std::array::from_fn(|a| im[a] as i8);
-                        for (j, sj) in shapes.iter().enumerate().take(b).skip(a) {
-                            let p = add(sj.pos, shift);
-                            cands.x.push(p[0]);
-                            cands.y.push(p[1]);
-                            cands.z.push(p[2]);
-                            cands.r.push(sj.radius);
-                            cands.j.push(j as u32);
-                            cands.code.push(code | j as u32);
-                            if !simple {
-                                cands.im.push(im8);
-                            }
+                        // A cell's particles are consecutive: one exact-length copy per column.
+                        let cell = &shapes[a..b];
+                        let idx = a as u32..b as u32;
+                        cands.x.extend(cell.iter().map(|s| s.pos[0] + shift[0]));
+                        cands.y.extend(cell.iter().map(|s| s.pos[1] + shift[1]));
+                        cands.z.extend(cell.iter().map(|s| s.pos[2] + shift[2]));
+                        cands.r.extend(cell.iter().map(|s| s.radius));
+                        cands.j.extend(idx.clone());
+                        cands.code.extend(idx.map(|j| code | j));
+                        if !simple {
+                            cands.im.extend(std::iter::repeat_n(im8, b - a));
                         }
                     }
                     for i in i..g1 {
@@ -532,7 +551,7 @@ impl NeighborList {
         // Carry the history over, and record which entries hold some (they are the "touching"
         // set the next evaluation compares with, so that history of pairs that separate is
         // cleared).
-        let ids = &ps.id;
+        let order = &sc.order;
         let shapes = &ps.shape;
         let shift_table = &self.shifts;
         let row_start = &self.row_start;
@@ -565,7 +584,7 @@ impl NeighborList {
                         let d = sub(add(sj.pos, shift_table[(p >> INDEX_BITS) as usize]), si.pos);
                         let r = si.radius + sj.radius;
                         if norm2(d) < r * r {
-                            let h = old.lookup(ids[i].0, ids[j].0);
+                            let h = old.lookup(order[i], order[j]);
                             if h != ZERO {
                                 cc.push(k as u32, i as u32);
                                 hist[k - base] = h;
@@ -577,51 +596,6 @@ impl NeighborList {
         self.scratch = sc;
         self.pos_at_build.clear();
         self.pos_at_build.extend(ps.shape.iter().map(|s| s.pos));
-    }
-
-    /// The non-zero history of the current list, keyed by persistent id (lower id first, the
-    /// elongation oriented from the lower id's particle to the higher's).
-    fn history_by_id(&self, ps: &ParticleSet, out: &mut HistoryById) {
-        let n = ps.len();
-        // Only entries of the last evaluation's touching sets can hold history. Two passes
-        // over them (count, then fill) build the table without an intermediate list.
-        let each = |f: &mut dyn FnMut(u32, u32, V3)| {
-            for cc in &self.chunks {
-                let c = cc.cur;
-                for (&k, &i) in cc.entry[c][..cc.count[c]].iter().zip(&cc.row[c]) {
-                    let h = self.hist[k as usize];
-                    if h == ZERO {
-                        continue;
-                    }
-                    let j = (self.partner[k as usize] & INDEX_MASK) as usize;
-                    let (a, b) = (ps.id[i as usize].0, ps.id[j].0);
-                    if a < b {
-                        f(a, b, h);
-                    } else {
-                        f(b, a, scale(h, -1.0));
-                    }
-                }
-            }
-        };
-        let HistoryById {
-            start,
-            fill,
-            entries,
-        } = out;
-        start.clear();
-        start.resize(n + 1, 0);
-        each(&mut |a, _, _| start[a as usize + 1] += 1);
-        for k in 0..n {
-            start[k + 1] += start[k];
-        }
-        fill.clear();
-        fill.extend_from_slice(start);
-        entries.clear();
-        entries.resize(start[n] as usize, (0u32, ZERO));
-        each(&mut |a, b, h| {
-            entries[fill[a as usize] as usize] = (b, h);
-            fill[a as usize] += 1;
-        });
     }
 
     /// Number of listed pairs.
@@ -677,24 +651,30 @@ impl Candidates {
     }
 }
 
+/// See [`RebuildScratch::old`].
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
-struct HistoryById {
-    start: Vec<u32>,
-    fill: Vec<u32>,
-    entries: Vec<(u32, V3)>,
+struct OldList {
+    row_start: Vec<u32>,
+    partner: Vec<u32>,
+    hist: Vec<V3>,
 }
 
-impl HistoryById {
+impl OldList {
+    /// The history of the pair of old storage indices `a` and `b`, oriented from `a` to `b`
+    /// (zero when they were not touching, or not listed). The old half list holds the pair in
+    /// the row of its lower index, oriented from that particle to its partner.
     fn lookup(&self, a: u32, b: u32) -> V3 {
-        let (lo, hi, sign) = if a < b { (a, b, 1.0) } else { (b, a, -1.0) };
-        if lo as usize + 1 >= self.start.len() {
+        let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+        if lo as usize + 1 >= self.row_start.len() {
             return ZERO;
         }
-        let row =
-            &self.entries[self.start[lo as usize] as usize..self.start[lo as usize + 1] as usize];
-        for &(other, h) in row {
-            if other == hi {
-                return scale(h, sign);
+        let (s, e) = (
+            self.row_start[lo as usize] as usize,
+            self.row_start[lo as usize + 1] as usize,
+        );
+        for (&p, &h) in self.partner[s..e].iter().zip(&self.hist[s..e]) {
+            if p & INDEX_MASK == hi {
+                return if a < b { h } else { scale(h, -1.0) };
             }
         }
         ZERO
