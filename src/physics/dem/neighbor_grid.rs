@@ -551,7 +551,6 @@ impl NeighborList {
         // Carry the history over, and record which entries hold some (they are the "touching"
         // set the next evaluation compares with, so that history of pairs that separate is
         // cleared).
-        let order = &sc.order;
         let shapes = &ps.shape;
         let shift_table = &self.shifts;
         let row_start = &self.row_start;
