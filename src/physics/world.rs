@@ -873,7 +873,13 @@ impl World {
                 if delta > 0.0 {
                     let p =
                         &self.pair[ps.material[i].0 as usize * nmat + ps.material[j].0 as usize];
-                    e += elastic_energy(p, hertz, delta, ri * rj / (ri + rj), self.list.hist[k]);
+                    e += elastic_energy(
+                        p,
+                        hertz,
+                        delta,
+                        ri * rj / (ri + rj),
+                        self.list.history(i, k),
+                    );
                 }
             }
         }

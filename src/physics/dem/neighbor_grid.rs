@@ -1,12 +1,13 @@
 //! Neighbour search: a dense cell grid filled by counting sort, and a half Verlet list in CSR
-//! form with the tangential contact history stored beside its entries.
+//! form whose touching entries carry the tangential contact history (per work chunk, in
+//! `ChunkContacts`).
 //!
 //! At every rebuild the particles are re-sorted into cell order (the slowest cell axis is the
 //! longest box axis, so a particle's partners sit within about one slab of it in storage), the
-//! list is built, and the history of every pair still listed is carried over: the old list is
-//! kept aside and each touching pair looked up in it through the re-sort's order (new storage
-//! index to old). A rebuild is due when any particle has moved more than half the skin since
-//! the last one.
+//! list is built, and the history of every pair still listed is carried over: the old list and
+//! its touching sets are kept aside and each touching pair looked up in them through the
+//! re-sort's order (new storage index to old). A rebuild is due when any particle has moved
+//! more than half the skin since the last one.
 //!
 //! Periodic images are resolved once per rebuild: each entry stores, beside the partner index,
 //! the code of the periodic shift to add to the partner's position, so the force kernel needs no
@@ -189,36 +190,62 @@ impl CellGrid {
     }
 }
 
-/// Touching pairs of one chunk at the last force evaluation, and the forces its rows owe to
-/// particles outside the chunk.
+/// Touching pairs of one chunk at the last force evaluation, with their tangential history,
+/// and the forces its rows owe to particles outside the chunk.
 ///
-/// Two buffers alternate: `cur` holds the last evaluation's touching entries (ascending list
-/// entry indices, with their rows), the other receives the next evaluation's, and the entries in
-/// the old set but not in the new get their history cleared. The buffers keep their length so
-/// that no step re-initialises them; `count` says how much of each is valid.
+/// The contact history lives here rather than beside every list entry: only the touching pairs
+/// hold any (at 100 g about half of the listed ones), so the force pass streams only their
+/// history. Two sets alternate: `cur` is the last evaluation's, the other receives the next
+/// evaluation's. A pair of the new set takes its history from the old set (zero for a pair that
+/// has just come into contact); a pair that separated is left behind with the old set.
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct ChunkContacts {
-    pub entry: [Vec<u32>; 2],
-    pub row: [Vec<u32>; 2],
-    pub count: [usize; 2],
+    pub sets: [Touching; 2],
     pub cur: usize,
     /// Loads on particles outside the chunk, applied after the parallel pass in chunk order.
     pub spill: Vec<Spill>,
 }
 
-impl ChunkContacts {
-    /// Makes buffer 0 the current touching set, empty, keeping the buffers' allocations.
+/// One evaluation's touching entries of a chunk: ascending list entry indices, with their rows
+/// and history. The entry and row buffers keep their length (the select writes a slot for
+/// every listed entry) so that no step re-initialises them; `count` says how much of each
+/// buffer is valid.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub(crate) struct Touching {
+    pub entry: Vec<u32>,
+    pub row: Vec<u32>,
+    /// Tangential spring elongation ξ of each touching entry (m).
+    pub hist: Vec<V3>,
+    pub count: usize,
+}
+
+impl Touching {
+    /// Empties the set, keeping the buffers' allocations.
     fn clear(&mut self) {
-        self.cur = 0;
-        self.count = [0, 0];
-        self.entry[0].clear();
-        self.row[0].clear();
+        self.count = 0;
+        self.entry.clear();
+        self.row.clear();
+        self.hist.clear();
     }
 
-    fn push(&mut self, k: u32, i: u32) {
-        self.entry[0].push(k);
-        self.row[0].push(i);
-        self.count[0] += 1;
+    fn push(&mut self, k: u32, i: u32, h: V3) {
+        self.entry.push(k);
+        self.row.push(i);
+        self.hist.push(h);
+        self.count += 1;
+    }
+
+    /// The valid part: entries, rows and history.
+    pub(crate) fn valid(&self) -> (&[u32], &[u32], &[V3]) {
+        let n = self.count;
+        (&self.entry[..n], &self.row[..n], &self.hist[..n])
+    }
+}
+
+impl ChunkContacts {
+    /// The last evaluation's touching set.
+    fn current(&self) -> &Touching {
+        &self.sets[self.cur]
     }
 }
 
@@ -237,13 +264,11 @@ pub(crate) struct NeighborList {
     pub row_start: Vec<u32>,
     /// Partner index (low [`INDEX_BITS`] bits) and periodic shift code (high bits).
     pub partner: Vec<u32>,
-    /// Tangential spring elongation ξ of each entry (m), zero when not touching.
-    pub hist: Vec<V3>,
     /// Shift vectors by code (m).
     pub shifts: Vec<V3>,
     /// Positions at the last build (m), for the displacement criterion.
     pub pos_at_build: Vec<V3>,
-    /// Per-chunk contact state.
+    /// Per-chunk contact state: the touching entries and their history.
     pub chunks: Vec<ChunkContacts>,
     /// Working storage of the rebuild, kept between rebuilds so that a rebuild allocates
     /// nothing once the sizes have settled (freed and re-allocated temporaries of this size
@@ -270,29 +295,9 @@ struct RebuildScratch {
     wrapped: Vec<Shape>,
     /// Each chunk's row lengths and partners.
     built: Vec<(Vec<u32>, Vec<u32>)>,
-    /// The list of the previous build (rows, partners and history in the storage order before
-    /// the re-sort), for carrying the history over.
+    /// The list of the previous build (rows, partners and touching sets in the storage order
+    /// before the re-sort), for carrying the history over.
     old: OldList,
-}
-
-/// Splits per-entry data (such as the history) into the runs owned by each chunk's rows, so
-/// that the chunks can be processed in parallel.
-pub(crate) fn entries_by_chunk<'a, T>(
-    v: &'a mut [T],
-    row_start: &[u32],
-    n: usize,
-) -> Vec<&'a mut [T]> {
-    let chunk = chunk_rows(n);
-    let nchunks = n.div_ceil(chunk);
-    let mut out = Vec::with_capacity(nchunks);
-    let mut rest = v;
-    for c in 0..nchunks {
-        let len = (row_start[((c + 1) * chunk).min(n)] - row_start[c * chunk]) as usize;
-        let (a, b) = rest.split_at_mut(len);
-        out.push(a);
-        rest = b;
-    }
-    out
 }
 
 fn shift_code(s: [i64; 3]) -> u32 {
@@ -334,10 +339,19 @@ impl NeighborList {
         let mut sc = std::mem::take(&mut self.scratch);
         std::mem::swap(&mut self.row_start, &mut sc.old.row_start);
         std::mem::swap(&mut self.partner, &mut sc.old.partner);
-        std::mem::swap(&mut self.hist, &mut sc.old.hist);
-        if sc.old.row_start.len() != n + 1 {
-            // The first build: nothing to carry.
+        sc.old.sets.clear();
+        if sc.old.row_start.len() != n + 1 || self.chunks.len() != n.div_ceil(chunk_rows(n)) {
+            // The first build (or one after particles were added): nothing to carry.
             sc.old.row_start.clear();
+        } else {
+            // Each chunk's current touching set, taken out (the chunk's other set receives the
+            // new one, and this one's buffers go back to the chunk after the transfer).
+            sc.old.sets.extend(
+                self.chunks
+                    .iter_mut()
+                    .map(|cc| std::mem::take(&mut cc.sets[cc.cur])),
+            );
+            sc.old.index_rows(n);
         }
 
         // Wrap free particles into the box. Clump members are placed from their body's pose
@@ -548,50 +562,44 @@ impl NeighborList {
             self.partner.extend_from_slice(p);
         }
 
-        // Carry the history over, and record which entries hold some (they are the "touching"
-        // set the next evaluation compares with, so that history of pairs that separate is
-        // cleared).
+        // Carry the history over: each chunk's touching set starts as the entries that hold
+        // some (the next evaluation takes their history from it).
         let shapes = &ps.shape;
         let shift_table = &self.shifts;
         let row_start = &self.row_start;
         let partner = &self.partner;
-        // Written in place, chunk by chunk (no second copy of the history at the peak).
         let old = &sc.old;
-        self.hist.clear();
-        self.hist.resize(total as usize, ZERO);
         self.chunks.resize_with(nchunks, ChunkContacts::default);
         self.chunks.truncate(nchunks);
-        let hist_slices = entries_by_chunk(&mut self.hist, row_start, n);
-        self.chunks
-            .par_iter_mut()
-            .zip(hist_slices.into_par_iter())
-            .enumerate()
-            .for_each(|(c, (cc, hist))| {
-                let lo = c * chunk;
-                let hi = (lo + chunk).min(n);
-                let base = row_start[lo] as usize;
-                cc.clear();
-                for i in lo..hi {
-                    let si = shapes[i];
-                    for k in row_start[i] as usize..row_start[i + 1] as usize {
-                        let p = partner[k];
-                        let j = (p & INDEX_MASK) as usize;
-                        // The force evaluation that follows sees these same positions and
-                        // clears the history of every pair not touching: look up only the
-                        // touching ones.
-                        let sj = shapes[j];
-                        let d = sub(add(sj.pos, shift_table[(p >> INDEX_BITS) as usize]), si.pos);
-                        let r = si.radius + sj.radius;
-                        if norm2(d) < r * r {
-                            let h = old.lookup(order[i], order[j]);
-                            if h != ZERO {
-                                cc.push(k as u32, i as u32);
-                                hist[k - base] = h;
-                            }
+        self.chunks.par_iter_mut().enumerate().for_each(|(c, cc)| {
+            let lo = c * chunk;
+            let hi = (lo + chunk).min(n);
+            cc.cur = 1 - cc.cur;
+            let set = &mut cc.sets[cc.cur];
+            set.clear();
+            for i in lo..hi {
+                let si = shapes[i];
+                for k in row_start[i] as usize..row_start[i + 1] as usize {
+                    let p = partner[k];
+                    let j = (p & INDEX_MASK) as usize;
+                    // The force evaluation that follows sees these same positions and
+                    // drops the history of every pair not touching: look up only the
+                    // touching ones.
+                    let sj = shapes[j];
+                    let d = sub(add(sj.pos, shift_table[(p >> INDEX_BITS) as usize]), si.pos);
+                    let r = si.radius + sj.radius;
+                    if norm2(d) < r * r {
+                        let h = old.lookup(order[i], order[j]);
+                        if h != ZERO {
+                            set.push(k as u32, i as u32, h);
                         }
                     }
                 }
-            });
+            }
+        });
+        for (cc, old) in self.chunks.iter_mut().zip(sc.old.sets.drain(..)) {
+            cc.sets[1 - cc.cur] = old;
+        }
         self.scratch = sc;
         self.pos_at_build.clear();
         self.pos_at_build.extend(ps.shape.iter().map(|s| s.pos));
@@ -600,6 +608,17 @@ impl NeighborList {
     /// Number of listed pairs.
     pub(crate) fn entries(&self) -> usize {
         self.partner.len()
+    }
+
+    /// The tangential history of entry `k`, in row `i` (m): zero unless the pair touched at the
+    /// last force evaluation.
+    pub(crate) fn history(&self, i: usize, k: usize) -> V3 {
+        let n = self.row_start.len().saturating_sub(1);
+        let Some(cc) = self.chunks.get(i / chunk_rows(n)) else {
+            return ZERO;
+        };
+        let (entries, _, hist) = cc.current().valid();
+        entries.binary_search(&(k as u32)).map_or(ZERO, |t| hist[t])
     }
 
     /// Partner storage index and shift vector of entry `k`.
@@ -655,24 +674,53 @@ impl Candidates {
 struct OldList {
     row_start: Vec<u32>,
     partner: Vec<u32>,
-    hist: Vec<V3>,
+    /// Each chunk's touching set (taken out of the chunks for the rebuild).
+    sets: Vec<Touching>,
+    /// Each row's first slot in its chunk's touching set.
+    first: Vec<u32>,
 }
 
 impl OldList {
+    /// Indexes the touching sets by row (see [`OldList::first`]) for a list of `n` rows.
+    fn index_rows(&mut self, n: usize) {
+        self.first.clear();
+        self.first.resize(n, 0);
+        self.first
+            .par_chunks_mut(chunk_rows(n))
+            .zip(self.sets.par_iter())
+            .enumerate()
+            .for_each(|(c, (first, set))| {
+                let lo = c * chunk_rows(n);
+                let (_, rows, _) = set.valid();
+                let mut t = 0usize;
+                for (i, f) in (lo..).zip(first.iter_mut()) {
+                    while t < rows.len() && (rows[t] as usize) < i {
+                        t += 1;
+                    }
+                    *f = t as u32;
+                }
+            });
+    }
+
     /// The history of the pair of old storage indices `a` and `b`, oriented from `a` to `b`
     /// (zero when they were not touching, or not listed). The old half list holds the pair in
     /// the row of its lower index, oriented from that particle to its partner.
     fn lookup(&self, a: u32, b: u32) -> V3 {
         let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-        if lo as usize + 1 >= self.row_start.len() {
+        let (lo, n) = (lo as usize, self.first.len());
+        if lo + 1 >= self.row_start.len() {
             return ZERO;
         }
-        let (s, e) = (
-            self.row_start[lo as usize] as usize,
-            self.row_start[lo as usize + 1] as usize,
-        );
-        for (&p, &h) in self.partner[s..e].iter().zip(&self.hist[s..e]) {
-            if p & INDEX_MASK == hi {
+        let chunk = chunk_rows(n);
+        let (entries, _, hist) = self.sets[lo / chunk].valid();
+        let t0 = self.first[lo] as usize;
+        let t1 = if lo + 1 < n && (lo + 1) % chunk != 0 {
+            self.first[lo + 1] as usize
+        } else {
+            entries.len()
+        };
+        for (&k, &h) in entries[t0..t1].iter().zip(&hist[t0..t1]) {
+            if self.partner[k as usize] & INDEX_MASK == hi {
                 return if a < b { h } else { scale(h, -1.0) };
             }
         }

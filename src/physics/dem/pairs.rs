@@ -5,12 +5,13 @@
 //! 1. *select*: walk the chunk's list entries, reading only positions and radii, and write the
 //!    touching ones into a compact array (branch-free: every entry is written, the count advances
 //!    only for touching ones);
-//! 2. *forget*: clear the history of entries that touched at the last evaluation and no longer
-//!    do (a merge of two sorted arrays, so separated pairs cost nothing per step);
-//! 3. *force*: gather the touching entries [`LANES`] at a time into structure-of-arrays
-//!    lanes, evaluate the contact law across the lanes (straight-line code that the compiler
-//!    vectorises), and add the results to both particles when both are rows of the chunk, or to
-//!    the row and to a spill array when the partner belongs to another chunk.
+//! 2. *force*: gather the touching entries [`LANES`] at a time into structure-of-arrays
+//!    lanes, each with its history from the last evaluation's touching set (zero for a pair
+//!    that has just come into contact: a merge of two sorted arrays; a pair that separated is
+//!    left behind, so separated pairs cost nothing per step), evaluate the contact law across
+//!    the lanes (straight-line code that the compiler vectorises), and add the results to both
+//!    particles when both are rows of the chunk, or to the row and to a spill array when the
+//!    partner belongs to another chunk.
 //!
 //! Spills are then applied in chunk order. Every particle's force is therefore summed in an
 //! order fixed by the list alone, whatever the number of threads: bitwise identical results
@@ -20,7 +21,7 @@ use rayon::prelude::*;
 
 use crate::physics::dem::contact::{PairParams, contact_force};
 use crate::physics::dem::neighbor_grid::{
-    ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, chunk_rows, entries_by_chunk,
+    ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, Touching, chunk_rows,
 };
 use crate::physics::dem::particles::{Load, ParticleSet};
 use crate::physics::math::{ZERO, add, axpy, cross, norm2, scale, sub};
@@ -169,14 +170,11 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     let NeighborList {
         row_start,
         partner,
-        hist,
         shifts,
         chunks,
         ..
     } = list;
     let (row_start, partner, shifts) = (&row_start[..], &partner[..], &shifts[..]);
-
-    let hist_slices = entries_by_chunk(hist, row_start, n);
 
     let shape = &ps.shape[..];
     let motion = &ps.motion[..];
@@ -184,30 +182,23 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     let chunk = chunk_rows(n);
     ps.load
         .par_chunks_mut(chunk)
-        .zip(hist_slices.into_par_iter())
         .zip(chunks.par_iter_mut())
         .enumerate()
-        .for_each(|(c, ((load, hist), cc))| {
+        .for_each(|(c, (load, cc))| {
             let lo = c * chunk;
             let hi = (lo + chunk).min(n);
             let base = row_start[lo] as usize;
             let ne = row_start[hi] as usize - base;
-            let nxt = 1 - cc.cur;
-            let ChunkContacts {
-                entry,
-                row,
-                count,
-                cur,
-                spill,
-            } = cc;
-            let [e0, e1] = entry;
-            let [r0, r1] = row;
-            let (old_e, new_e, new_r) = if nxt == 1 {
-                (&*e0, e1, r1)
-            } else {
-                (&*e1, e0, r0)
-            };
-            let old_e = &old_e[..count[*cur]];
+            let ChunkContacts { sets, cur, spill } = cc;
+            let [s0, s1] = sets;
+            let (old, new) = if *cur == 0 { (&*s0, s1) } else { (&*s1, s0) };
+            let (old_e, _, old_h) = old.valid();
+            let Touching {
+                entry: new_e,
+                row: new_r,
+                hist: new_h,
+                count: new_count,
+            } = new;
             if new_e.len() < ne {
                 new_e.resize(ne, 0);
                 new_r.resize(ne, 0);
@@ -231,26 +222,19 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                     cnt += (norm2(d) < r * r) as usize;
                 }
             }
-            let new_e_valid = &new_e[..cnt];
 
-            // 2. forget the history of pairs that separated
-            let mut b = 0usize;
-            for &k in old_e {
-                while b < cnt && new_e_valid[b] < k {
-                    b += 1;
-                }
-                if b >= cnt || new_e_valid[b] != k {
-                    hist[k as usize - base] = ZERO;
-                }
+            if new_h.len() < cnt {
+                new_h.resize(cnt, ZERO);
             }
 
-            // 3. force, LANES touching contacts at a time: gather their inputs into
+            // 2. force, LANES touching contacts at a time: gather their inputs into
             // structure-of-arrays lanes, evaluate the contact law across the lanes (straight-line
             // code the compiler vectorises), scatter. Unused lanes of the last block hold a
             // force-free dummy contact.
             spill.clear();
             let mut blk = Block::dummy(&table[0]);
             let mut t0 = 0usize;
+            let mut b = 0usize;
             while t0 < cnt {
                 let m = (cnt - t0).min(LANES);
                 if m < LANES {
@@ -266,7 +250,15 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                     let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
                     let v = sub(mj.vel, mi.vel);
                     let w = axpy(scale(mi.angvel, si.radius), mj.angvel, sj.radius);
-                    let h = at(hist, k - base);
+                    // the history: a merge with the last evaluation's touching set
+                    while b < old_e.len() && at(old_e, b) < k as u32 {
+                        b += 1;
+                    }
+                    let h = if b < old_e.len() && at(old_e, b) == k as u32 {
+                        at(old_h, b)
+                    } else {
+                        ZERO
+                    };
                     for a in 0..3 {
                         blk.d[a][l] = d[a];
                         blk.v[a][l] = v[a];
@@ -300,7 +292,7 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                     } else {
                         ZERO
                     };
-                    *at_mut(hist, k - base) = [blk.h[0][l], blk.h[1][l], blk.h[2][l]];
+                    *at_mut(new_h, t0 + l) = [blk.h[0][l], blk.h[1][l], blk.h[2][l]];
                     let li = at_mut(load, i - lo);
                     li.force = add(li.force, f);
                     li.torque = add(li.torque, axpy(mr, c, blk.ri[l]));
@@ -319,13 +311,13 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
                 }
                 t0 += m;
             }
-            count[nxt] = cnt;
-            *cur = nxt;
+            *new_count = cnt;
+            *cur = 1 - *cur;
         });
 
     let mut touching = 0usize;
     for cc in chunks.iter() {
-        touching += cc.count[cc.cur];
+        touching += cc.sets[cc.cur].count;
         for s in &cc.spill {
             let l: &mut Load = &mut ps.load[s.j as usize];
             l.force = add(l.force, s.force);
@@ -340,8 +332,9 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
 /// Used only in the force pass, with indices that are in range by construction of the list:
 /// partners and rows are storage indices of the particle set the list was built for (the list
 /// is rebuilt whenever the set is re-sorted and particles are never added after the build),
-/// entry indices lie in the chunk's own rows, shift codes below 125, and the touching buffers
-/// hold at least as many slots as the chunk has entries. Debug builds check every access.
+/// entry indices lie in the chunk's own rows, shift codes below 125, the touching entry and row
+/// buffers hold at least as many slots as the chunk has entries, and the history buffer as many
+/// as it has touching ones. Debug builds check every access.
 #[inline(always)]
 fn at<T: Copy>(s: &[T], i: usize) -> T {
     debug_assert!(i < s.len());
