@@ -491,10 +491,9 @@ fn settle_scene_is_bitwise_identical_for_any_thread_count() {
     assert_eq!(one, run(3));
 }
 
-/// The other kernel paths (Hertz–Mindlin, ratio damping, rolling resistance, local damping,
-/// several materials, a clump) are thread-count independent too.
-#[test]
-fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
+/// The scene of the test below: Hertz–Mindlin with restitution damping, rolling resistance,
+/// local damping, two materials, a periodic axis, walls and a clump.
+fn hertz_rolling_clump_world(init: &levee::bench::SettleInit) -> World {
     use levee::physics::clump::MemberSphere;
     use levee::physics::world::ClumpSpec;
     use nalgebra::Vector3;
@@ -513,46 +512,53 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
             ..base
         },
     );
+    let p = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -98.1],
+        skin: Some(5e-4),
+        local_damping: 0.1,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi: [init.length, 0.05, 0.3],
+            periodic: [false, true, false],
+        },
+    };
+    let mut b = WorldBuilder::new(p, table);
+    for (k, s) in init.spheres.iter().enumerate() {
+        let mut sp = SphereSpec::new(s.pos, 0.5 * s.diameter, RHO);
+        sp.material = MaterialId((k % 2) as u16);
+        let c = (k as f64 * 0.618_033_988_75).fract() - 0.5;
+        sp.vel = [2.0 * c, (3.0 * c).fract(), -1.0 + c];
+        b.add_sphere(sp);
+    }
+    b.add_clump(ClumpSpec {
+        spheres: (0..4)
+            .map(|k| MemberSphere {
+                pos: Vector3::new(0.05 + 0.004 * k as f64, 0.025, 0.27),
+                radius: 3e-3,
+            })
+            .collect(),
+        density: 5000.0,
+        material: MaterialId(1),
+        vel: [0.0, 0.0, -1.0],
+        angvel: [0.0, 3.0, 0.0],
+        planar: None,
+    });
+    let m = MaterialId(0);
+    b.add_wall(Wall::new([0.0; 3], [1.0, 0.0, 0.0], m));
+    b.add_wall(Wall::new([init.length, 0.0, 0.0], [-1.0, 0.0, 0.0], m));
+    b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], m));
+    b.build().unwrap()
+}
+
+/// The other kernel paths (Hertz–Mindlin, ratio damping, rolling resistance, local damping,
+/// several materials, a clump) are thread-count independent too.
+#[test]
+fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     let init = generate_init(3000, 5);
     let run = |threads| {
         with_threads(threads, || {
-            let p = DemParams {
-                dt: None,
-                gravity: [0.0, 0.0, -98.1],
-                skin: Some(5e-4),
-                local_damping: 0.1,
-                domain: Domain {
-                    lo: [0.0; 3],
-                    hi: [init.length, 0.05, 0.3],
-                    periodic: [false, true, false],
-                },
-            };
-            let mut b = WorldBuilder::new(p, table.clone());
-            for (k, s) in init.spheres.iter().enumerate() {
-                let mut sp = SphereSpec::new(s.pos, 0.5 * s.diameter, RHO);
-                sp.material = MaterialId((k % 2) as u16);
-                let c = (k as f64 * 0.618_033_988_75).fract() - 0.5;
-                sp.vel = [2.0 * c, (3.0 * c).fract(), -1.0 + c];
-                b.add_sphere(sp);
-            }
-            b.add_clump(ClumpSpec {
-                spheres: (0..4)
-                    .map(|k| MemberSphere {
-                        pos: Vector3::new(0.05 + 0.004 * k as f64, 0.025, 0.27),
-                        radius: 3e-3,
-                    })
-                    .collect(),
-                density: 5000.0,
-                material: MaterialId(1),
-                vel: [0.0, 0.0, -1.0],
-                angvel: [0.0, 3.0, 0.0],
-                planar: None,
-            });
-            let m = MaterialId(0);
-            b.add_wall(Wall::new([0.0; 3], [1.0, 0.0, 0.0], m));
-            b.add_wall(Wall::new([init.length, 0.0, 0.0], [-1.0, 0.0, 0.0], m));
-            b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], m));
-            let mut w = b.build().unwrap();
+            let mut w = hertz_rolling_clump_world(&init);
             w.run(600).unwrap();
             (
                 w.state_hash(),
@@ -565,6 +571,40 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     assert!(one.1 > 100, "the scene must collide: {one:?}");
     assert_eq!(one, run(2));
     assert_eq!(one, run(3));
+}
+
+/// The force pass compiled for each instruction set this CPU runs (portable SSE2, AVX2 with
+/// FMA) gives bitwise the same states, on the settle scene and on the scene of the
+/// other kernel paths. On a CPU without AVX2 only the portable kernel runs and there is nothing
+/// to compare; the test says so.
+#[test]
+fn every_kernel_gives_bitwise_identical_states() {
+    use levee::physics::dem::Kernel;
+    let settle = generate_init(4000, 3);
+    let other = generate_init(3000, 5);
+    let run = |k: Kernel| {
+        with_threads(2, || {
+            let mut a = settle_world(&settle, 981.0, 2e-5, 1e-3).unwrap();
+            let mut b = hertz_rolling_clump_world(&other);
+            assert_eq!(a.set_kernel(k), k);
+            assert_eq!(b.set_kernel(k), k);
+            a.run(400).unwrap();
+            b.run(600).unwrap();
+            (
+                a.state_hash(),
+                a.touching_pairs(),
+                b.state_hash(),
+                b.touching_pairs(),
+            )
+        })
+    };
+    let portable = run(Kernel::Portable);
+    assert!(portable.1 > 1000 && portable.3 > 100, "{portable:?}");
+    if Kernel::detect() >= Kernel::Avx2 {
+        assert_eq!(run(Kernel::Avx2), portable);
+    } else {
+        eprintln!("this CPU has no AVX2: only the portable kernel runs, nothing to compare");
+    }
 }
 
 /// `World::run` fuses each step's second half kick with the next step's first half: it must

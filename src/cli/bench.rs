@@ -9,6 +9,7 @@ use levee::bench::{
     SETTLE_PARTICLES, SettleInit, coupled_world, fluid_scene, generate_init, parse_init_csv,
     settle_world,
 };
+use levee::physics::dem::Kernel;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -103,6 +104,10 @@ pub struct DemArgs {
     /// Seed of a generated lattice.
     #[arg(long, default_value_t = 20_240_611)]
     seed: u64,
+    /// Instruction set of the force pass: portable or avx2 (avx2 where this CPU has it, by
+    /// default; the results are bitwise the same with either).
+    #[arg(long)]
+    kernel: Option<Kernel>,
     /// Print one JSON line instead of a table.
     #[arg(long)]
     json: bool,
@@ -140,6 +145,16 @@ fn dem(a: DemArgs) -> Result<()> {
     let (world, wall_s) = pool.install(|| -> Result<_> {
         let mut world = settle_world(&init, a.gravity, a.dt, a.skin)?;
         drop(init);
+        if let Some(k) = a.kernel {
+            let got = world.set_kernel(k);
+            if got != k {
+                bail!(
+                    "--kernel {}: this CPU lacks its instructions (the widest it runs is {})",
+                    k.name(),
+                    got.name()
+                );
+            }
+        }
         let t = Instant::now();
         world.run(a.steps)?;
         Ok((world, t.elapsed().as_secs_f64()))
@@ -157,6 +172,7 @@ fn dem(a: DemArgs) -> Result<()> {
         "threads": a.threads,
         "gravity_m_s2": a.gravity,
         "dt_s": world.dt(),
+        "kernel": world.kernel().name(),
         "wall_s": wall_s,
         "particle_steps_per_s": pps,
         "state_hash": format!("{:016x}", world.state_hash()),
@@ -175,11 +191,12 @@ fn dem(a: DemArgs) -> Result<()> {
         println!("{out}");
     } else {
         println!(
-            "DEM settle benchmark: {n} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s",
+            "DEM settle benchmark: {n} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s, {} kernel",
             a.steps,
             a.threads,
             a.gravity,
-            world.dt()
+            world.dt(),
+            world.kernel().name()
         );
         println!("  particle-steps/s      {pps:.4e}   ({wall_s:.3} s)");
         println!(

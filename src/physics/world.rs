@@ -30,7 +30,7 @@ use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
 use crate::physics::counters::{Counters, lap};
 use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
 use crate::physics::dem::neighbor_grid::{MAX_PARTICLES, NeighborList, chunk_rows};
-use crate::physics::dem::pairs::pair_forces;
+use crate::physics::dem::pairs::{Kernel, pair_forces};
 use crate::physics::dem::particles::{
     Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
 };
@@ -371,6 +371,7 @@ impl WorldBuilder {
             ext_force: Vec::new(),
             time: 0.0,
             steps: 0,
+            kernel: Kernel::detect(),
         };
         world.rebuild();
         world.evaluate_and_kick(0.0, false)?;
@@ -475,6 +476,11 @@ pub struct World {
     ext_force: Vec<V3>,
     time: f64,
     steps: u64,
+    /// The instruction set of the force pass: not part of the state (every kernel gives
+    /// bitwise the same results), so a checkpoint leaves it out and a resumed world takes the
+    /// widest its CPU has.
+    #[serde(skip, default = "Kernel::detect")]
+    kernel: Kernel,
 }
 
 macro_rules! dispatch {
@@ -496,6 +502,19 @@ impl World {
     /// Advances the world by one time step.
     pub fn step(&mut self) -> Result<(), PhysicsError> {
         self.step_inner(false)
+    }
+
+    /// The instruction set the force pass runs on.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Runs the force pass on `kernel`, or on the widest one this CPU has where it lacks
+    /// `kernel`'s instructions; returns the one that will run. Results are bitwise the same
+    /// with every kernel (see [`Kernel`]); this is for measuring them side by side.
+    pub fn set_kernel(&mut self, kernel: Kernel) -> Kernel {
+        self.kernel = kernel.min(Kernel::detect());
+        self.kernel
     }
 
     /// Runs `n` steps. Bitwise the same as `n` calls of [`World::step`], but each step's second
@@ -656,7 +675,14 @@ impl World {
         let dt = self.dt;
         self.touching = dispatch!(
             law,
-            pair_forces(&mut self.list, &mut self.particles, &self.pair, nmat, dt)
+            pair_forces(
+                &mut self.list,
+                &mut self.particles,
+                &self.pair,
+                nmat,
+                dt,
+                self.kernel
+            )
         );
         self.wall_reaction = dispatch!(
             law,

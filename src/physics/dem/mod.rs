@@ -6,3 +6,5 @@ pub mod neighbor_grid;
 pub(crate) mod pairs;
 pub mod particles;
 pub mod walls;
+
+pub use pairs::Kernel;

@@ -16,6 +16,10 @@
 //! Spills are then applied in chunk order. Every particle's force is therefore summed in an
 //! order fixed by the list alone, whatever the number of threads: bitwise identical results
 //! without atomics or locks.
+//!
+//! The chunk pass is compiled twice, for baseline x86-64 and for AVX2 with FMA, and runs on
+//! AVX2 where the CPU has it ([`Kernel`]): the portable binary gets the host build's register
+//! width in the pass where it counts, with bitwise the same results.
 
 use rayon::prelude::*;
 
@@ -23,8 +27,8 @@ use crate::physics::dem::contact::{PairParams, contact_force};
 use crate::physics::dem::neighbor_grid::{
     ChunkContacts, INDEX_BITS, INDEX_MASK, NeighborList, Spill, Touching, chunk_rows,
 };
-use crate::physics::dem::particles::{Load, ParticleSet};
-use crate::physics::math::{ZERO, add, axpy, cross, norm2, scale, sub};
+use crate::physics::dem::particles::{Load, MaterialId, Motion, ParticleSet, Shape};
+use crate::physics::math::{V3, ZERO, add, axpy, cross, norm2, scale, sub};
 
 /// Contacts evaluated side by side in the force phase (one AVX-512 register of f64).
 const LANES: usize = 8;
@@ -157,14 +161,70 @@ impl Block {
     }
 }
 
+/// The instruction set the force pass runs on, chosen at run time.
+///
+/// The portable build targets baseline x86-64 (SSE2), whose two-wide registers take the
+/// contact law's [`LANES`] contacts four registers at a time. The same pass is also compiled for
+/// AVX2 with FMA (four-wide), which is used where the CPU has it. Both give bitwise the same
+/// results: Rust never fuses a multiply and an add unless asked to, square roots and divisions
+/// are correctly rounded at any width, and the order of every sum is the same, so only the
+/// register width differs. (An AVX-512 variant was measured no faster than AVX2 on an
+/// AVX-512 host, see BENCHMARKS.md, and is not kept.)
+///
+/// The variants are ordered by width.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Kernel {
+    /// The build's own target (SSE2 on x86-64; whatever the target has elsewhere).
+    Portable,
+    /// AVX2 and FMA (x86-64-v3).
+    Avx2,
+}
+
+impl Kernel {
+    /// The widest kernel this CPU runs.
+    pub fn detect() -> Kernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    }
+
+    /// The kernel's name, as `levee bench dem` prints it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Portable => "portable",
+            Kernel::Avx2 => "avx2",
+        }
+    }
+}
+
+impl std::str::FromStr for Kernel {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "portable" => Ok(Kernel::Portable),
+            "avx2" => Ok(Kernel::Avx2),
+            _ => Err(format!("unknown kernel {s:?}: expected portable or avx2")),
+        }
+    }
+}
+
 /// Computes every particle–particle contact force into `ps.load` (overwriting it) and returns
-/// the number of touching pairs.
+/// the number of touching pairs. `kernel` must be one this CPU runs (at most
+/// [`Kernel::detect`]'s); a wider one is run as the widest this CPU has.
 pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
     list: &mut NeighborList,
     ps: &mut ParticleSet,
     table: &[PairParams],
     nmat: usize,
     dt: f64,
+    kernel: Kernel,
 ) -> usize {
     let n = ps.len();
     let NeighborList {
@@ -174,12 +234,16 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         chunks,
         ..
     } = list;
-    let (row_start, partner, shifts) = (&row_start[..], &partner[..], &shifts[..]);
-
+    let lists = Lists {
+        row_start: &row_start[..],
+        partner: &partner[..],
+        shifts: &shifts[..],
+    };
     let shape = &ps.shape[..];
     let motion = &ps.motion[..];
     let material = &ps.material[..];
     let chunk = chunk_rows(n);
+    let kernel = kernel.min(Kernel::detect());
     ps.load
         .par_chunks_mut(chunk)
         .zip(chunks.par_iter_mut())
@@ -187,132 +251,15 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         .for_each(|(c, (load, cc))| {
             let lo = c * chunk;
             let hi = (lo + chunk).min(n);
-            let base = row_start[lo] as usize;
-            let ne = row_start[hi] as usize - base;
-            let ChunkContacts { sets, cur, spill } = cc;
-            let [s0, s1] = sets;
-            let (old, new) = if *cur == 0 { (&*s0, s1) } else { (&*s1, s0) };
-            let (old_e, _, old_h) = old.valid();
-            let Touching {
-                entry: new_e,
-                row: new_r,
-                hist: new_h,
-                count: new_count,
-            } = new;
-            if new_e.len() < ne {
-                new_e.resize(ne, 0);
-                new_r.resize(ne, 0);
+            let args = (lists, shape, motion, material, table, nmat, dt);
+            match kernel {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `kernel` is at most what `Kernel::detect` found this CPU to run.
+                Kernel::Avx2 => unsafe {
+                    chunk_forces_avx2::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, args)
+                },
+                _ => chunk_forces::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, args),
             }
-
-            // This chunk's rows start from zero: only this task adds to them before the spills.
-            load.fill(Load::default());
-
-            // 1. select
-            let mut cnt = 0usize;
-            for i in lo..hi {
-                let si = at(shape, i);
-                for k in row_start[i] as usize..row_start[i + 1] as usize {
-                    let p = at(partner, k);
-                    let sj = at(shape, (p & INDEX_MASK) as usize);
-                    let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
-                    let r = si.radius + sj.radius;
-                    // cnt ≤ entries of this chunk so far < ne ≤ new_e.len()
-                    *at_mut(new_e, cnt) = k as u32;
-                    *at_mut(new_r, cnt) = i as u32;
-                    cnt += (norm2(d) < r * r) as usize;
-                }
-            }
-
-            if new_h.len() < cnt {
-                new_h.resize(cnt, ZERO);
-            }
-
-            // 2. force, LANES touching contacts at a time: gather their inputs into
-            // structure-of-arrays lanes, evaluate the contact law across the lanes (straight-line
-            // code the compiler vectorises), scatter. Unused lanes of the last block hold a
-            // force-free dummy contact.
-            spill.clear();
-            let mut blk = Block::dummy(&table[0]);
-            let mut t0 = 0usize;
-            let mut b = 0usize;
-            while t0 < cnt {
-                let m = (cnt - t0).min(LANES);
-                if m < LANES {
-                    blk = Block::dummy(&table[0]);
-                }
-                for l in 0..m {
-                    let k = at(new_e, t0 + l) as usize;
-                    let i = at(new_r, t0 + l) as usize;
-                    let p = at(partner, k);
-                    let j = (p & INDEX_MASK) as usize;
-                    let (si, sj) = (at(shape, i), at(shape, j));
-                    let (mi, mj) = (at(motion, i), at(motion, j));
-                    let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
-                    let v = sub(mj.vel, mi.vel);
-                    let w = axpy(scale(mi.angvel, si.radius), mj.angvel, sj.radius);
-                    // the history: a merge with the last evaluation's touching set
-                    while b < old_e.len() && at(old_e, b) < k as u32 {
-                        b += 1;
-                    }
-                    let h = if b < old_e.len() && at(old_e, b) == k as u32 {
-                        at(old_h, b)
-                    } else {
-                        ZERO
-                    };
-                    for a in 0..3 {
-                        blk.d[a][l] = d[a];
-                        blk.v[a][l] = v[a];
-                        blk.w[a][l] = w[a];
-                        blk.h[a][l] = h[a];
-                        if ROLL {
-                            blk.wr[a][l] = mi.angvel[a] - mj.angvel[a];
-                        }
-                    }
-                    blk.ri[l] = si.radius;
-                    blk.rj[l] = sj.radius;
-                    if RATIO {
-                        blk.inv_m[l] = mi.inv_mass + mj.inv_mass;
-                    }
-                    if nmat > 1 {
-                        blk.set_params(
-                            l,
-                            &table[material[i].0 as usize * nmat + material[j].0 as usize],
-                        );
-                    }
-                }
-                blk.evaluate::<HERTZ, RATIO, ROLL>(dt);
-                for l in 0..m {
-                    let k = at(new_e, t0 + l) as usize;
-                    let i = at(new_r, t0 + l) as usize;
-                    let j = (at(partner, k) & INDEX_MASK) as usize;
-                    let f = [blk.f[0][l], blk.f[1][l], blk.f[2][l]];
-                    let c = [blk.c[0][l], blk.c[1][l], blk.c[2][l]];
-                    let mr = if ROLL {
-                        [blk.mr[0][l], blk.mr[1][l], blk.mr[2][l]]
-                    } else {
-                        ZERO
-                    };
-                    *at_mut(new_h, t0 + l) = [blk.h[0][l], blk.h[1][l], blk.h[2][l]];
-                    let li = at_mut(load, i - lo);
-                    li.force = add(li.force, f);
-                    li.torque = add(li.torque, axpy(mr, c, blk.ri[l]));
-                    let tj = sub(scale(c, blk.rj[l]), mr);
-                    if (lo..hi).contains(&j) {
-                        let lj = at_mut(load, j - lo);
-                        lj.force = sub(lj.force, f);
-                        lj.torque = add(lj.torque, tj);
-                    } else {
-                        spill.push(Spill {
-                            j: j as u32,
-                            force: scale(f, -1.0),
-                            torque: tj,
-                        });
-                    }
-                }
-                t0 += m;
-            }
-            *new_count = cnt;
-            *cur = 1 - *cur;
         });
 
     let mut touching = 0usize;
@@ -325,6 +272,186 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         }
     }
     touching
+}
+
+/// The list's arrays that the force pass reads.
+#[derive(Clone, Copy)]
+struct Lists<'a> {
+    row_start: &'a [u32],
+    partner: &'a [u32],
+    shifts: &'a [V3],
+}
+
+/// What every chunk's pass reads: the list, the particles' shapes, motions and materials, the
+/// pair table, the number of materials and the step.
+type Shared<'a> = (
+    Lists<'a>,
+    &'a [Shape],
+    &'a [Motion],
+    &'a [MaterialId],
+    &'a [PairParams],
+    usize,
+    f64,
+);
+
+/// [`chunk_forces`] compiled for AVX2 with FMA.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn chunk_forces_avx2<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+    lo: usize,
+    hi: usize,
+    load: &mut [Load],
+    cc: &mut ChunkContacts,
+    args: Shared<'_>,
+) {
+    chunk_forces::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, args)
+}
+
+/// The force pass over the rows `lo..hi` of one chunk, whose loads are `load` and whose
+/// contact state is `cc` (see the module documentation).
+#[inline(always)]
+fn chunk_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+    lo: usize,
+    hi: usize,
+    load: &mut [Load],
+    cc: &mut ChunkContacts,
+    (lists, shape, motion, material, table, nmat, dt): Shared<'_>,
+) {
+    let Lists {
+        row_start,
+        partner,
+        shifts,
+    } = lists;
+
+    let base = row_start[lo] as usize;
+    let ne = row_start[hi] as usize - base;
+    let ChunkContacts { sets, cur, spill } = cc;
+    let [s0, s1] = sets;
+    let (old, new) = if *cur == 0 { (&*s0, s1) } else { (&*s1, s0) };
+    let (old_e, _, old_h) = old.valid();
+    let Touching {
+        entry: new_e,
+        row: new_r,
+        hist: new_h,
+        count: new_count,
+    } = new;
+    if new_e.len() < ne {
+        new_e.resize(ne, 0);
+        new_r.resize(ne, 0);
+    }
+
+    // This chunk's rows start from zero: only this task adds to them before the spills.
+    load.fill(Load::default());
+
+    // 1. select
+    let mut cnt = 0usize;
+    for i in lo..hi {
+        let si = at(shape, i);
+        for k in row_start[i] as usize..row_start[i + 1] as usize {
+            let p = at(partner, k);
+            let sj = at(shape, (p & INDEX_MASK) as usize);
+            let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
+            let r = si.radius + sj.radius;
+            // cnt ≤ entries of this chunk so far < ne ≤ new_e.len()
+            *at_mut(new_e, cnt) = k as u32;
+            *at_mut(new_r, cnt) = i as u32;
+            cnt += (norm2(d) < r * r) as usize;
+        }
+    }
+
+    if new_h.len() < cnt {
+        new_h.resize(cnt, ZERO);
+    }
+
+    // 2. force, LANES touching contacts at a time: gather their inputs into
+    // structure-of-arrays lanes, evaluate the contact law across the lanes (straight-line
+    // code the compiler vectorises), scatter. Unused lanes of the last block hold a
+    // force-free dummy contact.
+    spill.clear();
+    let mut blk = Block::dummy(&table[0]);
+    let mut t0 = 0usize;
+    let mut b = 0usize;
+    while t0 < cnt {
+        let m = (cnt - t0).min(LANES);
+        if m < LANES {
+            blk = Block::dummy(&table[0]);
+        }
+        for l in 0..m {
+            let k = at(new_e, t0 + l) as usize;
+            let i = at(new_r, t0 + l) as usize;
+            let p = at(partner, k);
+            let j = (p & INDEX_MASK) as usize;
+            let (si, sj) = (at(shape, i), at(shape, j));
+            let (mi, mj) = (at(motion, i), at(motion, j));
+            let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
+            let v = sub(mj.vel, mi.vel);
+            let w = axpy(scale(mi.angvel, si.radius), mj.angvel, sj.radius);
+            // the history: a merge with the last evaluation's touching set
+            while b < old_e.len() && at(old_e, b) < k as u32 {
+                b += 1;
+            }
+            let h = if b < old_e.len() && at(old_e, b) == k as u32 {
+                at(old_h, b)
+            } else {
+                ZERO
+            };
+            for a in 0..3 {
+                blk.d[a][l] = d[a];
+                blk.v[a][l] = v[a];
+                blk.w[a][l] = w[a];
+                blk.h[a][l] = h[a];
+                if ROLL {
+                    blk.wr[a][l] = mi.angvel[a] - mj.angvel[a];
+                }
+            }
+            blk.ri[l] = si.radius;
+            blk.rj[l] = sj.radius;
+            if RATIO {
+                blk.inv_m[l] = mi.inv_mass + mj.inv_mass;
+            }
+            if nmat > 1 {
+                blk.set_params(
+                    l,
+                    &table[material[i].0 as usize * nmat + material[j].0 as usize],
+                );
+            }
+        }
+        blk.evaluate::<HERTZ, RATIO, ROLL>(dt);
+        for l in 0..m {
+            let k = at(new_e, t0 + l) as usize;
+            let i = at(new_r, t0 + l) as usize;
+            let j = (at(partner, k) & INDEX_MASK) as usize;
+            let f = [blk.f[0][l], blk.f[1][l], blk.f[2][l]];
+            let c = [blk.c[0][l], blk.c[1][l], blk.c[2][l]];
+            let mr = if ROLL {
+                [blk.mr[0][l], blk.mr[1][l], blk.mr[2][l]]
+            } else {
+                ZERO
+            };
+            *at_mut(new_h, t0 + l) = [blk.h[0][l], blk.h[1][l], blk.h[2][l]];
+            let li = at_mut(load, i - lo);
+            li.force = add(li.force, f);
+            li.torque = add(li.torque, axpy(mr, c, blk.ri[l]));
+            let tj = sub(scale(c, blk.rj[l]), mr);
+            if (lo..hi).contains(&j) {
+                let lj = at_mut(load, j - lo);
+                lj.force = sub(lj.force, f);
+                lj.torque = add(lj.torque, tj);
+            } else {
+                spill.push(Spill {
+                    j: j as u32,
+                    force: scale(f, -1.0),
+                    torque: tj,
+                });
+            }
+        }
+        t0 += m;
+    }
+    *new_count = cnt;
+    *cur = 1 - *cur;
 }
 
 /// Reads `s[i]` without a bounds check in release builds.
