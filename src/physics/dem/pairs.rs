@@ -168,8 +168,8 @@ impl Block {
 /// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it. Both give
 /// bitwise the same results: Rust never fuses a multiply and an add unless asked to, square
 /// roots and divisions are correctly rounded at any width, and the order of every sum is the
-/// same, so only the register width differs. (An AVX-512 variant was measured no faster than AVX2 on an
-/// AVX-512 host, see BENCHMARKS.md, and is not kept.)
+/// same, so only the register width differs. (An AVX-512 variant was measured no faster than
+/// AVX2 on an AVX-512 host, see BENCHMARKS.md, and is not kept.)
 ///
 /// The variants are ordered by width.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -234,14 +234,17 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         chunks,
         ..
     } = list;
-    let lists = Lists {
-        row_start: &row_start[..],
-        partner: &partner[..],
-        shifts: &shifts[..],
+    let shared = Shared {
+        row_start,
+        partner,
+        shifts,
+        shape: &ps.shape,
+        motion: &ps.motion,
+        material: &ps.material,
+        table,
+        nmat,
+        dt,
     };
-    let shape = &ps.shape[..];
-    let motion = &ps.motion[..];
-    let material = &ps.material[..];
     let chunk = chunk_rows(n);
     let kernel = kernel.min(Kernel::detect());
     ps.load
@@ -251,7 +254,7 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
         .for_each(|(c, (load, cc))| {
             let lo = c * chunk;
             let hi = (lo + chunk).min(n);
-            let args = (lists, shape, motion, material, table, nmat, dt);
+            let args = &shared;
             match kernel {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: `kernel` is at most what `Kernel::detect` found this CPU to run.
@@ -274,25 +277,19 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     touching
 }
 
-/// The list's arrays that the force pass reads.
-#[derive(Clone, Copy)]
-struct Lists<'a> {
+/// What every chunk's pass reads: the list, the particles' shapes, motions and materials, the
+/// pair table, the number of materials and the step.
+struct Shared<'a> {
     row_start: &'a [u32],
     partner: &'a [u32],
     shifts: &'a [V3],
+    shape: &'a [Shape],
+    motion: &'a [Motion],
+    material: &'a [MaterialId],
+    table: &'a [PairParams],
+    nmat: usize,
+    dt: f64,
 }
-
-/// What every chunk's pass reads: the list, the particles' shapes, motions and materials, the
-/// pair table, the number of materials and the step.
-type Shared<'a> = (
-    Lists<'a>,
-    &'a [Shape],
-    &'a [Motion],
-    &'a [MaterialId],
-    &'a [PairParams],
-    usize,
-    f64,
-);
 
 /// [`chunk_forces`] compiled for AVX2 with FMA.
 ///
@@ -305,7 +302,7 @@ unsafe fn chunk_forces_avx2<const HERTZ: bool, const RATIO: bool, const ROLL: bo
     hi: usize,
     load: &mut [Load],
     cc: &mut ChunkContacts,
-    args: Shared<'_>,
+    args: &Shared<'_>,
 ) {
     chunk_forces::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, args)
 }
@@ -318,14 +315,18 @@ fn chunk_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
     hi: usize,
     load: &mut [Load],
     cc: &mut ChunkContacts,
-    (lists, shape, motion, material, table, nmat, dt): Shared<'_>,
-) {
-    let Lists {
+    &Shared {
         row_start,
         partner,
         shifts,
-    } = lists;
-
+        shape,
+        motion,
+        material,
+        table,
+        nmat,
+        dt,
+    }: &Shared<'_>,
+) {
     let base = row_start[lo] as usize;
     let ne = row_start[hi] as usize - base;
     let ChunkContacts { sets, cur, spill } = cc;
