@@ -552,7 +552,9 @@ fn hertz_rolling_clump_world(init: &levee::bench::SettleInit) -> World {
 }
 
 /// The other kernel paths (Hertz–Mindlin, ratio damping, rolling resistance, local damping,
-/// several materials, a clump) are thread-count independent too.
+/// several materials, a clump) are thread-count independent too, and so are the walls'
+/// reactions. On one thread the force pass, the wall pass and the kick run chunk by chunk in
+/// one sweep; on more, as separate parallel passes: this compares the two.
 #[test]
 fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     let init = generate_init(3000, 5);
@@ -560,15 +562,23 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
         with_threads(threads, || {
             let mut w = hertz_rolling_clump_world(&init);
             w.run(600).unwrap();
+            let reactions: Vec<[u64; 3]> = w
+                .wall_reactions()
+                .iter()
+                .map(|f| f.map(f64::to_bits))
+                .collect();
             (
                 w.state_hash(),
                 w.touching_pairs(),
                 w.counters.neighbor_rebuilds,
+                w.wall_contacts(),
+                reactions,
             )
         })
     };
     let one = run(1);
     assert!(one.1 > 100, "the scene must collide: {one:?}");
+    assert!(one.3 > 10, "the walls must be touched: {one:?}");
     assert_eq!(one, run(2));
     assert_eq!(one, run(3));
 }

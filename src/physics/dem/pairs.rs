@@ -277,6 +277,82 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     touching
 }
 
+/// The force pass of [`pair_forces`] on the calling thread alone, chunk by chunk in order,
+/// calling `finish(lo..hi, ps, pos_at_build)` on each chunk's rows as soon as their loads from
+/// the pairs are complete; returns the number of touching pairs.
+///
+/// A chunk's rows are complete once its own pass has run and the spills of the chunks before it
+/// have been added: the half list holds each pair in the row of its lower storage index, so only
+/// earlier chunks spill into a chunk, and no later chunk's pass reads its rows. `finish` may
+/// therefore move them (the kick and the next drift) while they are still in cache, instead of in
+/// a second pass over every particle. Every load is summed in the same order as
+/// [`pair_forces`] sums it (the row's own contributions in list order, then the spills in chunk
+/// order), so the results are bitwise the same.
+pub(crate) fn pair_forces_sweep<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
+    list: &mut NeighborList,
+    ps: &mut ParticleSet,
+    table: &[PairParams],
+    nmat: usize,
+    dt: f64,
+    kernel: Kernel,
+    mut finish: impl FnMut(std::ops::Range<usize>, &mut ParticleSet, &[V3]),
+) -> usize {
+    let n = ps.len();
+    let chunk = chunk_rows(n);
+    let kernel = kernel.min(Kernel::detect());
+    let NeighborList {
+        row_start,
+        partner,
+        shifts,
+        pos_at_build,
+        chunks,
+        spill_by_chunk,
+        ..
+    } = list;
+    spill_by_chunk.resize_with(chunks.len(), Vec::new);
+    spill_by_chunk.truncate(chunks.len());
+    let mut touching = 0usize;
+    for (c, cc) in chunks.iter_mut().enumerate() {
+        let lo = c * chunk;
+        let hi = (lo + chunk).min(n);
+        let args = Shared {
+            row_start,
+            partner,
+            shifts,
+            shape: &ps.shape,
+            motion: &ps.motion,
+            material: &ps.material,
+            table,
+            nmat,
+            dt,
+        };
+        let load = &mut ps.load[lo..hi];
+        match kernel {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel` is at most what `Kernel::detect` found this CPU to run.
+            Kernel::Avx2 => unsafe {
+                chunk_forces_avx2::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, &args)
+            },
+            _ => chunk_forces::<HERTZ, RATIO, ROLL>(lo, hi, load, cc, &args),
+        }
+        touching += cc.sets[cc.cur].count;
+        // This chunk's spills go to later chunks, each in the order they were made; the spills
+        // into this chunk (from earlier ones, in chunk order) are then complete.
+        for s in &cc.spill {
+            spill_by_chunk[s.j as usize / chunk].push(*s);
+        }
+        let into = &mut spill_by_chunk[c];
+        for s in into.iter() {
+            let l: &mut Load = &mut ps.load[s.j as usize];
+            l.force = add(l.force, s.force);
+            l.torque = add(l.torque, s.torque);
+        }
+        into.clear();
+        finish(lo..hi, ps, pos_at_build);
+    }
+    touching
+}
+
 /// What every chunk's pass reads: the list, the particles' shapes, motions and materials, the
 /// pair table, the number of materials and the step.
 struct Shared<'a> {
