@@ -553,8 +553,7 @@ fn hertz_rolling_clump_world(init: &levee::bench::SettleInit) -> World {
 
 /// The other kernel paths (Hertz–Mindlin, ratio damping, rolling resistance, local damping,
 /// several materials, a clump) are thread-count independent too, and so are the walls'
-/// reactions. On one thread the force pass, the wall pass and the kick run chunk by chunk in
-/// one sweep; on more, as separate parallel passes: this compares the two.
+/// contacts and reactions.
 #[test]
 fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     let init = generate_init(3000, 5);

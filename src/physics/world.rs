@@ -12,10 +12,7 @@
 //!    reduced to their clumps, which get their half kick.
 //!
 //! [`World::run`] does the same steps but fuses each step's second half kick with the next
-//! step's first half kick and drift into one pass (bitwise the same result). On one thread,
-//! steps 3 and 4 of the free particles run chunk by chunk in one sweep, each chunk kicked as
-//! soon as its loads are complete, while its records are still in cache (bitwise the same as
-//! the separate parallel passes that more threads run).
+//! step's first half kick and drift into one pass (bitwise the same result).
 //!
 //! Every parallel loop runs over the fixed chunks of
 //! [`crate::physics::dem::neighbor_grid::chunk_rows`] particles and every float reduction adds
@@ -24,8 +21,7 @@
 //! Non-finite state is caught at two points per step: the displacement check after the drift
 //! and the force pass before the kick.
 
-use std::ops::Range;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -34,11 +30,11 @@ use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
 use crate::physics::counters::{Counters, lap};
 use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
 use crate::physics::dem::neighbor_grid::{MAX_PARTICLES, NeighborList, chunk_rows};
-use crate::physics::dem::pairs::{Kernel, pair_forces, pair_forces_sweep};
+use crate::physics::dem::pairs::{Kernel, pair_forces};
 use crate::physics::dem::particles::{
     Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
 };
-use crate::physics::dem::walls::{Wall, WallList, wall_pass, wall_pass_entries};
+use crate::physics::dem::walls::{Wall, WallList, wall_pass};
 use crate::physics::error::PhysicsError;
 use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na};
 use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
@@ -677,114 +673,41 @@ impl World {
         let nmat = self.contacts.materials();
         let law = self.law;
         let dt = self.dt;
-        let g = self.params.gravity;
-        let alpha = self.params.local_damping;
-        let drift_dt = if fuse_next { self.dt } else { 0.0 };
-        let (ok, max_d2);
-        if rayon::current_num_threads() == 1 {
-            // One thread: each chunk is kicked (and drifted) as soon as its loads are
-            // complete, while its particles are still in cache. Bitwise the same as below.
-            let mut reaction = vec![ZERO; self.walls.len()];
-            let (mut wall_touching, mut entry) = (0usize, 0usize);
-            let (mut finite, mut m) = (true, 0.0f64);
-            let mut kick_time = Duration::ZERO;
-            let (walls, wall_list, table) = (&self.walls, &mut self.wall_list, &self.pair);
-            let ext = &self.ext_force;
-            let finish = |rows: Range<usize>, ps: &mut ParticleSet, built: &[V3]| {
-                let first = entry;
-                while entry < wall_list.entries.len()
-                    && (wall_list.entries[entry].0 as usize) < rows.end
-                {
-                    entry += 1;
-                }
-                wall_touching += dispatch!(
-                    law,
-                    wall_pass_entries(
-                        &mut *wall_list,
-                        walls,
-                        table,
-                        nmat,
-                        &mut *ps,
-                        dt,
-                        first..entry,
-                        &mut reaction
-                    )
-                );
-                let t = Instant::now();
-                let (f, d2) = kick_rows(
-                    &mut ps.motion[rows.clone()],
-                    &mut ps.load[rows.clone()],
-                    &ps.clump[rows.clone()],
-                    &mut ps.shape[rows.clone()],
-                    &built[rows.clone()],
-                    &ps.id[rows],
-                    ext,
-                    g,
-                    alpha,
-                    h,
-                    drift_dt,
-                );
-                finite &= f;
-                m = m.max(d2);
-                kick_time += t.elapsed();
-            };
-            self.touching = dispatch!(
-                law,
-                pair_forces_sweep(
-                    &mut self.list,
-                    &mut self.particles,
-                    table,
-                    nmat,
-                    dt,
-                    self.kernel,
-                    finish
-                )
-            );
-            self.wall_list.touching = wall_touching;
-            self.wall_reaction = reaction;
-            (ok, max_d2) = (finite, m);
-            let elapsed = t.elapsed();
-            self.counters.contact_time += elapsed.saturating_sub(kick_time);
-            self.counters.integrate_time += kick_time;
-        } else {
-            self.touching = dispatch!(
-                law,
-                pair_forces(
-                    &mut self.list,
-                    &mut self.particles,
-                    &self.pair,
-                    nmat,
-                    dt,
-                    self.kernel
-                )
-            );
-            self.wall_reaction = dispatch!(
-                law,
-                wall_pass(
-                    &mut self.wall_list,
-                    &self.walls,
-                    &self.pair,
-                    nmat,
-                    &mut self.particles,
-                    dt
-                )
-            );
-            let t = lap(&mut self.counters.contact_time, t);
-            (ok, max_d2) = kick(
+        self.touching = dispatch!(
+            law,
+            pair_forces(
+                &mut self.list,
                 &mut self.particles,
-                &self.ext_force,
-                &self.list.pos_at_build,
-                g,
-                alpha,
-                h,
-                drift_dt,
-            );
-            lap(&mut self.counters.integrate_time, t);
-        }
+                &self.pair,
+                nmat,
+                dt,
+                self.kernel
+            )
+        );
+        self.wall_reaction = dispatch!(
+            law,
+            wall_pass(
+                &mut self.wall_list,
+                &self.walls,
+                &self.pair,
+                nmat,
+                &mut self.particles,
+                dt
+            )
+        );
+        let t = lap(&mut self.counters.contact_time, t);
+        let (ok, max_d2) = kick(
+            &mut self.particles,
+            &self.ext_force,
+            &self.list.pos_at_build,
+            self.params.gravity,
+            self.params.local_damping,
+            h,
+            if fuse_next { self.dt } else { 0.0 },
+        );
         if fuse_next {
             self.pre_drifted = Some(max_d2);
         }
-        let t = Instant::now();
         self.reduce_clumps(h);
         lap(&mut self.counters.integrate_time, t);
         if ok {
@@ -1067,55 +990,39 @@ fn kick(
         .zip(pos_at_build.par_chunks(chunk))
         .zip(ps.id.par_chunks(chunk))
         .map(|(((((motion, load), clump), shape), built), ids)| {
-            kick_rows(
-                motion, load, clump, shape, built, ids, ext, g, alpha, h, drift_dt,
-            )
+            let mut finite = true;
+            let mut m = 0.0f64;
+            for k in 0..motion.len() {
+                let mo = &mut motion[k];
+                if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
+                    continue;
+                }
+                let l = &mut load[k];
+                if !ext.is_empty() {
+                    l.force = add(l.force, ext[ids[k].0 as usize]);
+                }
+                if alpha > 0.0 {
+                    let m = 1.0 / mo.inv_mass;
+                    let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);
+                    l.force = axpy(f, g, -m);
+                    l.torque = local_damping(l.torque, mo.angvel, alpha);
+                }
+                mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
+                mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+                finite &= (mo.vel[0]
+                    + mo.vel[1]
+                    + mo.vel[2]
+                    + mo.angvel[0]
+                    + mo.angvel[1]
+                    + mo.angvel[2])
+                    .is_finite();
+                if drift_dt > 0.0 {
+                    kick_drift(mo, l, &mut shape[k], built[k], g, h, drift_dt, &mut m);
+                }
+            }
+            (finite, m)
         })
         .reduce(|| (true, 0.0), |a, b| (a.0 && b.0, a.1.max(b.1)))
-}
-
-/// [`kick`] over one run of rows (the slices are those rows' records).
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn kick_rows(
-    motion: &mut [Motion],
-    load: &mut [Load],
-    clump: &[u32],
-    shape: &mut [Shape],
-    built: &[V3],
-    ids: &[ParticleId],
-    ext: &[V3],
-    g: V3,
-    alpha: f64,
-    h: f64,
-    drift_dt: f64,
-) -> (bool, f64) {
-    let mut finite = true;
-    let mut m = 0.0f64;
-    for k in 0..motion.len() {
-        let mo = &mut motion[k];
-        if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
-            continue;
-        }
-        let l = &mut load[k];
-        if !ext.is_empty() {
-            l.force = add(l.force, ext[ids[k].0 as usize]);
-        }
-        if alpha > 0.0 {
-            let m = 1.0 / mo.inv_mass;
-            let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);
-            l.force = axpy(f, g, -m);
-            l.torque = local_damping(l.torque, mo.angvel, alpha);
-        }
-        mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
-        mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
-        finite &= (mo.vel[0] + mo.vel[1] + mo.vel[2] + mo.angvel[0] + mo.angvel[1] + mo.angvel[2])
-            .is_finite();
-        if drift_dt > 0.0 {
-            kick_drift(mo, l, &mut shape[k], built[k], g, h, drift_dt, &mut m);
-        }
-    }
-    (finite, m)
 }
 
 /// The first half of a velocity-Verlet step for one free particle: half kick with its stored

@@ -270,10 +270,6 @@ pub(crate) struct NeighborList {
     pub pos_at_build: Vec<V3>,
     /// Per-chunk contact state: the touching entries and their history.
     pub chunks: Vec<ChunkContacts>,
-    /// Each chunk's incoming spills, gathered during a sweep of the force pass on one thread
-    /// (`pair_forces_sweep`); empty between steps, so checkpoints leave it out.
-    #[serde(skip)]
-    pub spill_by_chunk: Vec<Vec<Spill>>,
     /// Working storage of the rebuild, kept between rebuilds so that a rebuild allocates
     /// nothing once the sizes have settled (freed and re-allocated temporaries of this size
     /// would stay in the allocator's heap as high water). Not part of the state: every rebuild

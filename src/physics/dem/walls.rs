@@ -115,37 +115,8 @@ pub(crate) fn wall_pass<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
     dt: f64,
 ) -> Vec<V3> {
     let mut reaction = vec![ZERO; walls.len()];
-    let all = 0..list.entries.len();
-    list.touching = wall_pass_entries::<HERTZ, RATIO, ROLL>(
-        list,
-        walls,
-        table,
-        nmat,
-        ps,
-        dt,
-        all,
-        &mut reaction,
-    );
-    reaction
-}
-
-/// [`wall_pass`] over the wall list's entries `range` alone, adding to `reaction`; returns the
-/// number of those entries that touch. Passes over consecutive ranges, in order, give bitwise
-/// the same loads and reactions as one pass over all of them.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn wall_pass_entries<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
-    list: &mut WallList,
-    walls: &[Wall],
-    table: &[PairParams],
-    nmat: usize,
-    ps: &mut ParticleSet,
-    dt: f64,
-    range: std::ops::Range<usize>,
-    reaction: &mut [V3],
-) -> usize {
     let mut touching = 0;
-    let entries = &list.entries[range.clone()];
-    for (&(i, w), hist) in entries.iter().zip(&mut list.hist[range]) {
+    for (&(i, w), hist) in list.entries.iter().zip(list.hist.iter_mut()) {
         let (i, w) = (i as usize, w as usize);
         let wall = &walls[w];
         let s = ps.shape[i];
@@ -180,5 +151,6 @@ pub(crate) fn wall_pass_entries<const HERTZ: bool, const RATIO: bool, const ROLL
         l.torque = add(l.torque, axpy(out.roll_torque, out.n_cross_ft, s.radius));
         reaction[w] = sub(reaction[w], out.force);
     }
-    touching
+    list.touching = touching;
+    reaction
 }
