@@ -582,8 +582,8 @@ fn hertz_rolling_clump_scene_is_bitwise_identical_for_any_thread_count() {
     assert_eq!(one, run(3));
 }
 
-/// The force pass compiled for each instruction set this CPU runs (portable SSE2, AVX2 with
-/// FMA) gives bitwise the same states, on the settle scene and on the scene of the
+/// The force pass and the kick compiled for each instruction set this CPU runs (portable SSE2,
+/// AVX2 with FMA) give bitwise the same states, on the settle scene and on the scene of the
 /// other kernel paths. On a CPU without AVX2 only the portable kernel runs and there is nothing
 /// to compare; the test says so.
 #[test]

@@ -476,7 +476,7 @@ pub struct World {
     ext_force: Vec<V3>,
     time: f64,
     steps: u64,
-    /// The instruction set of the force pass: not part of the state (every kernel gives
+    /// The instruction set of the force pass and the kick: not part of the state (every kernel gives
     /// bitwise the same results), so a checkpoint leaves it out and a resumed world takes the
     /// widest its CPU has.
     #[serde(skip, default = "Kernel::detect")]
@@ -504,12 +504,12 @@ impl World {
         self.step_inner(false)
     }
 
-    /// The instruction set the force pass runs on.
+    /// The instruction set the force pass and the kick run on.
     pub fn kernel(&self) -> Kernel {
         self.kernel
     }
 
-    /// Runs the force pass on `kernel`, or on the widest one this CPU has where it lacks
+    /// Runs the force pass and the kick on `kernel`, or on the widest one this CPU has where it lacks
     /// `kernel`'s instructions; returns the one that will run. Results are bitwise the same
     /// with every kernel (see [`Kernel`]); this is for measuring them side by side.
     pub fn set_kernel(&mut self, kernel: Kernel) -> Kernel {
@@ -704,6 +704,7 @@ impl World {
             self.params.local_damping,
             h,
             if fuse_next { self.dt } else { 0.0 },
+            self.kernel,
         );
         if fuse_next {
             self.pre_drifted = Some(max_d2);
@@ -972,6 +973,7 @@ impl World {
 /// With `drift_dt > 0` the same pass also applies the next step's first half kick and drift
 /// (`v += h (F/m + g)`, `x += drift_dt v`, the same arithmetic as [`World::step`] does at the
 /// start of a step) and returns the largest squared displacement since the last build.
+#[allow(clippy::too_many_arguments)]
 fn kick(
     ps: &mut ParticleSet,
     ext: &[V3],
@@ -980,8 +982,10 @@ fn kick(
     alpha: f64,
     h: f64,
     drift_dt: f64,
+    kernel: Kernel,
 ) -> (bool, f64) {
     let chunk = chunk_rows(ps.len());
+    let kernel = kernel.min(Kernel::detect());
     ps.motion
         .par_chunks_mut(chunk)
         .zip(ps.load.par_chunks_mut(chunk))
@@ -990,39 +994,95 @@ fn kick(
         .zip(pos_at_build.par_chunks(chunk))
         .zip(ps.id.par_chunks(chunk))
         .map(|(((((motion, load), clump), shape), built), ids)| {
-            let mut finite = true;
-            let mut m = 0.0f64;
-            for k in 0..motion.len() {
-                let mo = &mut motion[k];
-                if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
-                    continue;
-                }
-                let l = &mut load[k];
-                if !ext.is_empty() {
-                    l.force = add(l.force, ext[ids[k].0 as usize]);
-                }
-                if alpha > 0.0 {
-                    let m = 1.0 / mo.inv_mass;
-                    let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);
-                    l.force = axpy(f, g, -m);
-                    l.torque = local_damping(l.torque, mo.angvel, alpha);
-                }
-                mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
-                mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
-                finite &= (mo.vel[0]
-                    + mo.vel[1]
-                    + mo.vel[2]
-                    + mo.angvel[0]
-                    + mo.angvel[1]
-                    + mo.angvel[2])
-                    .is_finite();
-                if drift_dt > 0.0 {
-                    kick_drift(mo, l, &mut shape[k], built[k], g, h, drift_dt, &mut m);
-                }
+            let rows = KickRows {
+                motion,
+                load,
+                clump,
+                shape,
+                built,
+                ids,
+            };
+            match kernel {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `kernel` is at most what `Kernel::detect` found this CPU to run.
+                Kernel::Avx2 => unsafe { kick_rows_avx2(rows, ext, g, alpha, h, drift_dt) },
+                _ => kick_rows(rows, ext, g, alpha, h, drift_dt),
             }
-            (finite, m)
         })
         .reduce(|| (true, 0.0), |a, b| (a.0 && b.0, a.1.max(b.1)))
+}
+
+/// The records of one chunk's rows, as [`kick`] reads and writes them.
+struct KickRows<'a> {
+    motion: &'a mut [Motion],
+    load: &'a mut [Load],
+    clump: &'a [u32],
+    shape: &'a mut [Shape],
+    built: &'a [V3],
+    ids: &'a [ParticleId],
+}
+
+/// [`kick_rows`] compiled for AVX2 with FMA (bitwise the same: no multiply and add is fused
+/// unless asked for).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kick_rows_avx2(
+    rows: KickRows<'_>,
+    ext: &[V3],
+    g: V3,
+    alpha: f64,
+    h: f64,
+    drift_dt: f64,
+) -> (bool, f64) {
+    kick_rows(rows, ext, g, alpha, h, drift_dt)
+}
+
+/// [`kick`] over one chunk's rows.
+#[inline(always)]
+fn kick_rows(
+    KickRows {
+        motion,
+        load,
+        clump,
+        shape,
+        built,
+        ids,
+    }: KickRows<'_>,
+    ext: &[V3],
+    g: V3,
+    alpha: f64,
+    h: f64,
+    drift_dt: f64,
+) -> (bool, f64) {
+    let mut finite = true;
+    let mut m = 0.0f64;
+    for k in 0..motion.len() {
+        let mo = &mut motion[k];
+        if clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
+            continue;
+        }
+        let l = &mut load[k];
+        if !ext.is_empty() {
+            l.force = add(l.force, ext[ids[k].0 as usize]);
+        }
+        if alpha > 0.0 {
+            let m = 1.0 / mo.inv_mass;
+            let f = local_damping(axpy(l.force, g, m), mo.vel, alpha);
+            l.force = axpy(f, g, -m);
+            l.torque = local_damping(l.torque, mo.angvel, alpha);
+        }
+        mo.vel = axpy(axpy(mo.vel, g, h), l.force, h * mo.inv_mass);
+        mo.angvel = axpy(mo.angvel, l.torque, h * mo.inv_inertia);
+        finite &= (mo.vel[0] + mo.vel[1] + mo.vel[2] + mo.angvel[0] + mo.angvel[1] + mo.angvel[2])
+            .is_finite();
+        if drift_dt > 0.0 {
+            kick_drift(mo, l, &mut shape[k], built[k], g, h, drift_dt, &mut m);
+        }
+    }
+    (finite, m)
 }
 
 /// The first half of a velocity-Verlet step for one free particle: half kick with its stored

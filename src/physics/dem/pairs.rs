@@ -161,11 +161,12 @@ impl Block {
     }
 }
 
-/// The instruction set the force pass runs on, chosen at run time.
+/// The instruction set the force pass and the kick run on, chosen at run time.
 ///
 /// The portable build targets baseline x86-64 (SSE2), whose two-wide registers take the
 /// contact law's eight contacts (`LANES`) four registers at a time. The same pass is also
-/// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it. Both give
+/// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it; so is the
+/// kick (the integration pass over every particle). Both give
 /// bitwise the same results: Rust never fuses a multiply and an add unless asked to, square
 /// roots and divisions are correctly rounded at any width, and the order of every sum is the
 /// same, so only the register width differs. (An AVX-512 variant was measured no faster than
