@@ -476,9 +476,9 @@ pub struct World {
     ext_force: Vec<V3>,
     time: f64,
     steps: u64,
-    /// The instruction set of the force pass and the kick: not part of the state (every kernel gives
-    /// bitwise the same results), so a checkpoint leaves it out and a resumed world takes the
-    /// widest its CPU has.
+    /// The instruction set of the force pass and the kick: not part of the state (every kernel
+    /// gives bitwise the same results), so a checkpoint leaves it out and a resumed world takes
+    /// the widest its CPU has.
     #[serde(skip, default = "Kernel::detect")]
     kernel: Kernel,
 }
@@ -509,9 +509,9 @@ impl World {
         self.kernel
     }
 
-    /// Runs the force pass and the kick on `kernel`, or on the widest one this CPU has where it lacks
-    /// `kernel`'s instructions; returns the one that will run. Results are bitwise the same
-    /// with every kernel (see [`Kernel`]); this is for measuring them side by side.
+    /// Runs the force pass and the kick on `kernel`, or on the widest one this CPU has where it
+    /// lacks `kernel`'s instructions; returns the one that will run. Results are bitwise the
+    /// same with every kernel (see [`Kernel`]); this is for measuring them side by side.
     pub fn set_kernel(&mut self, kernel: Kernel) -> Kernel {
         self.kernel = kernel.min(Kernel::detect());
         self.kernel

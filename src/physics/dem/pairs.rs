@@ -165,11 +165,11 @@ impl Block {
 ///
 /// The portable build targets baseline x86-64 (SSE2), whose two-wide registers take the
 /// contact law's eight contacts (`LANES`) four registers at a time. The same pass is also
-/// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it; so is the
-/// kick (the integration pass over every particle). Both give
-/// bitwise the same results: Rust never fuses a multiply and an add unless asked to, square
-/// roots and divisions are correctly rounded at any width, and the order of every sum is the
-/// same, so only the register width differs. (An AVX-512 variant was measured no faster than
+/// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it; so is the kick
+/// (the integration pass over every particle). Both give bitwise the same results: Rust never
+/// fuses a multiply and an add unless asked to, square roots and divisions are correctly
+/// rounded at any width, and the order of every sum is the same, so only the register width
+/// differs. (An AVX-512 variant was measured no faster than
 /// AVX2 on an AVX-512 host, see BENCHMARKS.md, and is not kept.)
 ///
 /// The variants are ordered by width.
