@@ -244,6 +244,82 @@ fn rolling_resistance_decelerates_at_five_sevenths_mu_r_g() {
     );
 }
 
+/// External forces are given by particle id and must follow their particles through the
+/// re-sorts of the neighbour rebuilds. Sheets of spheres slide past each other along x (the
+/// sort's slowest axis), odd sheets against even ones, so the storage order changes at the
+/// rebuilds; no two spheres
+/// ever touch and there is no gravity, and each sphere has its own constant force `F = m a`.
+/// A force set between steps first acts in the next step's second half kick (the first half
+/// uses the load stored at the end of the last step, here without it), so after n steps of
+/// dt (t = n dt) velocity Verlet gives exactly `v0 + a (t - dt/2)` and
+/// `x0 + v0 t + a t (t - dt) / 2`: checked to 1e-12 m/s and 1e-12 m (rounding only). A force
+/// applied to the wrong sphere after a re-sort would be off by up to 2 m/s² × 0.02 s.
+#[test]
+fn particle_forces_follow_their_particles_through_resorts() {
+    let props = ContactProps::linear(
+        1e5,
+        1e5,
+        0.5,
+        Damping::Absolute {
+            normal: 0.0,
+            tangential: 0.0,
+        },
+    );
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(11);
+    let mut u = move || 2.0 * ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64) - 1.0;
+    let s = 4.0 * R;
+    let (mut spheres, mut accel) = (Vec::new(), Vec::new());
+    for j in 0..6 {
+        for k in 0..3 {
+            for i in 0..5 {
+                let pos = [
+                    -0.02 + i as f64 * s,
+                    -0.025 + j as f64 * s,
+                    -0.01 + k as f64 * s,
+                ];
+                let mut sp = SphereSpec::new(pos, R, RHO);
+                sp.vel = [if j % 2 == 0 { 1.0 } else { -1.0 }, 0.0, 0.0];
+                spheres.push(sp);
+                accel.push([u(), u(), u()]);
+            }
+        }
+    }
+    let dt = 1e-5;
+    let mut w = world(params(Some(dt), [0.0; 3], 0.05), props, &spheres, &[]);
+    let m = mass(R);
+    let forces = accel.iter().map(|a| a.map(|x| m * x)).collect();
+    w.set_particle_forces(forces).unwrap();
+    let start_order = w.particles.index_of.clone();
+    w.counters.reset();
+    w.run(2000).unwrap();
+    let t = w.time();
+    assert!((t - 0.02).abs() < 1e-12, "time {t}");
+    assert!(
+        w.counters.neighbor_rebuilds >= 5,
+        "{} rebuilds",
+        w.counters.neighbor_rebuilds
+    );
+    assert_ne!(
+        w.particles.index_of, start_order,
+        "the storage order never changed"
+    );
+    let mut worst = (0.0f64, 0.0f64);
+    for (id, (sp, a)) in spheres.iter().zip(&accel).enumerate() {
+        let (x, v) = (
+            w.particles.position(ParticleId(id as u32)),
+            w.particles.velocity(ParticleId(id as u32)),
+        );
+        for d in 0..3 {
+            let v_exact = sp.vel[d] + a[d] * (t - 0.5 * dt);
+            let x_exact = sp.pos[d] + sp.vel[d] * t + 0.5 * a[d] * t * (t - dt);
+            worst.0 = worst.0.max((v[d] - v_exact).abs());
+            worst.1 = worst.1.max((x[d] - x_exact).abs());
+        }
+    }
+    assert!(worst.0 < 1e-12, "velocity off by {:.3e} m/s", worst.0);
+    assert!(worst.1 < 1e-12, "position off by {:.3e} m", worst.1);
+}
+
 /// A granular gas with no damping and no friction in a fully periodic box (so particles also
 /// collide across the periodic faces): total energy (kinetic + elastic) drifts less than 0.1 %
 /// over 10,000 steps. Velocity Verlet is symplectic for the smooth part; the error comes from

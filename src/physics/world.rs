@@ -369,6 +369,8 @@ impl WorldBuilder {
             pre_drifted: None,
             counters: Counters::default(),
             ext_force: Vec::new(),
+            ext_row: Vec::new(),
+            ext_row_fresh: false,
             time: 0.0,
             steps: 0,
             kernel: Kernel::detect(),
@@ -474,6 +476,14 @@ pub struct World {
     /// External force on each particle by persistent id (N), held until changed (the fluid's
     /// drag and pressure force); empty when there is none.
     ext_force: Vec<V3>,
+    /// `ext_force` in storage order, which the kick reads row by row (a look-up by id in
+    /// every step was a random access per particle, 8 % of el-shamy's rise). Gathered again
+    /// before the next kick whenever the forces or the storage order change (a rebuild's
+    /// re-sort); not part of the state, so a world read from a checkpoint gathers it first.
+    #[serde(skip)]
+    ext_row: Vec<V3>,
+    #[serde(skip)]
+    ext_row_fresh: bool,
     time: f64,
     steps: u64,
     /// The instruction set of the force pass and the kick: not part of the state (every kernel
@@ -637,6 +647,8 @@ impl World {
             self.skin,
             &old_walls,
         );
+        // The re-sort moved the rows.
+        self.ext_row_fresh = false;
         self.counters.neighbor_rebuilds += 1;
     }
 
@@ -696,9 +708,17 @@ impl World {
             )
         );
         let t = lap(&mut self.counters.contact_time, t);
+        if !self.ext_row_fresh {
+            let (row, by_id) = (&mut self.ext_row, &self.ext_force);
+            row.clear();
+            if !by_id.is_empty() {
+                row.extend(self.particles.id.iter().map(|id| by_id[id.0 as usize]));
+            }
+            self.ext_row_fresh = true;
+        }
         let (ok, max_d2) = kick(
             &mut self.particles,
-            &self.ext_force,
+            &self.ext_row,
             &self.list.pos_at_build,
             self.params.gravity,
             self.params.local_damping,
@@ -778,6 +798,7 @@ impl World {
             )));
         }
         self.ext_force = f;
+        self.ext_row_fresh = false;
         Ok(())
     }
 
@@ -973,6 +994,8 @@ impl World {
 /// With `drift_dt > 0` the same pass also applies the next step's first half kick and drift
 /// (`v += h (F/m + g)`, `x += drift_dt v`, the same arithmetic as [`World::step`] does at the
 /// start of a step) and returns the largest squared displacement since the last build.
+///
+/// `ext` is the external force on each row (storage order), or empty for none.
 #[allow(clippy::too_many_arguments)]
 fn kick(
     ps: &mut ParticleSet,
@@ -992,21 +1015,23 @@ fn kick(
         .zip(ps.clump.par_chunks(chunk))
         .zip(ps.shape.par_chunks_mut(chunk))
         .zip(pos_at_build.par_chunks(chunk))
-        .zip(ps.id.par_chunks(chunk))
-        .map(|(((((motion, load), clump), shape), built), ids)| {
+        .enumerate()
+        .map(|(c, ((((motion, load), clump), shape), built))| {
+            let lo = c * chunk;
+            let ext = ext.get(lo..lo + motion.len()).unwrap_or_default();
             let rows = KickRows {
                 motion,
                 load,
                 clump,
                 shape,
                 built,
-                ids,
+                ext,
             };
             match kernel {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: `kernel` is at most what `Kernel::detect` found this CPU to run.
-                Kernel::Avx2 => unsafe { kick_rows_avx2(rows, ext, g, alpha, h, drift_dt) },
-                _ => kick_rows(rows, ext, g, alpha, h, drift_dt),
+                Kernel::Avx2 => unsafe { kick_rows_avx2(rows, g, alpha, h, drift_dt) },
+                _ => kick_rows(rows, g, alpha, h, drift_dt),
             }
         })
         .reduce(|| (true, 0.0), |a, b| (a.0 && b.0, a.1.max(b.1)))
@@ -1019,7 +1044,8 @@ struct KickRows<'a> {
     clump: &'a [u32],
     shape: &'a mut [Shape],
     built: &'a [V3],
-    ids: &'a [ParticleId],
+    /// The rows' external forces, or empty for none.
+    ext: &'a [V3],
 }
 
 /// [`kick_rows`] compiled for AVX2 with FMA (bitwise the same: no multiply and add is fused
@@ -1031,13 +1057,12 @@ struct KickRows<'a> {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kick_rows_avx2(
     rows: KickRows<'_>,
-    ext: &[V3],
     g: V3,
     alpha: f64,
     h: f64,
     drift_dt: f64,
 ) -> (bool, f64) {
-    kick_rows(rows, ext, g, alpha, h, drift_dt)
+    kick_rows(rows, g, alpha, h, drift_dt)
 }
 
 /// [`kick`] over one chunk's rows.
@@ -1049,9 +1074,8 @@ fn kick_rows(
         clump,
         shape,
         built,
-        ids,
+        ext,
     }: KickRows<'_>,
-    ext: &[V3],
     g: V3,
     alpha: f64,
     h: f64,
@@ -1066,7 +1090,7 @@ fn kick_rows(
         }
         let l = &mut load[k];
         if !ext.is_empty() {
-            l.force = add(l.force, ext[ids[k].0 as usize]);
+            l.force = add(l.force, ext[k]);
         }
         if alpha > 0.0 {
             let m = 1.0 / mo.inv_mass;
