@@ -247,8 +247,8 @@ fn rolling_resistance_decelerates_at_five_sevenths_mu_r_g() {
 /// External forces are given by particle id and must follow their particles through the
 /// re-sorts of the neighbour rebuilds. Sheets of spheres slide past each other along x (the
 /// sort's slowest axis), odd sheets against even ones, so the storage order changes at the
-/// rebuilds; no two spheres
-/// ever touch and there is no gravity, and each sphere has its own constant force `F = m a`.
+/// rebuilds; no two spheres ever touch and there is no gravity, and each sphere has its own
+/// constant force `F = m a`.
 /// A force set between steps first acts in the next step's second half kick (the first half
 /// uses the load stored at the end of the last step, here without it), so after n steps of
 /// dt (t = n dt) velocity Verlet gives exactly `v0 + a (t - dt/2)` and
