@@ -311,7 +311,8 @@ fn run_levee(args: &[&str]) -> serde_json::Value {
 /// probes.csv, byte for byte, as an uninterrupted run. A second scenario with a faster rise
 /// starts from the first run's saved `place_structure` stage (`--from`): it reuses the
 /// settled deposit (the same stages before the water) and rises faster; a third starts there
-/// with half the DEM step (a step study), which it takes.
+/// with half the DEM step (a step study), which it takes. A fourth, with a slower rise, is
+/// interrupted by SIGINT in the middle of it and resumed: it ends as the uninterrupted one does.
 #[test]
 fn resume_and_start_from_a_saved_stage() {
     let base = std::env::temp_dir().join(format!("levee-resume-{}", std::process::id()));
@@ -385,6 +386,65 @@ fn resume_and_start_from_a_saved_stage() {
     // 0.2 m at 1000 Pa/s: 1.96 s prototype, 0.196 s model; twice as fast: half of it
     assert!((rise(&full) - 0.196).abs() < 0.01, "rise {}", rise(&full));
     assert!((rise(&other) - 0.098).abs() < 0.01, "rise {}", rise(&other));
+
+    // Ctrl-C in the rise (a slower one, so that the signal comes in the middle of it): the run
+    // saves where it is, says how to resume and exits with 130; resumed, it ends in the same
+    // state with the same probes as the run left alone
+    let whole = variant("slow", &|v| {
+        v["water_levels"]["upstream"]["rise_rate_pa_s"] = 400.into()
+    });
+    let cut = base.join("slow-cut");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["run", base.join("slow.json").to_str().unwrap(), "--out"])
+        .arg(&cut)
+        .args(["--from", &saved])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stderr.take().unwrap()));
+    let mut log = String::new();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        log += &line;
+        log.push('\n');
+        if line.starts_with("rise:") {
+            break;
+        }
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    for line in lines {
+        log += &line.unwrap();
+        log.push('\n');
+    }
+    assert_eq!(child.wait().unwrap().code(), Some(130), "{log}");
+    assert!(log.contains("interrupted (SIGINT) in stage rise"), "{log}");
+    assert!(log.contains("resume it from where it stopped"), "{log}");
+    assert!(log.contains("--resume"), "{log}");
+    assert!(!cut.join("summary.json").exists());
+    let t_cut = levee::run::checkpoint_model_time(&cut.join("checkpoints/latest.ckpt")).unwrap();
+    let rise_start = whole["stages"][3]["model_time_end_s"].as_f64().unwrap();
+    let rise_end = whole["stages"][4]["model_time_end_s"].as_f64().unwrap();
+    assert!(
+        t_cut > rise_start && t_cut < rise_end,
+        "stopped at {t_cut} s, the rise is {rise_start}..{rise_end} s"
+    );
+    let resumed = run_levee(&[
+        "run",
+        base.join("slow.json").to_str().unwrap(),
+        "--out",
+        cut.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_eq!(resumed["completed"], true);
+    assert_eq!(resumed["final_state_hash"], whole["final_state_hash"]);
+    assert_eq!(
+        std::fs::read(cut.join("probes.csv")).unwrap(),
+        std::fs::read(base.join("slow").join("probes.csv")).unwrap()
+    );
 
     // a step study: the same deposit, half the DEM step and twice the substeps (the same
     // fluid step) from the seepage stage on

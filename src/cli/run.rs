@@ -3,6 +3,8 @@
 use std::io::IsTerminal;
 use std::path::Path;
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -59,7 +61,12 @@ pub fn validate(path: &Path) -> ExitCode {
 }
 
 /// `levee run SCENARIO --out DIR [--threads N] [--stop-after STAGE] [--resume | --from CKPT]`.
-pub fn run(path: &Path, out: &Path, threads: usize, opts: levee::run::RunOptions) -> ExitCode {
+///
+/// Ctrl-C (SIGINT) or SIGTERM stops the run as the service's dismissal does: the wet stages
+/// save `latest.ckpt` where they are, the trajectory and `probes.csv` keep what ran, and the
+/// command says how to resume and exits with 128 + the signal's number. A second signal ends
+/// the process at once.
+pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOptions) -> ExitCode {
     if let Some(stage) = &opts.stop_after
         && !levee::run::STAGES.contains(&stage.as_str())
     {
@@ -81,6 +88,16 @@ pub fn run(path: &Path, out: &Path, threads: usize, opts: levee::run::RunOptions
         Ok(p) => p,
         Err(e) => {
             eprintln!("error: starting the thread pool: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let signal = match on_signals() {
+        Ok((flag, signal)) => {
+            opts.stop = levee::run::Stop::new(flag);
+            signal
+        }
+        Err(e) => {
+            eprintln!("error: installing the Ctrl-C handler: {e}");
             return ExitCode::FAILURE;
         }
     };
@@ -150,9 +167,74 @@ pub fn run(path: &Path, out: &Path, threads: usize, opts: levee::run::RunOptions
             );
             ExitCode::SUCCESS
         }
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
+        Err(e) => match e.downcast_ref::<levee::run::Stopped>() {
+            Some(stopped) => {
+                let sig = signal.load(Ordering::SeqCst);
+                eprintln!("{}", interrupted(path, out, stopped, n, sig));
+                ExitCode::from(128 + sig.min(127) as u8)
+            }
+            None => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
+}
+
+/// Makes SIGINT and SIGTERM set a stop flag (and note which signal came) instead of killing
+/// the process; a second one, with the flag already set, ends the process at once.
+fn on_signals() -> std::io::Result<(Arc<AtomicBool>, Arc<AtomicUsize>)> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = Arc::new(AtomicBool::new(false));
+    let which = Arc::new(AtomicUsize::new(0));
+    for sig in [SIGINT, SIGTERM] {
+        // the shutdown first: on the first signal the flag is still false
+        signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, Arc::clone(&flag))?;
+        signal_hook::flag::register_usize(sig, Arc::clone(&which), sig as usize)?;
+        signal_hook::flag::register(sig, Arc::clone(&flag))?;
+    }
+    Ok((flag, which))
+}
+
+/// What an interrupted run tells its user: where it stopped, what it kept, how to go on.
+fn interrupted(
+    scenario: &Path,
+    out: &Path,
+    stopped: &levee::run::Stopped,
+    n: f64,
+    sig: usize,
+) -> String {
+    let name = match sig {
+        2 => "SIGINT".to_string(),
+        15 => "SIGTERM".to_string(),
+        other => format!("signal {other}"),
+    };
+    let mut msg = format!(
+        "interrupted ({name}) in stage {} at t = {:.2} s prototype; probes.csv and \
+         trajectory.mcap in {} hold what ran",
+        stopped.stage,
+        stopped.model_time_s * n,
+        out.display()
+    );
+    let latest = out.join("checkpoints").join("latest.ckpt");
+    match levee::run::checkpoint_model_time(&latest) {
+        Ok(t) => {
+            let from = if (t - stopped.model_time_s).abs() <= 1e-12 * t.abs().max(1.0) {
+                "from where it stopped".to_string()
+            } else {
+                format!(
+                    "from the last checkpoint, t = {:.2} s prototype (a settling stage starts \
+                     again from its beginning)",
+                    t * n
+                )
+            };
+            msg += &format!(
+                "\nresume it {from} with:\n  levee run {} --out {} --resume",
+                scenario.display(),
+                out.display()
+            );
+        }
+        Err(_) => msg += "\nno checkpoint was saved yet: a new run starts from the beginning",
+    }
+    msg
 }
