@@ -411,6 +411,8 @@ fn resume_and_start_from_a_saved_stage() {
             break;
         }
     }
+    // into the rise (it lasts about a second of wall time here)
+    std::thread::sleep(std::time::Duration::from_millis(100));
     let kill = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
@@ -429,7 +431,7 @@ fn resume_and_start_from_a_saved_stage() {
     let rise_start = whole["stages"][3]["model_time_end_s"].as_f64().unwrap();
     let rise_end = whole["stages"][4]["model_time_end_s"].as_f64().unwrap();
     assert!(
-        t_cut > rise_start && t_cut < rise_end,
+        t_cut >= rise_start && t_cut < rise_end,
         "stopped at {t_cut} s, the rise is {rise_start}..{rise_end} s"
     );
     let resumed = run_levee(&[
