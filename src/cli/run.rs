@@ -219,7 +219,8 @@ fn interrupted(
     let latest = out.join("checkpoints").join("latest.ckpt");
     match levee::run::checkpoint_model_time(&latest) {
         Ok(t) => {
-            let from = if (t - stopped.model_time_s).abs() <= 1e-12 * t.abs().max(1.0) {
+            // the same sum of the same saved numbers (the checkpoint keeps every bit)
+            let from = if t == stopped.model_time_s {
                 "from where it stopped".to_string()
             } else {
                 format!(
