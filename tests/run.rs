@@ -90,6 +90,8 @@ fn tiny_levee_runs_and_writes_outputs() {
     let dh: f64 = last[col("head_difference_m")].parse().unwrap();
     // the upstream level rose from 0.75 m to 0.95 m against 0.70 m downstream
     assert!((dh - 0.25).abs() < 0.02, "final head difference {dh}");
+    // the smallest safety factor's head and head difference (the only event of this run)
+    assert_eq!(heads_match_probes(&dir), ["min_safety_factor"]);
     // (no uplift check here: this structure on 100 grains tilts when the water comes in)
 
     let bytes = std::fs::read(dir.join("trajectory.mcap")).unwrap();
@@ -246,6 +248,71 @@ fn tiny_levee_runs_and_writes_outputs() {
         assert!(svg.contains("<svg") && svg.len() > 1000, "{stem}.svg");
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The tiny levee with complete failure at a tilt of 10° (its slab tilts by 44° in the rise):
+/// the failure's head difference is reported too.
+#[test]
+fn tiny_levee_failure_reports_the_head_difference() {
+    let dir = std::env::temp_dir().join(format!("levee-run-fail-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    spec["failure"]["failure_tilt_deg"] = 10.0.into();
+    let scenario = dir.join("tiny-fails.json");
+    std::fs::write(&scenario, spec.to_string()).unwrap();
+    let out_dir = dir.join("out");
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["run", scenario.to_str().unwrap(), "--out"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        heads_match_probes(&out_dir),
+        ["failure", "min_safety_factor"]
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Checks that each head of a run's `summary.json` (the upstream level above the ground) has
+/// beside it the head difference (upstream minus downstream level) of the same probe sample of
+/// the rise, and that the two differ (the tailwater of these runs is not at the ground);
+/// returns the events that had a head.
+fn heads_match_probes(dir: &std::path::Path) -> Vec<&'static str> {
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    let csv = std::fs::read_to_string(dir.join("probes.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let mut found = Vec::new();
+    for key in ["first_settlement", "failure", "min_safety_factor"] {
+        let diff = &summary[format!("{key}_head_difference_m")];
+        let Some(h) = summary[format!("{key}_head_m")].as_f64() else {
+            assert!(diff.is_null(), "{key}: {diff} without a head");
+            continue;
+        };
+        let row = rows
+            .iter()
+            .find(|r| r[col("stage")] == "rise" && r[col("head_m")].parse::<f64>().unwrap() == h)
+            .unwrap_or_else(|| panic!("no rise sample at the {key} head {h}"));
+        let want: f64 = row[col("head_difference_m")].parse().unwrap();
+        assert_eq!(diff.as_f64(), Some(want), "{key}");
+        assert!(
+            (h - want).abs() > 0.01,
+            "{key}: head {h}, difference {want}"
+        );
+        found.push(key);
+    }
+    found
 }
 
 /// `levee preset --list` names the presets; every preset validates; an unknown name fails.

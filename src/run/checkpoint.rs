@@ -17,7 +17,7 @@ use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever a physics type's fields change.
-pub const VERSION: u32 = 5;
+pub const VERSION: u32 = 6;
 
 /// Encodes a state.
 pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>> {

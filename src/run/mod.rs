@@ -223,18 +223,26 @@ pub struct Event {
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
-    /// Head at the first significant settlement (m).
+    /// Head at the first significant settlement: the upstream level above the settled ground
+    /// (m).
     pub first_settlement_head_m: Option<f64>,
-    /// Head at complete failure (m).
+    /// The upstream level minus the downstream level then (m): the head difference H that the
+    /// paper's figures are plotted against.
+    pub first_settlement_head_difference_m: Option<f64>,
+    /// Head at complete failure: the upstream level above the settled ground (m).
     pub failure_head_m: Option<f64>,
+    /// The upstream minus the downstream level then (m).
+    pub failure_head_difference_m: Option<f64>,
     /// Critical gradient at the toe at the start of the rise.
     pub initial_critical_gradient_toe: Option<f64>,
     /// Safety factor at the first significant settlement.
     pub safety_factor_at_first_settlement: Option<f64>,
     /// Smallest safety factor.
     pub min_safety_factor: Option<f64>,
-    /// Head at the smallest safety factor (m).
+    /// Head at the smallest safety factor: the upstream level above the settled ground (m).
     pub min_safety_factor_head_m: Option<f64>,
+    /// The upstream minus the downstream level then (m).
+    pub min_safety_factor_head_difference_m: Option<f64>,
     /// Settlement at the end (m).
     pub final_settlement_m: Option<f64>,
     /// Tilt at the end (degrees).
@@ -1213,12 +1221,7 @@ impl SinkHandle {
 /// The model time (s) at which a checkpoint of a run was saved.
 pub fn checkpoint_model_time(path: &Path) -> Result<f64> {
     let st: RunState = checkpoint::load(path)?;
-    Ok(st.time_offset
-        + match &st.phase {
-            Phase::Dry(w) => w.time(),
-            Phase::Wet(c) => c.time(),
-            Phase::Moving => 0.0,
-        })
+    Ok(st.model_time())
 }
 
 /// The stages, in order.
@@ -1258,11 +1261,24 @@ pub(crate) struct RunState {
     rise_start: Option<f64>,
     first_settlement: bool,
     failed: bool,
-    min_fs: Option<(f64, f64)>,
+    /// The smallest safety factor of the rise, with the head and the head difference then.
+    min_fs: Option<(f64, f64, f64)>,
     samples: Vec<ProbeSample>,
     summary: Summary,
     /// Grain specifications (for rebuilding the world with the structure).
     specs: Vec<SphereSpec>,
+}
+
+impl RunState {
+    /// Model time since the run's start (s): the replaced worlds' and the current one's.
+    fn model_time(&self) -> f64 {
+        self.time_offset
+            + match &self.phase {
+                Phase::Dry(w) => w.time(),
+                Phase::Wet(c) => c.time(),
+                Phase::Moving => 0.0,
+            }
+    }
 }
 
 /// The scenario's DEM step, where it gives one, and its fluid substeps, for a run that starts
@@ -1379,14 +1395,6 @@ pub fn run(
             }
         }
     };
-    let model_now = |st: &RunState| {
-        st.time_offset
-            + match &st.phase {
-                Phase::Dry(w) => w.time(),
-                Phase::Wet(c) => c.time(),
-                Phase::Moving => 0.0,
-            }
-    };
     let wall_before = st.summary.wall_time_s;
     let check = t_model(sp.probes.interval_s).max(100.0 * s.dem_dt_s);
     let settle_t = t_model(sp.stages.settle_max_time_s);
@@ -1395,7 +1403,7 @@ pub fn run(
     // poses come from that run's trajectory, finished or partial, read before it is replaced.
     let earlier_frames: Vec<(String, u64, Vec<u8>)> = match &opts.from {
         Some(ck) => {
-            let cutoff = log_time(model_now(&st) * s.scaling.n);
+            let cutoff = log_time(st.model_time() * s.scaling.n);
             earlier_frames(ck, cutoff)
         }
         None => Vec::new(),
@@ -1445,7 +1453,7 @@ pub fn run(
         let name = STAGES[st.stage];
         progress(&Progress {
             stage: name,
-            model_time_s: model_now(&st),
+            model_time_s: st.model_time(),
             upstream_level_m: None,
             rise_fraction: 0.0,
             stage_fraction: 0.0,
@@ -1557,7 +1565,7 @@ pub fn run(
             (other, _) => anyhow::bail!("stage {other} cannot follow the saved state"),
         }
         if flow == Flow::Stopped {
-            let t = model_now(&st);
+            let t = st.model_time();
             if opts.stop.abandons() {
                 sinks.abandon();
                 return Err(Stopped {
@@ -1577,7 +1585,7 @@ pub fn run(
             }
             .into());
         }
-        let t_end = model_now(&st);
+        let t_end = st.model_time();
         st.summary.stages.push(StageTime {
             stage: name.into(),
             wall_s: stage_start.elapsed().as_secs_f64(),
@@ -1627,9 +1635,10 @@ pub fn run(
 
     // final figures
     let mut summary = st.summary.clone();
-    if let Some((fs, h)) = st.min_fs {
+    if let Some((fs, h, dh)) = st.min_fs {
         summary.min_safety_factor = Some(fs);
         summary.min_safety_factor_head_m = Some(h);
+        summary.min_safety_factor_head_difference_m = Some(dh);
     }
     if !sp.structures.is_empty()
         && let Some(last) = st.samples.last()
@@ -1743,9 +1752,9 @@ fn wet_stage(
             st.summary.sampling_s += t_sample.elapsed().as_secs_f64();
             if name == "rise" {
                 if let Some(fs) = p.safety_factor
-                    && st.min_fs.is_none_or(|(m, _)| fs < m)
+                    && st.min_fs.is_none_or(|(m, _, _)| fs < m)
                 {
-                    st.min_fs = Some((fs, p.head_m));
+                    st.min_fs = Some((fs, p.head_m, p.head_difference_m));
                 }
                 if !sp.structures.is_empty()
                     && !st.first_settlement
@@ -1753,6 +1762,7 @@ fn wet_stage(
                 {
                     st.first_settlement = true;
                     st.summary.first_settlement_head_m = Some(p.head_m);
+                    st.summary.first_settlement_head_difference_m = Some(p.head_difference_m);
                     st.summary.safety_factor_at_first_settlement = p.safety_factor;
                     st.summary.events.push(Event {
                         kind: "first_settlement".into(),
@@ -1766,6 +1776,7 @@ fn wet_stage(
                 {
                     st.failed = true;
                     st.summary.failure_head_m = Some(p.head_m);
+                    st.summary.failure_head_difference_m = Some(p.head_difference_m);
                     st.summary.events.push(Event {
                         kind: "failure".into(),
                         time_s: p.time_s,
