@@ -535,6 +535,110 @@ fn resume_and_start_from_a_saved_stage() {
     std::fs::remove_dir_all(&base).ok();
 }
 
+/// A settling stage saves `latest.ckpt` at the end of a settling check once the checkpoint
+/// interval has passed: a run interrupted by SIGINT inside `settle_1g` resumes from the last of
+/// these, not from the stage's start, and ends the stage in the state of an uninterrupted run.
+/// (The tiny levee's grains never count as settled here, so the stage runs its whole 1 s of
+/// model time.)
+#[test]
+fn settling_stage_resumes_from_inside() {
+    let base = std::env::temp_dir().join(format!("levee-settle-cut-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    spec["stages"]["settle_velocity_m_s"] = 1e-12.into();
+    spec["stages"]["settle_max_time_s"] = 10.0.into();
+    let scenario = base.join("long-settle.json");
+    std::fs::write(&scenario, spec.to_string()).unwrap();
+    let scenario = scenario.to_str().unwrap();
+    let (whole, cut) = (base.join("whole"), base.join("cut"));
+    let whole = run_levee(&[
+        "run",
+        scenario,
+        "--out",
+        whole.to_str().unwrap(),
+        "--stop-after",
+        "settle_1g",
+    ]);
+    let stage_end = whole["stages"][0]["model_time_end_s"].as_f64().unwrap();
+    assert!(
+        (stage_end - 1.0).abs() < 0.01,
+        "settle_1g ended at {stage_end} s"
+    );
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["run", scenario, "--out"])
+        .arg(&cut)
+        .args([
+            "--stop-after",
+            "settle_1g",
+            "--checkpoint-interval-s",
+            "0.05",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stderr.take().unwrap()));
+    let mut log = String::new();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        log += &line;
+        log.push('\n');
+        if line.starts_with("settle_1g:") {
+            break;
+        }
+    }
+    // once the stage has saved a checkpoint inside it (it lasts about a second of wall time
+    // here, the first one comes after 0.05 s)
+    let ckpt = cut.join("checkpoints/latest.ckpt");
+    let wait = std::time::Instant::now();
+    while !ckpt.exists() {
+        assert!(
+            wait.elapsed().as_secs() < 120,
+            "no checkpoint inside settle_1g: {log}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    for line in lines {
+        log += &line.unwrap();
+        log.push('\n');
+    }
+    assert_eq!(child.wait().unwrap().code(), Some(130), "{log}");
+    assert!(
+        log.contains("interrupted (SIGINT) in stage settle_1g"),
+        "{log}"
+    );
+    assert!(log.contains("resume it from the last checkpoint"), "{log}");
+    let t_cut = levee::run::checkpoint_model_time(&ckpt).unwrap();
+    assert!(
+        t_cut > 0.0 && t_cut < stage_end,
+        "checkpoint at {t_cut} s, settle_1g is 0..{stage_end} s"
+    );
+    let resumed = run_levee(&[
+        "run",
+        scenario,
+        "--out",
+        cut.to_str().unwrap(),
+        "--stop-after",
+        "settle_1g",
+        "--resume",
+    ]);
+    assert_eq!(resumed["final_state_hash"], whole["final_state_hash"]);
+    assert_eq!(resumed["dem_steps"], whole["dem_steps"]);
+    assert_eq!(
+        resumed["stages"][0]["model_time_end_s"],
+        whole["stages"][0]["model_time_end_s"]
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
+
 /// `levee verify --quick --json`: every case with its reference, expected and measured values,
 /// error and tolerance, all passing (exit 0).
 #[test]

@@ -63,8 +63,9 @@ pub fn validate(path: &Path) -> ExitCode {
 /// `levee run SCENARIO --out DIR [--threads N] [--stop-after STAGE] [--resume | --from CKPT]`.
 ///
 /// Ctrl-C (SIGINT) or SIGTERM stops the run as the service's dismissal does: the wet stages
-/// save `latest.ckpt` where they are, the trajectory and `probes.csv` keep what ran, and the
-/// command says how to resume and exits with 128 + the signal's number. A second signal ends
+/// save `latest.ckpt` where they are (a settling stage keeps its last one), the trajectory and
+/// `probes.csv` keep what ran, and the command says how to resume and exits with 128 + the
+/// signal's number. A second signal ends
 /// the process at once.
 pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOptions) -> ExitCode {
     if let Some(stage) = &opts.stop_after
@@ -224,8 +225,8 @@ fn interrupted(
                 "from where it stopped".to_string()
             } else {
                 format!(
-                    "from the last checkpoint, t = {:.2} s prototype (a settling stage starts \
-                     again from its beginning)",
+                    "from the last checkpoint, t = {:.2} s prototype (what ran after it runs \
+                     again)",
                     t * n
                 )
             };

@@ -70,8 +70,9 @@ const STOP_CHECK_STEPS: u64 = 500;
 
 /// A request to stop a run early (a dismissed job, a server shutting down), shared with whoever
 /// may ask. The run looks at it every fluid step and every few hundred DEM steps; when it sees it
-/// the wet stages save `latest.ckpt`, the trajectory is closed with what it holds, and the run
-/// returns [`Stopped`].
+/// the wet stages save `latest.ckpt` (the settling stages keep the last one, saved at a stage end
+/// or inside `settle_1g` or `settle_ng` at the checkpoint interval), the trajectory is closed
+/// with what it holds, and the run returns [`Stopped`].
 ///
 /// A stop can also ask the run to *abandon* its outputs: it then writes nothing more (no
 /// checkpoint, no last chunk, no rename), because another worker may own the job folder by now.
@@ -131,6 +132,8 @@ pub struct Stopped {
 enum Flow {
     Done,
     Stopped,
+    /// A settling stage stopped at the end of a check for a checkpoint, to go on after it.
+    Paused,
 }
 
 /// What a live observer sees, as it happens.
@@ -302,22 +305,27 @@ fn mean_speed(w: &World) -> f64 {
     if n == 0 { 0.0 } else { s / n as f64 }
 }
 
-/// Runs a DEM world until settled (mean grain and clump speed below `v`) or `t_max` (model s)
-/// more time, checking every `check` model seconds.
+/// Runs a DEM world until settled (mean grain and clump speed below `v`) or until `t_max`
+/// (model s) after the stage's start `t0`, checking every `check` model seconds.
 /// Reports progress after every check (`stage`, the model time offset of earlier worlds).
+/// With `pause` (a checkpoint interval in wall seconds, and the instant of the last
+/// checkpoint) it returns [`Flow::Paused`] at the end of the first check after the interval
+/// has passed; called again with the same `t0`, it goes on bitwise as if it had not returned
+/// (the checks are whole numbers of steps from `t0`).
 #[allow(clippy::too_many_arguments)]
 fn settle(
     w: &mut World,
     v: f64,
+    t0: f64,
     t_max: f64,
     check: f64,
     progress: &mut dyn FnMut(&Progress),
     stage: &str,
     offset: f64,
     stop: &Stop,
+    pause: Option<(f64, Instant)>,
 ) -> Result<Flow> {
     let steps = ((check / w.dt()).ceil() as u64).max(1);
-    let t0 = w.time();
     let t_end = t0 + t_max;
     while w.time() < t_end {
         // in pieces, so that a stop request is seen within a few hundred steps
@@ -342,6 +350,13 @@ fn settle(
         });
         if speed < v && clump_v < v {
             break;
+        }
+        if let Some((interval, last)) = pause
+            && interval > 0.0
+            && last.elapsed().as_secs_f64() >= interval
+            && w.time() < t_end
+        {
+            return Ok(Flow::Paused);
         }
     }
     Ok(Flow::Done)
@@ -1263,6 +1278,9 @@ pub(crate) struct RunState {
     failed: bool,
     /// The smallest safety factor of the rise, with the head and the head difference then.
     min_fs: Option<(f64, f64, f64)>,
+    /// The world time at which the settling stage in progress began, when a checkpoint was
+    /// saved inside it (a resume goes on from there).
+    settle_from: Option<f64>,
     samples: Vec<ProbeSample>,
     summary: Summary,
     /// Grain specifications (for rebuilding the world with the structure).
@@ -1378,6 +1396,7 @@ pub fn run(
                 first_settlement: false,
                 failed: false,
                 min_fs: None,
+                settle_from: None,
                 samples: Vec::new(),
                 summary: Summary {
                     scenario: sp.name.clone(),
@@ -1466,16 +1485,36 @@ pub fn run(
                     w.set_gravity([0.0, 0.0, -n_g]);
                 }
                 if !sp.soil.frozen {
-                    flow = settle(
-                        w,
-                        v_settle,
-                        settle_t,
-                        check,
-                        progress,
-                        name,
-                        st.time_offset,
-                        &opts.stop,
-                    )?;
+                    // from the stage's start, or from where a checkpoint inside it was saved
+                    let t0 = *st.settle_from.get_or_insert(w.time());
+                    loop {
+                        let Phase::Dry(w) = &mut st.phase else {
+                            unreachable!()
+                        };
+                        flow = settle(
+                            w,
+                            v_settle,
+                            t0,
+                            settle_t,
+                            check,
+                            progress,
+                            name,
+                            st.time_offset,
+                            &opts.stop,
+                            Some((opts.checkpoint_interval_s, last_checkpoint)),
+                        )?;
+                        if flow != Flow::Paused {
+                            break;
+                        }
+                        if !opts.stop.abandons() {
+                            st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+                            checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
+                        }
+                        last_checkpoint = Instant::now();
+                    }
+                    if flow == Flow::Done {
+                        st.settle_from = None;
+                    }
                 }
             }
             ("place_structure", Phase::Dry(w)) => {
@@ -1484,15 +1523,19 @@ pub fn run(
                     st.steps_offset += w.steps();
                     let (mut nw, gr) = place_structures(s, w, &st.specs)?;
                     st.ground = gr;
+                    // no checkpoint inside: a resume places the structure again
+                    let t0 = nw.time();
                     flow = settle(
                         &mut nw,
                         v_settle,
+                        t0,
                         settle_t,
                         check,
                         progress,
                         name,
                         st.time_offset,
                         &opts.stop,
+                        None,
                     )?;
                     if let Some(c) = nw.clumps.first() {
                         st.pose0 = (c.pos, c.orientation);
@@ -1556,8 +1599,9 @@ pub fn run(
                     &mut last_checkpoint,
                 )?;
                 if flow == Flow::Stopped && !opts.stop.abandons() {
-                    // the wet stages resume exactly from here; a settling stage starts again
-                    // from the last stage end's checkpoint
+                    // the wet stages resume exactly from here; a settling stage resumes from its
+                    // last checkpoint (a stage end's, or one saved inside settle_1g or
+                    // settle_ng)
                     st.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
                     checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
                 }
@@ -1627,6 +1671,7 @@ pub fn run(
         if !opts.stop.abandons() {
             checkpoint::save(&dir.join("checkpoints").join(format!("{name}.ckpt")), &st)?;
             checkpoint::save(&dir.join("checkpoints").join("latest.ckpt"), &st)?;
+            last_checkpoint = Instant::now();
         }
         if opts.stop_after.as_deref() == Some(name) {
             break;
