@@ -284,7 +284,7 @@ fn tiny_levee_failure_reports_the_head_difference() {
 /// Checks that each head of a run's `summary.json` (the upstream level above the ground) has
 /// beside it the head difference (upstream minus downstream level) of the same probe sample of
 /// the rise, and that the two differ (the tailwater of these runs is not at the ground);
-/// returns the events that had a head.
+/// returns those of the three heads that the run has.
 fn heads_match_probes(dir: &std::path::Path) -> Vec<&'static str> {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();

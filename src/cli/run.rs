@@ -65,8 +65,7 @@ pub fn validate(path: &Path) -> ExitCode {
 /// Ctrl-C (SIGINT) or SIGTERM stops the run as the service's dismissal does: the wet stages
 /// save `latest.ckpt` where they are (a settling stage keeps its last one), the trajectory and
 /// `probes.csv` keep what ran, and the command says how to resume and exits with 128 + the
-/// signal's number. A second signal ends
-/// the process at once.
+/// signal's number. A second signal ends the process at once.
 pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOptions) -> ExitCode {
     if let Some(stage) = &opts.stop_after
         && !levee::run::STAGES.contains(&stage.as_str())
