@@ -264,16 +264,13 @@ fn tiny_levee_failure_reports_the_head_difference() {
     let scenario = dir.join("tiny-fails.json");
     std::fs::write(&scenario, spec.to_string()).unwrap();
     let out_dir = dir.join("out");
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args(["run", scenario.to_str().unwrap(), "--out"])
-        .arg(&out_dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let summary = run_levee(&[
+        "run",
+        scenario.to_str().unwrap(),
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(summary["failure_head_m"].is_number(), "{summary}");
     assert_eq!(
         heads_match_probes(&out_dir),
         ["failure", "min_safety_factor"]
@@ -461,35 +458,23 @@ fn resume_and_start_from_a_saved_stage() {
         v["water_levels"]["upstream"]["rise_rate_pa_s"] = 400.into()
     });
     let cut = base.join("slow-cut");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args(["run", base.join("slow.json").to_str().unwrap(), "--out"])
-        .arg(&cut)
-        .args(["--from", &saved])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stderr.take().unwrap()));
-    let mut log = String::new();
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        log += &line;
-        log.push('\n');
-        if line.starts_with("rise:") {
-            break;
-        }
-    }
     // into the rise (it lasts about a second of wall time here)
-    std::thread::sleep(std::time::Duration::from_millis(100));
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    for line in lines {
-        log += &line.unwrap();
-        log.push('\n');
-    }
-    assert_eq!(child.wait().unwrap().code(), Some(130), "{log}");
+    let (code, log) = interrupted_run(
+        &[
+            "run",
+            base.join("slow.json").to_str().unwrap(),
+            "--out",
+            cut.to_str().unwrap(),
+            "--from",
+            &saved,
+        ],
+        "rise:",
+        || {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            true
+        },
+    );
+    assert_eq!(code, Some(130), "{log}");
     assert!(log.contains("interrupted (SIGINT) in stage rise"), "{log}");
     assert!(log.contains("resume it from where it stopped"), "{log}");
     assert!(log.contains("--resume"), "{log}");
@@ -568,49 +553,24 @@ fn settling_stage_resumes_from_inside() {
         "settle_1g ended at {stage_end} s"
     );
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args(["run", scenario, "--out"])
-        .arg(&cut)
-        .args([
+    // once the stage has saved a checkpoint inside it (it lasts about a second of wall time
+    // here, the first one comes after 0.05 s)
+    let ckpt = cut.join("checkpoints/latest.ckpt");
+    let (code, log) = interrupted_run(
+        &[
+            "run",
+            scenario,
+            "--out",
+            cut.to_str().unwrap(),
             "--stop-after",
             "settle_1g",
             "--checkpoint-interval-s",
             "0.05",
-        ])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stderr.take().unwrap()));
-    let mut log = String::new();
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        log += &line;
-        log.push('\n');
-        if line.starts_with("settle_1g:") {
-            break;
-        }
-    }
-    // once the stage has saved a checkpoint inside it (it lasts about a second of wall time
-    // here, the first one comes after 0.05 s)
-    let ckpt = cut.join("checkpoints/latest.ckpt");
-    let wait = std::time::Instant::now();
-    while !ckpt.exists() {
-        assert!(
-            wait.elapsed().as_secs() < 120,
-            "no checkpoint inside settle_1g: {log}"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    for line in lines {
-        log += &line.unwrap();
-        log.push('\n');
-    }
-    assert_eq!(child.wait().unwrap().code(), Some(130), "{log}");
+        ],
+        "settle_1g:",
+        || ckpt.exists(),
+    );
+    assert_eq!(code, Some(130), "{log}");
     assert!(
         log.contains("interrupted (SIGINT) in stage settle_1g"),
         "{log}"
@@ -637,6 +597,42 @@ fn settling_stage_resumes_from_inside() {
         whole["stages"][0]["model_time_end_s"]
     );
     std::fs::remove_dir_all(&base).ok();
+}
+
+/// Runs `levee ARGS` and reads its log until a line starts with `line`; then, once `ready()`
+/// holds (asked every 5 ms, for at most two minutes), sends it SIGINT. Returns its exit code
+/// and its whole log.
+fn interrupted_run(args: &[&str], line: &str, ready: impl Fn() -> bool) -> (Option<i32>, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(args)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stderr.take().unwrap()));
+    let mut log = String::new();
+    for l in lines.by_ref() {
+        let l = l.unwrap();
+        log += &l;
+        log.push('\n');
+        if l.starts_with(line) {
+            break;
+        }
+    }
+    let wait = std::time::Instant::now();
+    while !ready() {
+        assert!(wait.elapsed().as_secs() < 120, "never ready: {log}");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    for l in lines {
+        log += &l.unwrap();
+        log.push('\n');
+    }
+    (child.wait().unwrap().code(), log)
 }
 
 /// `levee verify --quick --json`: every case with its reference, expected and measured values,
