@@ -254,15 +254,7 @@ fn tiny_levee_runs_and_writes_outputs() {
 /// the failure's head difference is reported too.
 #[test]
 fn tiny_levee_failure_reports_the_head_difference() {
-    let dir = std::env::temp_dir().join(format!("levee-run-fail-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
-    let mut spec: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    spec["failure"]["failure_tilt_deg"] = 10.0.into();
-    let scenario = dir.join("tiny-fails.json");
-    std::fs::write(&scenario, spec.to_string()).unwrap();
+    let (dir, scenario) = tiny_variant("fail", |v| v["failure"]["failure_tilt_deg"] = 10.0.into());
     let out_dir = dir.join("out");
     let summary = run_levee(&[
         "run",
@@ -527,16 +519,10 @@ fn resume_and_start_from_a_saved_stage() {
 /// model time.)
 #[test]
 fn settling_stage_resumes_from_inside() {
-    let base = std::env::temp_dir().join(format!("levee-settle-cut-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    std::fs::create_dir_all(&base).unwrap();
-    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
-    let mut spec: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    spec["stages"]["settle_velocity_m_s"] = 1e-12.into();
-    spec["stages"]["settle_max_time_s"] = 10.0.into();
-    let scenario = base.join("long-settle.json");
-    std::fs::write(&scenario, spec.to_string()).unwrap();
+    let (base, scenario) = tiny_variant("settle-cut", |v| {
+        v["stages"]["settle_velocity_m_s"] = 1e-12.into();
+        v["stages"]["settle_max_time_s"] = 10.0.into();
+    });
     let scenario = scenario.to_str().unwrap();
     let (whole, cut) = (base.join("whole"), base.join("cut"));
     let whole = run_levee(&[
@@ -597,6 +583,23 @@ fn settling_stage_resumes_from_inside() {
         whole["stages"][0]["model_time_end_s"]
     );
     std::fs::remove_dir_all(&base).ok();
+}
+
+/// A fresh folder for a test, and in it the tiny levee with `change` made to it.
+fn tiny_variant(
+    name: &str,
+    change: impl FnOnce(&mut serde_json::Value),
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("levee-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    change(&mut spec);
+    let scenario = dir.join(format!("{name}.json"));
+    std::fs::write(&scenario, spec.to_string()).unwrap();
+    (dir, scenario)
 }
 
 /// Runs `levee ARGS` and reads its log until a line starts with `line`; then, once `ready()`
