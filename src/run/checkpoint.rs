@@ -16,7 +16,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
-/// Format version; bumped whenever a physics type's fields change.
+/// Format version; bumped whenever the fields of a saved type (physics or run state) change.
 pub const VERSION: u32 = 6;
 
 /// Encodes a state.
