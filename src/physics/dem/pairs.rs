@@ -4,7 +4,8 @@
 //!
 //! 1. *select*: walk the chunk's list entries, reading only positions and radii, and write the
 //!    touching ones into a compact array (branch-free: every entry is written, the count advances
-//!    only for touching ones);
+//!    only for touching ones), asking for the records of the partners [`PREFETCH_AHEAD`]
+//!    entries on, which the force phase reads next;
 //! 2. *force*: gather the touching entries [`LANES`] at a time into structure-of-arrays
 //!    lanes, each with its history from the last evaluation's touching set (zero for a pair
 //!    that has just come into contact: a merge of two sorted arrays; a pair that separated is
@@ -269,7 +270,15 @@ pub(crate) fn pair_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool
     let mut touching = 0usize;
     for cc in chunks.iter() {
         touching += cc.sets[cc.cur].count;
-        for s in &cc.spill {
+        for (k, s) in cc.spill.iter().enumerate() {
+            // In a world larger than the cache the spills and the loads they go to have left
+            // it; this loop is short per spill, so it asks for both well ahead.
+            if let Some(a) = cc.spill.get(k + SPILL_AHEAD) {
+                prefetch(&ps.load, a.j as usize);
+                if k + 2 * SPILL_AHEAD < cc.spill.len() {
+                    prefetch(&cc.spill, k + 2 * SPILL_AHEAD);
+                }
+            }
             let l: &mut Load = &mut ps.load[s.j as usize];
             l.force = add(l.force, s.force);
             l.torque = add(l.torque, s.torque);
@@ -350,9 +359,15 @@ fn chunk_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
 
     // 1. select
     let mut cnt = 0usize;
+    let end = row_start[hi] as usize;
     for i in lo..hi {
         let si = at(shape, i);
         for k in row_start[i] as usize..row_start[i + 1] as usize {
+            if k + PREFETCH_AHEAD < end {
+                let q = (at(partner, k + PREFETCH_AHEAD) & INDEX_MASK) as usize;
+                prefetch(shape, q);
+                prefetch(motion, q);
+            }
             let p = at(partner, k);
             let sj = at(shape, (p & INDEX_MASK) as usize);
             let d = sub(add(sj.pos, at(shifts, (p >> INDEX_BITS) as usize)), si.pos);
@@ -454,6 +469,33 @@ fn chunk_forces<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
     }
     *new_count = cnt;
     *cur = 1 - *cur;
+}
+
+/// List entries between a partner's prefetch in the select and its own entry (about ten
+/// rows). A partner's records are first read at the leading edge of the sweep, about one
+/// cell slab ahead of the row. In a world larger than the cache the hardware prefetchers did
+/// not have them there in time: at 400,000 particles a quarter of the force pass's samples
+/// waited on the partner's `Motion` before this prefetch (BENCHMARKS.md, session 17).
+const PREFETCH_AHEAD: usize = 64;
+
+/// Spills between a target's prefetch and its own addition.
+const SPILL_AHEAD: usize = 64;
+
+/// Asks for the cache line of `s[i]`: a hint, with no effect on results, and none where the
+/// target has no prefetch instruction. Callers pass indices in range (checked in debug
+/// builds); one out of range would only prefetch a useless line.
+#[inline(always)]
+pub(crate) fn prefetch<T>(s: &[T], i: usize) {
+    debug_assert!(i < s.len());
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults, whatever the address, and `wrapping_add` forms the
+    // address without the in-bounds requirement of `add`.
+    unsafe {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        _mm_prefetch::<_MM_HINT_T0>(s.as_ptr().wrapping_add(i).cast::<i8>());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (s, i);
 }
 
 /// Reads `s[i]` without a bounds check in release builds.

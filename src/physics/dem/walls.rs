@@ -2,6 +2,7 @@
 //! partner of infinite mass and radius, so `R* = r_i` and `m* = m_i`.
 
 use crate::physics::dem::contact::{PairParams, contact_force};
+use crate::physics::dem::pairs::prefetch;
 use crate::physics::dem::particles::{MaterialId, Motion, ParticleId, ParticleSet, Shape};
 use crate::physics::math::{V3, ZERO, add, axpy, cross, dot, norm, scale, sub};
 
@@ -104,6 +105,9 @@ impl WallList {
     }
 }
 
+/// Wall entries between a particle's prefetch and its own evaluation.
+const WALL_AHEAD: usize = 16;
+
 /// Adds every wall contact's force and torque to the particles' loads (in the fixed order of
 /// the wall list) and returns the force the particles exert on each wall.
 pub(crate) fn wall_pass<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
@@ -116,7 +120,14 @@ pub(crate) fn wall_pass<const HERTZ: bool, const RATIO: bool, const ROLL: bool>(
 ) -> Vec<V3> {
     let mut reaction = vec![ZERO; walls.len()];
     let mut touching = 0;
-    for (&(i, w), hist) in list.entries.iter().zip(list.hist.iter_mut()) {
+    for (e, (&(i, w), hist)) in list.entries.iter().zip(list.hist.iter_mut()).enumerate() {
+        // The particles at the walls are scattered through the storage order: in a world
+        // larger than the cache each one's records would be a wait on memory.
+        if let Some(&(a, _)) = list.entries.get(e + WALL_AHEAD) {
+            prefetch(&ps.shape, a as usize);
+            prefetch(&ps.motion, a as usize);
+            prefetch(&ps.load, a as usize);
+        }
         let (i, w) = (i as usize, w as usize);
         let wall = &walls[w];
         let s = ps.shape[i];
