@@ -71,6 +71,74 @@ fn bench_dem_json_has_the_documented_fields() {
     assert_eq!(v["state_hash"], run("2")["state_hash"]);
 }
 
+/// `levee bench dem --against N` steps two lattices in turn, `--slice` steps at a time: each
+/// world ends bitwise where a run of its own ends (the turns split its steps, nothing else),
+/// and the ratio is that of the two rates it reports.
+#[test]
+fn bench_dem_against_steps_two_worlds_in_turn() {
+    let json = |args: &[&str]| {
+        let out = levee(args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str::<serde_json::Value>(&String::from_utf8(out.stdout).unwrap()).unwrap()
+    };
+    let single = |n: &str| {
+        json(&[
+            "bench",
+            "dem",
+            "--particles",
+            n,
+            "--steps",
+            "70",
+            "--gravity",
+            "981",
+            "--json",
+        ])
+    };
+    let pair = json(&[
+        "bench",
+        "dem",
+        "--particles",
+        "1200",
+        "--against",
+        "2600",
+        "--slice",
+        "25",
+        "--steps",
+        "70",
+        "--gravity",
+        "981",
+        "--json",
+    ]);
+    assert_eq!(pair["slice"], 25);
+    let w = pair["worlds"].as_array().unwrap();
+    assert_eq!(w.len(), 2);
+    for (r, n) in w.iter().zip(["1200", "2600"]) {
+        let alone = single(n);
+        assert_eq!(r["particles"], alone["particles"]);
+        assert_eq!(r["steps"], 70);
+        assert_eq!(r["state_hash"], alone["state_hash"], "{n} particles");
+        assert_eq!(r["neighbor_rebuilds"], alone["neighbor_rebuilds"]);
+    }
+    let rate = |r: &serde_json::Value| r["particle_steps_per_s"].as_f64().unwrap();
+    let ratio = pair["ratio"].as_f64().unwrap();
+    let expected = rate(&w[1]) / rate(&w[0]);
+    assert!(
+        (ratio - expected).abs() <= 1e-12 * expected,
+        "{ratio} against {expected}"
+    );
+    let bad = levee(&["bench", "dem", "--against", "100", "--slice", "0"]);
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--slice"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}
+
 /// A malformed initial state is refused with the line and the reason.
 #[test]
 fn bench_dem_rejects_a_bad_init_file() {

@@ -108,6 +108,14 @@ pub struct DemArgs {
     /// has it, by default; the results are bitwise the same with either).
     #[arg(long)]
     kernel: Option<Kernel>,
+    /// Particle count of a second generated lattice, stepped in turn with the first,
+    /// `--slice` steps at a time, and the ratio of its rate to the first's: a host whose speed
+    /// drifts then slows both alike (issue 2's scaling target, 400,000 against 22,303).
+    #[arg(long)]
+    against: Option<usize>,
+    /// Steps per turn with `--against`.
+    #[arg(long, default_value_t = 250)]
+    slice: u64,
     /// Print one JSON line instead of a table.
     #[arg(long)]
     json: bool,
@@ -142,31 +150,110 @@ fn dem(a: DemArgs) -> Result<()> {
         .num_threads(a.threads)
         .build()
         .context("starting the thread pool")?;
+    if let Some(n) = a.against {
+        return dem_pair(&a, init, n, &pool);
+    }
     let (world, wall_s) = pool.install(|| -> Result<_> {
         let mut world = settle_world(&init, a.gravity, a.dt, a.skin)?;
         drop(init);
-        if let Some(k) = a.kernel {
-            let got = world.set_kernel(k);
-            if got != k {
-                bail!(
-                    "--kernel {}: this CPU lacks its instructions (the widest it runs is {})",
-                    k.name(),
-                    got.name()
-                );
-            }
-        }
+        set_kernel(&mut world, a.kernel)?;
         let t = Instant::now();
         world.run(a.steps)?;
         Ok((world, t.elapsed().as_secs_f64()))
     })?;
+    let out = dem_report(&world, &a, wall_s, peak_rss_bytes());
+    if a.json {
+        println!("{out}");
+    } else {
+        print_dem(&out);
+    }
+    Ok(())
+}
+
+/// `levee bench dem --against N`: the two worlds stepped in turn, `--slice` steps each, every
+/// turn timed on its own. Each turn starts with the cache holding the other world's data; a
+/// 22k world refills its few megabytes in about a millisecond, against about a second for a
+/// turn of 250 steps (an estimate from the sizes, not a measurement). Peak memory is left out
+/// of the reports: the process holds both worlds.
+fn dem_pair(a: &DemArgs, init: SettleInit, against: usize, pool: &rayon::ThreadPool) -> Result<()> {
+    if against == 0 || a.slice == 0 {
+        bail!("--against and --slice must be at least 1");
+    }
+    let second = generate_init(against, a.seed);
+    let (worlds, walls) = pool.install(|| -> Result<_> {
+        let mut worlds = [
+            settle_world(&init, a.gravity, a.dt, a.skin)?,
+            settle_world(&second, a.gravity, a.dt, a.skin)?,
+        ];
+        for w in &mut worlds {
+            set_kernel(w, a.kernel)?;
+        }
+        let mut walls = [0.0f64; 2];
+        let mut done = 0;
+        while done < a.steps {
+            let n = a.slice.min(a.steps - done);
+            for (w, wall) in worlds.iter_mut().zip(&mut walls) {
+                let t = Instant::now();
+                w.run(n)?;
+                *wall += t.elapsed().as_secs_f64();
+            }
+            done += n;
+        }
+        Ok((worlds, walls))
+    })?;
+    let reports: Vec<_> = worlds
+        .iter()
+        .zip(walls)
+        .map(|(w, wall)| dem_report(w, a, wall, None))
+        .collect();
+    let rate = |r: &serde_json::Value| r["particle_steps_per_s"].as_f64().unwrap_or(f64::NAN);
+    let ratio = rate(&reports[1]) / rate(&reports[0]);
+    if a.json {
+        let out = serde_json::json!({ "slice": a.slice, "worlds": reports, "ratio": ratio });
+        println!("{out}");
+    } else {
+        for r in &reports {
+            print_dem(r);
+        }
+        println!(
+            "rate of {} particles / rate of {}: {ratio:.3} (turns of {} steps)",
+            worlds[1].particles.len(),
+            worlds[0].particles.len(),
+            a.slice
+        );
+    }
+    Ok(())
+}
+
+/// Runs `world` on `kernel` when one is asked for, or says that this CPU lacks it.
+fn set_kernel(world: &mut levee::physics::world::World, kernel: Option<Kernel>) -> Result<()> {
+    if let Some(k) = kernel {
+        let got = world.set_kernel(k);
+        if got != k {
+            bail!(
+                "--kernel {}: this CPU lacks its instructions (the widest it runs is {})",
+                k.name(),
+                got.name()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The JSON report of one benchmark world after `a.steps` steps in `wall_s` seconds.
+fn dem_report(
+    world: &levee::physics::world::World,
+    a: &DemArgs,
+    wall_s: f64,
+    rss: Option<u64>,
+) -> serde_json::Value {
     let n = world.particles.len();
     let c = &world.counters;
     let pps = n as f64 * a.steps as f64 / wall_s;
     let ke = world.particles.kinetic_energy_translational();
     let ke_rot = world.particles.kinetic_energy_rotational();
     let cpp = 2.0 * world.touching_pairs() as f64 / n as f64;
-    let rss = peak_rss_bytes();
-    let out = serde_json::json!({
+    serde_json::json!({
         "particles": n,
         "steps": a.steps,
         "threads": a.threads,
@@ -186,38 +273,52 @@ fn dem(a: DemArgs) -> Result<()> {
         "integrate_s": c.integrate_time.as_secs_f64(),
         "peak_rss_bytes": rss,
         "peak_rss_bytes_per_particle": rss.map(|r| r as f64 / n as f64),
-    });
-    if a.json {
-        println!("{out}");
-    } else {
+    })
+}
+
+/// The table of one benchmark world, from its [`dem_report`].
+fn print_dem(r: &serde_json::Value) {
+    let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "DEM settle benchmark: {} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s, {} kernel",
+        r["particles"],
+        r["steps"],
+        r["threads"],
+        f("gravity_m_s2"),
+        f("dt_s"),
+        r["kernel"].as_str().unwrap_or("?")
+    );
+    println!(
+        "  particle-steps/s      {:.4e}   ({:.3} s)",
+        f("particle_steps_per_s"),
+        f("wall_s")
+    );
+    println!(
+        "  neighbour / contact / integrate   {:.3} / {:.3} / {:.3} s",
+        f("neighbor_s"),
+        f("contact_s"),
+        f("integrate_s")
+    );
+    println!(
+        "  kinetic energy        {:.4e} J (rotational {:.4e} J)",
+        f("kinetic_energy_j"),
+        f("rotational_energy_j")
+    );
+    println!("  contacts per particle {:.4}", f("contacts_per_particle"));
+    println!("  neighbour rebuilds    {}", r["neighbor_rebuilds"]);
+    println!(
+        "  state hash            {}",
+        r["state_hash"].as_str().unwrap_or("?")
+    );
+    if let (Some(b), Some(per)) = (
+        r["peak_rss_bytes"].as_f64(),
+        r["peak_rss_bytes_per_particle"].as_f64(),
+    ) {
         println!(
-            "DEM settle benchmark: {n} particles, {} steps, {} thread(s), g = {} m/s², dt = {:.3e} s, {} kernel",
-            a.steps,
-            a.threads,
-            a.gravity,
-            world.dt(),
-            world.kernel().name()
+            "  peak memory           {:.1} MB ({per:.0} B/particle)",
+            b / 1e6
         );
-        println!("  particle-steps/s      {pps:.4e}   ({wall_s:.3} s)");
-        println!(
-            "  neighbour / contact / integrate   {:.3} / {:.3} / {:.3} s",
-            c.neighbor_time.as_secs_f64(),
-            c.contact_time.as_secs_f64(),
-            c.integrate_time.as_secs_f64()
-        );
-        println!("  kinetic energy        {ke:.4e} J (rotational {ke_rot:.4e} J)");
-        println!("  contacts per particle {cpp:.4}");
-        println!("  neighbour rebuilds    {}", c.neighbor_rebuilds);
-        println!("  state hash            {:016x}", world.state_hash());
-        if let Some(r) = rss {
-            println!(
-                "  peak memory           {:.1} MB ({:.0} B/particle)",
-                r as f64 / 1e6,
-                r as f64 / n as f64
-            );
-        }
     }
-    Ok(())
 }
 
 fn read_init(path: &Option<PathBuf>) -> Result<SettleInit> {

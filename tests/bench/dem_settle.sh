@@ -5,6 +5,7 @@
 #   bash tests/bench/dem_settle.sh                 # levee + LIGGGHTS, 1 g and 100 g, 1 and 2 threads
 #   PEERS="liggghts lammps" REPEATS=3 bash tests/bench/dem_settle.sh
 #   SCALING=1 GRAVITIES= bash tests/bench/dem_settle.sh   # only levee at 22k, 100k, 400k particles
+#                                                         # (alone, then each in turn with 22k)
 #
 # Knobs: NSTEPS (20000), REPEATS (3), GRAVITIES ("9.81 981"), THREADS ("1 2"), PEERS
 # ("liggghts"), OUTDIR (/tmp/levee-bench), LEVEE (target/release/levee), SCALING (0),
@@ -53,5 +54,10 @@ if [ "$SCALING" = 1 ]; then
   for n in 22303 100000 400000; do
     line=$("$LEVEE" bench dem --particles "$n" --steps "$SCALING_STEPS" --gravity "$SCALING_GRAVITY" --threads 1 --json)
     echo "SCALING n=$n $line"
+  done
+  # the same sizes stepped in turn with 22k in one process, for ratios a drifting host cannot skew
+  for n in 100000 400000; do
+    line=$("$LEVEE" bench dem --particles 22303 --against "$n" --steps "$SCALING_STEPS" --gravity "$SCALING_GRAVITY" --threads 1 --json)
+    echo "SCALING-PAIR n=$n $line"
   done
 fi
