@@ -692,6 +692,179 @@ fn every_kernel_gives_bitwise_identical_states() {
     }
 }
 
+/// The pairs within reach (closer than the sum of the radii and the skin, under the periodic
+/// image that brings them nearest), by a search of every pair, as (lower id, higher id, image
+/// of the higher one in periods per axis).
+fn pairs_within_reach(w: &World) -> Vec<(u32, u32, [i64; 3])> {
+    let ps = &w.particles;
+    let d = &w.params().domain;
+    let len: [f64; 3] = std::array::from_fn(|a| d.hi[a] - d.lo[a]);
+    let images = |a: usize| if d.periodic[a] { -2i64..=2 } else { 0..=0 };
+    let clump_of = |k: usize| ps.clump[k];
+    let mut out = Vec::new();
+    for a in 0..ps.len() {
+        for b in a + 1..ps.len() {
+            let (sa, sb) = (ps.shape[a], ps.shape[b]);
+            if clump_of(a) != u32::MAX && clump_of(a) == clump_of(b) {
+                continue; // members of one body
+            }
+            if ps.motion[a].inv_mass == 0.0 && ps.motion[b].inv_mass == 0.0 {
+                continue; // two frozen particles
+            }
+            let reach = sa.radius + sb.radius + w.skin();
+            let mut found = Vec::new();
+            for i in images(0) {
+                for j in images(1) {
+                    for k in images(2) {
+                        let im = [i, j, k];
+                        let r2: f64 = (0..3)
+                            .map(|x| sb.pos[x] + im[x] as f64 * len[x] - sa.pos[x])
+                            .map(|v| v * v)
+                            .sum();
+                        if r2 < reach * reach {
+                            found.push(im);
+                        }
+                    }
+                }
+            }
+            assert!(
+                found.len() <= 1,
+                "a pair in reach under two images: {found:?}"
+            );
+            if let Some(&im) = found.first() {
+                let (ia, ib) = (ps.id[a].0, ps.id[b].0);
+                out.push(if ia < ib {
+                    (ia, ib, im)
+                } else {
+                    (ib, ia, im.map(|v| -v))
+                });
+            }
+        }
+    }
+    out.sort_unstable();
+    out
+}
+
+/// The listed pairs in the form of [`pairs_within_reach`], checking that none is listed twice.
+fn listed_pairs(w: &World) -> Vec<(u32, u32, [i64; 3])> {
+    let d = &w.params().domain;
+    let len: [f64; 3] = std::array::from_fn(|a| d.hi[a] - d.lo[a]);
+    let mut out: Vec<_> = w
+        .listed_pairs_by_id()
+        .into_iter()
+        .map(|(a, b, shift)| {
+            let im = std::array::from_fn(|x| (shift[x] / len[x]).round() as i64);
+            if a.0 < b.0 {
+                (a.0, b.0, im)
+            } else {
+                (b.0, a.0, im.map(|v: i64| -v))
+            }
+        })
+        .collect();
+    out.sort_unstable();
+    let n = out.len();
+    out.dedup_by_key(|p| (p.0, p.1));
+    assert_eq!(out.len(), n, "a pair listed twice");
+    out
+}
+
+/// The neighbour list holds exactly the pairs within reach, each once under the right periodic
+/// image, as a search of every pair finds them: at the first build and after a rebuild by each
+/// kernel, in boxes whose periodic axes have 2, 3 and 9 cells (where the stencil's cells wrap
+/// and repeat), on a fully periodic box with a clump across its faces and frozen particles (the
+/// list's exclusions), and in a bounded box. Reference: the definition of a Verlet list
+/// (Allen & Tildesley, *Computer Simulation of Liquids*, §5.3).
+#[test]
+fn neighbour_list_holds_exactly_the_pairs_within_reach() {
+    use levee::physics::clump::MemberSphere;
+    use levee::physics::dem::Kernel;
+    use levee::physics::world::ClumpSpec;
+    use nalgebra::Vector3;
+    let skin = 5e-4;
+    let cutoff = 2.0 * 1.2e-3 + skin; // the largest radius is 1.2 mm
+    let cases: [([f64; 3], [bool; 3], bool); 5] = [
+        ([10.0, 2.5, 10.0], [false, true, false], false),
+        ([10.0, 3.5, 10.0], [false, true, false], false),
+        ([6.0, 9.5, 6.0], [false, true, false], false),
+        ([4.5, 4.5, 4.5], [true, true, true], true),
+        ([7.0, 5.0, 6.0], [false, false, false], false),
+    ];
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(23);
+    let mut u = move || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    for (cells, periodic, extras) in cases {
+        let hi = cells.map(|c| c * cutoff);
+        let p = DemParams {
+            dt: None,
+            gravity: [0.0; 3],
+            skin: Some(skin),
+            local_damping: 0.0,
+            domain: Domain {
+                lo: [0.0; 3],
+                hi,
+                periodic,
+            },
+        };
+        let mut b = WorldBuilder::new(p, ContactTable::single(levee::bench::settle_contact()));
+        // about 12 % solid: some overlaps, most pairs apart
+        let n = (0.12 * hi.iter().product::<f64>() / (4.19 * 1e-9)) as usize;
+        for k in 0..n {
+            let pos = std::array::from_fn(|a| u() * hi[a]);
+            let mut sp = SphereSpec::new(pos, 0.8e-3 + 0.4e-3 * u(), 2650.0);
+            sp.vel = std::array::from_fn(|_| 10.0 * (u() - 0.5));
+            sp.frozen = extras && k % 7 == 0;
+            b.add_sphere(sp);
+        }
+        if extras {
+            // a body across the upper y and z faces: members outside the box
+            b.add_clump(ClumpSpec {
+                spheres: (0..3)
+                    .map(|k| MemberSphere {
+                        pos: Vector3::new(
+                            0.3 * hi[0],
+                            hi[1] - 0.5e-3,
+                            hi[2] - 1e-3 + 1e-3 * k as f64,
+                        ),
+                        radius: 1.0e-3,
+                    })
+                    .collect(),
+                density: 2650.0,
+                material: MaterialId(0),
+                vel: [0.0, 5.0, 5.0],
+                angvel: [0.0; 3],
+                planar: None,
+            });
+        }
+        let mut w = b.build().unwrap();
+        let what = format!("{cells:?} cells, periodic {periodic:?}");
+        let expect = pairs_within_reach(&w);
+        assert!(
+            expect.len() > 50,
+            "{what}: too few pairs to check ({})",
+            expect.len()
+        );
+        assert_eq!(listed_pairs(&w), expect, "{what}: first build");
+        let mut kernels = vec![Kernel::Portable];
+        if Kernel::detect() >= Kernel::Avx2 {
+            kernels.push(Kernel::Avx2);
+        }
+        for k in kernels {
+            assert_eq!(w.set_kernel(k), k);
+            let rebuilds = w.counters.neighbor_rebuilds;
+            let mut steps = 0;
+            while w.counters.neighbor_rebuilds == rebuilds {
+                w.step().unwrap();
+                steps += 1;
+                assert!(steps < 2000, "{what}: no rebuild");
+            }
+            assert_eq!(
+                listed_pairs(&w),
+                pairs_within_reach(&w),
+                "{what}: rebuilt by {k:?}"
+            );
+        }
+    }
+}
+
 /// `World::run` fuses each step's second half kick with the next step's first half: it must
 /// give bitwise the same state as stepping one at a time.
 #[test]

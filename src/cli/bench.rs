@@ -104,8 +104,8 @@ pub struct DemArgs {
     /// Seed of a generated lattice.
     #[arg(long, default_value_t = 20_240_611)]
     seed: u64,
-    /// Instruction set of the force pass and the kick: portable or avx2 (avx2 where this CPU
-    /// has it, by default; the results are bitwise the same with either).
+    /// Instruction set of the force pass, the kick and the list build: portable or avx2 (avx2
+    /// where this CPU has it, by default; the results are bitwise the same with either).
     #[arg(long)]
     kernel: Option<Kernel>,
     /// Particle count of a second generated lattice, stepped in turn with the first,

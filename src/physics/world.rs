@@ -486,9 +486,9 @@ pub struct World {
     ext_row_fresh: bool,
     time: f64,
     steps: u64,
-    /// The instruction set of the force pass and the kick: not part of the state (every kernel
-    /// gives bitwise the same results), so a checkpoint leaves it out and a resumed world takes
-    /// the widest its CPU has.
+    /// The instruction set of the force pass, the kick and the list build: not part of the
+    /// state (every kernel gives bitwise the same results), so a checkpoint leaves it out and a
+    /// resumed world takes the widest its CPU has.
     #[serde(skip, default = "Kernel::detect")]
     kernel: Kernel,
 }
@@ -514,14 +514,15 @@ impl World {
         self.step_inner(false)
     }
 
-    /// The instruction set the force pass and the kick run on.
+    /// The instruction set the force pass, the kick and the list build run on.
     pub fn kernel(&self) -> Kernel {
         self.kernel
     }
 
-    /// Runs the force pass and the kick on `kernel`, or on the widest one this CPU has where it
-    /// lacks `kernel`'s instructions; returns the one that will run. Results are bitwise the
-    /// same with every kernel (see [`Kernel`]); this is for measuring them side by side.
+    /// Runs the force pass, the kick and the list build on `kernel`, or on the widest one this
+    /// CPU has where it lacks `kernel`'s instructions; returns the one that will run. Results
+    /// are bitwise the same with every kernel (see [`Kernel`]); this is for measuring them side
+    /// by side.
     pub fn set_kernel(&mut self, kernel: Kernel) -> Kernel {
         self.kernel = kernel.min(Kernel::detect());
         self.kernel
@@ -637,6 +638,7 @@ impl World {
             &self.params.domain,
             self.skin,
             self.max_radius,
+            self.kernel,
         );
         let ps = &self.particles;
         self.wall_list.rebuild(
@@ -879,6 +881,22 @@ impl World {
     /// Listed neighbour pairs.
     pub fn listed_pairs(&self) -> usize {
         self.list.entries()
+    }
+
+    /// The listed neighbour pairs of the last build, by persistent id: each pair once, with the
+    /// periodic shift (m) added to the second particle's position to bring it next to the
+    /// first. For checking the list against a search of every pair.
+    pub fn listed_pairs_by_id(&self) -> Vec<(ParticleId, ParticleId, V3)> {
+        let ids = &self.particles.id;
+        (0..self.particles.len())
+            .flat_map(|i| {
+                let row = self.list.row_start[i] as usize..self.list.row_start[i + 1] as usize;
+                row.map(move |k| {
+                    let (j, shift) = self.list.partner_of(k);
+                    (ids[i], ids[j], shift)
+                })
+            })
+            .collect()
     }
 
     /// Kinetic energy of everything that moves, translation and rotation (J).

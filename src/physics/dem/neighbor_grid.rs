@@ -15,6 +15,7 @@
 
 use rayon::prelude::*;
 
+use crate::physics::dem::pairs::Kernel;
 use crate::physics::dem::particles::{NO_CLUMP, ParticleSet, Shape};
 use crate::physics::math::{V3, ZERO, add, norm2, scale, sub};
 use crate::physics::params::Domain;
@@ -115,7 +116,12 @@ impl CellGrid {
             let i = t - ((t as f64) > f) as i64;
             let n = self.dims[a] as i64;
             c[a] = if self.periodic[a] {
-                i.rem_euclid(n) as usize
+                // (inside the box without the division)
+                (if (0..n).contains(&i) {
+                    i
+                } else {
+                    i.rem_euclid(n)
+                }) as usize
             } else {
                 i.clamp(0, n - 1) as usize
             };
@@ -129,61 +135,77 @@ impl CellGrid {
         (c[a] * self.dims[b] + c[b]) * self.dims[d] + c[d]
     }
 
-    /// The cell coordinates of a linear cell index (the inverse of [`CellGrid::linear`]).
-    #[inline]
-    fn unlinear(&self, lin: usize) -> [usize; 3] {
-        let [a, b, d] = self.order;
-        let mut c = [0usize; 3];
-        c[d] = lin % self.dims[d];
-        let t = lin / self.dims[d];
-        c[b] = t % self.dims[b];
-        c[a] = t / self.dims[b];
-        c
-    }
-
     #[inline]
     pub(crate) fn cell_of(&self, p: V3) -> usize {
         self.linear(self.coord(p))
     }
 
-    /// The cells of the 3×3×3 stencil around `c`, each with the periodic image (in periods per
-    /// axis) under which its particles are neighbours of `c`'s: a cell reached by wrapping past
-    /// the upper end holds particles near the lower end, seen one period up, and the other way
-    /// round. Out-of-range cells on bounded axes are dropped. A periodic axis of one or two cells
-    /// yields the same cell under different images, each checked (the box is more than twice the
-    /// cut-off, so at most one image of a pair is in range).
-    fn stencil(&self, c: [usize; 3], out: &mut Vec<(usize, [i64; 3])>) {
+    /// The cells of the 3×3×3 stencil around `c`, as runs of storage indices (`start` is the
+    /// first particle of each cell), each with the periodic image (in periods per axis) under
+    /// which its particles are neighbours of `c`'s: a cell reached by wrapping past the upper
+    /// end holds particles near the lower end, seen one period up, and the other way round.
+    /// Out-of-range cells on bounded axes are dropped. The cells come in the linear order (the
+    /// slowest axis's offset outermost), but for those reached by wrapping; cells that follow
+    /// each other in storage under the same image form one run. A periodic axis of one or two
+    /// cells yields the same cell under different images, each checked (the box is more than
+    /// twice the cut-off, so at most one image of a pair is in range).
+    fn runs(&self, c: [usize; 3], start: &[u32], out: &mut Vec<Run>) {
         out.clear();
-        for dx in -1i64..=1 {
-            for dy in -1i64..=1 {
-                for dz in -1i64..=1 {
-                    let off = [dx, dy, dz];
-                    let mut q = [0usize; 3];
-                    let mut image = [0i64; 3];
-                    let mut ok = true;
-                    for a in 0..3 {
-                        let n = self.dims[a] as i64;
-                        let v = c[a] as i64 + off[a];
-                        if self.periodic[a] {
-                            // one step past either end at most: no division needed
-                            let (w, im) = if v < 0 {
-                                (v + n, -1)
-                            } else if v >= n {
-                                (v - n, 1)
-                            } else {
-                                (v, 0)
-                            };
-                            q[a] = w as usize;
-                            image[a] = im;
-                        } else if v < 0 || v >= n {
-                            ok = false;
-                        } else {
-                            q[a] = v as usize;
-                        }
+        // Each axis's neighbouring coordinates and images, offset -1, 0, +1 in turn.
+        let opts = |a: usize| {
+            let mut o = [(0usize, 0i64); 3];
+            let mut k = 0;
+            let n = self.dims[a] as i64;
+            for off in -1i64..=1 {
+                let v = c[a] as i64 + off;
+                o[k] = if self.periodic[a] {
+                    // one step past either end at most: no division needed
+                    if v < 0 {
+                        ((v + n) as usize, -1)
+                    } else if v >= n {
+                        ((v - n) as usize, 1)
+                    } else {
+                        (v as usize, 0)
                     }
-                    if ok {
-                        out.push((self.linear(q), image));
-                    }
+                } else if v < 0 || v >= n {
+                    continue;
+                } else {
+                    (v as usize, 0)
+                };
+                k += 1;
+            }
+            (o, k)
+        };
+        let [a0, a1, a2] = self.order;
+        // Along the fastest axis: segments of consecutive cells (a wrapped cell never follows
+        // the one before it, so a segment has one image).
+        let (o2, n2) = opts(a2);
+        let mut segs = [(0usize, 0usize, 0i64); 3];
+        let mut ns = 0;
+        for &(q, im) in &o2[..n2] {
+            if ns > 0 && segs[ns - 1].1 + 1 == q {
+                segs[ns - 1].1 = q;
+            } else {
+                segs[ns] = (q, q, im);
+                ns += 1;
+            }
+        }
+        let (o0, n0) = opts(a0);
+        let (o1, n1) = opts(a1);
+        for &(q0, i0) in &o0[..n0] {
+            for &(q1, i1) in &o1[..n1] {
+                let base = (q0 * self.dims[a1] + q1) * self.dims[a2];
+                for &(first, last, i2) in &segs[..ns] {
+                    let mut im = [0i64; 3];
+                    im[a0] = i0;
+                    im[a1] = i1;
+                    im[a2] = i2;
+                    out.push(Run {
+                        lo: start[base + first] as usize,
+                        hi: start[base + last + 1] as usize,
+                        im,
+                        code: image_code(im) << INDEX_BITS,
+                    });
                 }
             }
         }
@@ -306,6 +328,13 @@ fn shift_code(s: [i64; 3]) -> u32 {
         "a neighbour pair {s:?} periods apart: the list encodes at most ±2 (a clump member far \
          outside the periodic box)"
     );
+    image_code(s)
+}
+
+/// [`shift_code`] of a shift known to be within ±2 periods on every axis.
+#[inline]
+fn image_code(s: [i64; 3]) -> u32 {
+    debug_assert!(s.iter().all(|x| x.abs() <= 2));
     ((s[0] + 2) * 25 + (s[1] + 2) * 5 + (s[2] + 2)) as u32
 }
 
@@ -318,6 +347,7 @@ impl NeighborList {
         domain: &Domain,
         skin: f64,
         max_radius: f64,
+        kernel: Kernel,
     ) {
         let n = ps.len();
         let len = domain.len();
@@ -364,7 +394,14 @@ impl NeighborList {
                     sc.image.resize(n, [0; 3]);
                 }
                 for ((s, &c), im) in ps.shape.iter_mut().zip(&ps.clump).zip(sc.image.iter_mut()) {
-                    let w = domain.lo[a] + (s.pos[a] - domain.lo[a]).rem_euclid(len[a]);
+                    // (`rem_euclid` is the identity inside the box: skip its `fmod` there)
+                    let t = s.pos[a] - domain.lo[a];
+                    let w = domain.lo[a]
+                        + if (0.0..len[a]).contains(&t) {
+                            t
+                        } else {
+                            t.rem_euclid(len[a])
+                        };
                     if c == NO_CLUMP {
                         s.pos[a] = w;
                     } else {
@@ -433,7 +470,7 @@ impl NeighborList {
         let clump = &ps.clump;
         let motion = &ps.motion;
         let start = &sc.start;
-        let (cells, order) = (&sc.cells, &sc.order);
+        let stored = &ps.shape;
         let chunk = chunk_rows(n);
         let nchunks = n.div_ceil(chunk);
         sc.built.resize_with(nchunks, Default::default);
@@ -446,98 +483,53 @@ impl NeighborList {
                 let hi = (lo + chunk).min(n);
                 counts.clear();
                 partners.clear();
-                let mut stencil = Vec::with_capacity(27);
-                let mut cands = Candidates::default();
-                let mut keep: Vec<u8> = Vec::new();
-                // Rows in the same cell (consecutive in storage) share their stencil: its
-                // candidates are gathered once for the group, in stencil order and ascending
-                // within each cell, and each row keeps those after it and in range. A row's
-                // entries are thus the same, in the same order, as a per-row walk of the
-                // stencil would give.
+                let mut runs: Vec<Run> = Vec::with_capacity(27);
+                // Rows in the same cell (consecutive in storage) share their stencil, taken
+                // once for the group as runs of consecutive storage indices; each row tests
+                // the part of every run after itself. A row's entries come in the stencil's
+                // order (the cells' linear order, see `CellGrid::runs`), ascending within each
+                // cell.
                 let mut i = lo;
                 while i < hi {
-                    // The group: the rest of row i's cell in this chunk (the sort's cells).
-                    let lin = cells[order[i] as usize] as usize;
-                    let g1 = (start[lin + 1] as usize).min(hi);
-                    grid.stencil(grid.unlinear(lin), &mut stencil);
-                    cands.clear();
-                    for &(q, im) in &stencil {
-                        let (a, b) = (start[q] as usize, start[q + 1] as usize);
-                        let a = a.max(i + 1);
-                        if a >= b {
-                            continue;
-                        }
-                        let shift: V3 = std::array::from_fn(|a| im[a] as f64 * len[a]);
-                        let code = shift_code(im) << INDEX_BITS;
-                        let im8: [i8; 3] = std::array::from_fn(|a| im[a] as i8);
-                        // A cell's particles are consecutive: one exact-length copy per column.
-                        let cell = &shapes[a..b];
-                        let idx = a as u32..b as u32;
-                        cands.x.extend(cell.iter().map(|s| s.pos[0] + shift[0]));
-                        cands.y.extend(cell.iter().map(|s| s.pos[1] + shift[1]));
-                        cands.z.extend(cell.iter().map(|s| s.pos[2] + shift[2]));
-                        cands.r.extend(cell.iter().map(|s| s.radius));
-                        cands.j.extend(idx.clone());
-                        cands.code.extend(idx.map(|j| code | j));
-                        if !simple {
-                            cands.im.extend(std::iter::repeat_n(im8, b - a));
-                        }
-                    }
+                    // The group: the rest of row i's cell in this chunk (the cell found from
+                    // the row's position, as the sort found it).
+                    let c = grid.coord(stored[i].pos);
+                    let g1 = (start[grid.linear(c) + 1] as usize).min(hi);
+                    grid.runs(c, start, &mut runs);
+                    // runs wholly before the group's first row hold nothing for it
+                    runs.retain(|r| r.hi > i + 1);
                     for i in i..g1 {
                         let si = shapes[i];
                         let before = partners.len();
                         if simple {
                             // No exclusions and no clump members (whose images would add to
-                            // the cell's): test every candidate (straight-line code over
-                            // the candidate arrays), then keep the ones after the row and in
-                            // range (branch-free: every entry written, the count advanced
-                            // for the kept ones; the test is unpredictable).
-                            let [xi, yi, zi] = si.pos;
-                            let ri = si.radius;
-                            keep.clear();
-                            keep.extend(
-                                cands
-                                    .x
-                                    .iter()
-                                    .zip(&cands.y)
-                                    .zip(&cands.z)
-                                    .zip(&cands.r)
-                                    .zip(&cands.j)
-                                    .map(|((((&x, &y), &z), &rj), &j)| {
-                                        let (dx, dy, dz) = (x - xi, y - yi, z - zi);
-                                        let r = ri + rj + skin;
-                                        ((dx * dx + dy * dy + dz * dz < r * r) & (j as usize > i))
-                                            as u8
-                                    }),
-                            );
-                            partners.resize(before + keep.len(), 0);
-                            let out = &mut partners[before..];
-                            let mut cnt = 0usize;
-                            for (&k, &e) in keep.iter().zip(&cands.code) {
-                                out[cnt] = e;
-                                cnt += k as usize;
-                            }
-                            partners.truncate(before + cnt);
+                            // the cell's): test every candidate after the row, branch-free
+                            // (every one written, the count advanced for those in range; the
+                            // test is unpredictable).
+                            keep_in_range(kernel, shapes, &runs, i, len, skin, partners);
                         } else {
                             let frozen_i = motion[i].inv_mass == 0.0;
                             let im_i = image(i);
-                            for k in 0..cands.j.len() {
-                                let j = cands.j[k] as usize;
-                                let d = sub([cands.x[k], cands.y[k], cands.z[k]], si.pos);
-                                let r = si.radius + cands.r[k] + skin;
-                                // exclusions tested only for the few candidates in range
-                                if j > i
-                                    && norm2(d) < r * r
-                                    && !(clump[i] != NO_CLUMP && clump[i] == clump[j])
-                                    && !(frozen_i && motion[j].inv_mass == 0.0)
-                                {
-                                    // the shift the kernel adds to the stored (unwrapped)
-                                    // positions
-                                    let im_j = image(j);
-                                    let s: [i64; 3] = std::array::from_fn(|a| {
-                                        cands.im[k][a] as i64 + im_j[a] as i64 - im_i[a] as i64
-                                    });
-                                    partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
+                            for r in &runs {
+                                let a = r.lo.clamp(i + 1, r.hi);
+                                let shift: V3 = std::array::from_fn(|k| r.im[k] as f64 * len[k]);
+                                for j in a..r.hi {
+                                    let sj = shapes[j];
+                                    let d = sub(add(sj.pos, shift), si.pos);
+                                    let rr = si.radius + sj.radius + skin;
+                                    // exclusions tested only for the few candidates in range
+                                    if norm2(d) < rr * rr
+                                        && !(clump[i] != NO_CLUMP && clump[i] == clump[j])
+                                        && !(frozen_i && motion[j].inv_mass == 0.0)
+                                    {
+                                        // the shift the kernel adds to the stored (unwrapped)
+                                        // positions
+                                        let im_j = image(j);
+                                        let s: [i64; 3] = std::array::from_fn(|a| {
+                                            r.im[a] + im_j[a] as i64 - im_i[a] as i64
+                                        });
+                                        partners.push(j as u32 | (shift_code(s) << INDEX_BITS));
+                                    }
                                 }
                             }
                         }
@@ -569,6 +561,7 @@ impl NeighborList {
         let row_start = &self.row_start;
         let partner = &self.partner;
         let old = &sc.old;
+        let order = &sc.order;
         self.chunks.resize_with(nchunks, ChunkContacts::default);
         self.chunks.truncate(nchunks);
         self.chunks.par_iter_mut().enumerate().for_each(|(c, cc)| {
@@ -639,34 +632,175 @@ impl NeighborList {
     }
 }
 
-/// The neighbour candidates of a group of rows, in columns: the particles of the stencil's
-/// cells, at their positions under each cell's periodic image.
-#[derive(Default)]
-struct Candidates {
-    x: Vec<f64>,
-    y: Vec<f64>,
-    z: Vec<f64>,
-    r: Vec<f64>,
-    /// Storage index.
-    j: Vec<u32>,
-    /// The list entry of a particle without an image of its own: the index with the cell's
-    /// periodic shift code.
-    code: Vec<u32>,
-    /// The cell's periodic image (periods per axis); only where some pairs are excluded or
-    /// clump members carry images of their own (the branchy path).
-    im: Vec<[i8; 3]>,
+/// Room past a row's candidates that [`keep_in_range_avx2`] needs (it stores four entries at a
+/// time).
+const KEEP_SLACK: usize = 3;
+
+/// Appends to `partners` the list entries of row `i`'s partners among the candidates of `runs`
+/// after it (those closer than the sum of the radii and the skin), in run order and ascending
+/// within each run. Every candidate is written and the count advanced for the kept ones (the
+/// test is unpredictable: no branch on it).
+fn keep_in_range(
+    kernel: Kernel,
+    shapes: &[Shape],
+    runs: &[Run],
+    i: usize,
+    len: V3,
+    skin: f64,
+    partners: &mut Vec<u32>,
+) {
+    let total: usize = runs.iter().map(|r| r.hi - r.lo.clamp(i + 1, r.hi)).sum();
+    let before = partners.len();
+    partners.resize(before + total + KEEP_SLACK, 0);
+    let out = &mut partners[before..];
+    #[cfg(target_arch = "x86_64")]
+    if kernel >= Kernel::Avx2 && Kernel::detect() >= Kernel::Avx2 {
+        // SAFETY: this CPU has AVX2 (checked just above), and `out` has room for every
+        // candidate after the row and `KEEP_SLACK` more.
+        let cnt = unsafe { keep_in_range_avx2(shapes, runs, i, len, skin, out) };
+        partners.truncate(before + cnt);
+        return;
+    }
+    let _ = kernel;
+    let [xi, yi, zi] = shapes[i].pos;
+    let ri = shapes[i].radius;
+    let mut cnt = 0usize;
+    for r in runs {
+        let a = r.lo.clamp(i + 1, r.hi);
+        let [sx, sy, sz]: V3 = std::array::from_fn(|k| r.im[k] as f64 * len[k]);
+        for (j, sj) in (a..r.hi).zip(&shapes[a..r.hi]) {
+            let dx = (sj.pos[0] + sx) - xi;
+            let dy = (sj.pos[1] + sy) - yi;
+            let dz = (sj.pos[2] + sz) - zi;
+            let rr = ri + sj.radius + skin;
+            out[cnt] = r.code | j as u32;
+            cnt += (dx * dx + dy * dy + dz * dz < rr * rr) as usize;
+        }
+    }
+    partners.truncate(before + cnt);
 }
 
-impl Candidates {
-    fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        self.r.clear();
-        self.j.clear();
-        self.code.clear();
-        self.im.clear();
+/// `pshufb` controls that pack the 32-bit lanes set in a 4-bit mask to the front, in order.
+#[cfg(target_arch = "x86_64")]
+const PACK: [[u8; 16]; 16] = {
+    let mut t = [[0x80u8; 16]; 16];
+    let mut m = 0;
+    while m < 16 {
+        let (mut lane, mut to) = (0, 0);
+        while lane < 4 {
+            if m & (1 << lane) != 0 {
+                let mut b = 0;
+                while b < 4 {
+                    t[m][4 * to + b] = (4 * lane + b) as u8;
+                    b += 1;
+                }
+                to += 1;
+            }
+            lane += 1;
+        }
+        m += 1;
     }
+    t
+};
+
+/// [`keep_in_range`]'s test four candidates at a time: the same arithmetic in the same order,
+/// lane by lane, so the same entries, written to the front of `out`; returns how many.
+///
+/// # Safety
+/// The CPU must have AVX2, and `out` must have room for every candidate of `runs` after row
+/// `i` and [`KEEP_SLACK`] more.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn keep_in_range_avx2(
+    shapes: &[Shape],
+    runs: &[Run],
+    i: usize,
+    len: V3,
+    skin: f64,
+    out: &mut [u32],
+) -> usize {
+    use std::arch::x86_64::*;
+    let si = shapes[i];
+    let xi = _mm256_set1_pd(si.pos[0]);
+    let yi = _mm256_set1_pd(si.pos[1]);
+    let zi = _mm256_set1_pd(si.pos[2]);
+    let ri = _mm256_set1_pd(si.radius);
+    let sk = _mm256_set1_pd(skin);
+    let step = _mm_setr_epi32(0, 1, 2, 3);
+    let mut cnt = 0usize;
+    for r in runs {
+        let a = r.lo.clamp(i + 1, r.hi);
+        let sx = _mm256_set1_pd(r.im[0] as f64 * len[0]);
+        let sy = _mm256_set1_pd(r.im[1] as f64 * len[1]);
+        let sz = _mm256_set1_pd(r.im[2] as f64 * len[2]);
+        let mut j = a;
+        while j < r.hi {
+            let valid = (1u32 << (r.hi - j).min(4)) - 1;
+            // Four records from j on (past the run's end they belong to other cells and are
+            // masked out; past the slice's end, copies of the last one stand in).
+            let mut pad: [Shape; 4];
+            let p: *const f64 = if j + 4 <= shapes.len() {
+                shapes[j..j + 4].as_ptr().cast()
+            } else {
+                pad = [shapes[shapes.len() - 1]; 4];
+                pad[..shapes.len() - j].copy_from_slice(&shapes[j..]);
+                pad.as_ptr().cast()
+            };
+            // SAFETY: `p` points to four `Shape`s (`repr(C)`: x, y, z, radius), 16 f64.
+            let (s0, s1, s2, s3) = unsafe {
+                (
+                    _mm256_loadu_pd(p),
+                    _mm256_loadu_pd(p.add(4)),
+                    _mm256_loadu_pd(p.add(8)),
+                    _mm256_loadu_pd(p.add(12)),
+                )
+            };
+            let t0 = _mm256_unpacklo_pd(s0, s1); // x0 x1 z0 z1
+            let t1 = _mm256_unpackhi_pd(s0, s1); // y0 y1 r0 r1
+            let t2 = _mm256_unpacklo_pd(s2, s3);
+            let t3 = _mm256_unpackhi_pd(s2, s3);
+            let x = _mm256_permute2f128_pd::<0x20>(t0, t2);
+            let z = _mm256_permute2f128_pd::<0x31>(t0, t2);
+            let y = _mm256_permute2f128_pd::<0x20>(t1, t3);
+            let rj = _mm256_permute2f128_pd::<0x31>(t1, t3);
+            let dx = _mm256_sub_pd(_mm256_add_pd(x, sx), xi);
+            let dy = _mm256_sub_pd(_mm256_add_pd(y, sy), yi);
+            let dz = _mm256_sub_pd(_mm256_add_pd(z, sz), zi);
+            let d2 = _mm256_add_pd(
+                _mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
+                _mm256_mul_pd(dz, dz),
+            );
+            let rr = _mm256_add_pd(_mm256_add_pd(ri, rj), sk);
+            let near = _mm256_cmp_pd::<_CMP_LT_OQ>(d2, _mm256_mul_pd(rr, rr));
+            let m = _mm256_movemask_pd(near) as u32 & valid;
+            // lane k's entry: (code | j) + k is code | (j + k), the indices being below
+            // 2^INDEX_BITS
+            let codes = _mm_add_epi32(_mm_set1_epi32((r.code | j as u32) as i32), step);
+            // SAFETY: `PACK[m]` is 16 bytes; `out` has room for four entries from `cnt` (at
+            // most the candidates before this block) on, by the function's contract.
+            unsafe {
+                let ctl = _mm_loadu_si128(PACK[m as usize].as_ptr().cast());
+                _mm_storeu_si128(
+                    out.as_mut_ptr().add(cnt).cast(),
+                    _mm_shuffle_epi8(codes, ctl),
+                );
+            }
+            cnt += m.count_ones() as usize;
+            j += 4;
+        }
+    }
+    cnt
+}
+
+/// Cells of a group's stencil that are consecutive in storage, seen under one periodic image:
+/// the storage indices `lo..hi`.
+struct Run {
+    lo: usize,
+    hi: usize,
+    /// The image (periods per axis).
+    im: [i64; 3],
+    /// The image's shift code, in a list entry's high bits.
+    code: u32,
 }
 
 /// See [`RebuildScratch::old`].

@@ -162,12 +162,15 @@ impl Block {
     }
 }
 
-/// The instruction set the force pass and the kick run on, chosen at run time.
+/// The instruction set the force pass, the kick and the neighbour test of the list build run
+/// on, chosen at run time.
 ///
 /// The portable build targets baseline x86-64 (SSE2), whose two-wide registers take the
 /// contact law's eight contacts (`LANES`) four registers at a time. The same pass is also
 /// compiled for AVX2 with FMA (four-wide), which is used where the CPU has it; so is the kick
-/// (the integration pass over every particle). Both give bitwise the same results: Rust never
+/// (the integration pass over every particle). The list build's distance test has an AVX2
+/// variant written with intrinsics (four candidates at a time, the same operations in the same
+/// order; it picks out the same entries). All give bitwise the same results: Rust never
 /// fuses a multiply and an add unless asked to, square roots and divisions are correctly
 /// rounded at any width, and the order of every sum is the same, so only the register width
 /// differs. (An AVX-512 variant was measured no faster than
