@@ -145,10 +145,11 @@ impl CellGrid {
     /// which its particles are neighbours of `c`'s: a cell reached by wrapping past the upper
     /// end holds particles near the lower end, seen one period up, and the other way round.
     /// Out-of-range cells on bounded axes are dropped. The cells come in the linear order (the
-    /// slowest axis's offset outermost), but for those reached by wrapping; cells that follow
-    /// each other in storage under the same image form one run. A periodic axis of one or two
-    /// cells yields the same cell under different images, each checked (the box is more than
-    /// twice the cut-off, so at most one image of a pair is in range).
+    /// slowest axis's offset outermost), but for those reached by wrapping; the cells adjacent
+    /// along the fastest axis, consecutive in storage, form one run, split where that axis
+    /// wraps. A periodic axis of one or two cells yields the same cell under different images,
+    /// each checked (the box is more than twice the cut-off, so at most one image of a pair is
+    /// in range).
     fn runs(&self, c: [usize; 3], start: &[u32], out: &mut Vec<Run>) {
         out.clear();
         // Each axis's neighbouring coordinates and images, offset -1, 0, +1 in turn.
@@ -493,9 +494,9 @@ impl NeighborList {
                 while i < hi {
                     // The group: the rest of row i's cell in this chunk (the cell found from
                     // the row's position, as the sort found it).
-                    let c = grid.coord(stored[i].pos);
-                    let g1 = (start[grid.linear(c) + 1] as usize).min(hi);
-                    grid.runs(c, start, &mut runs);
+                    let cell = grid.coord(stored[i].pos);
+                    let g1 = (start[grid.linear(cell) + 1] as usize).min(hi);
+                    grid.runs(cell, start, &mut runs);
                     // runs wholly before the group's first row hold nothing for it
                     runs.retain(|r| r.hi > i + 1);
                     for i in i..g1 {
@@ -503,9 +504,7 @@ impl NeighborList {
                         let before = partners.len();
                         if simple {
                             // No exclusions and no clump members (whose images would add to
-                            // the cell's): test every candidate after the row, branch-free
-                            // (every one written, the count advanced for those in range; the
-                            // test is unpredictable).
+                            // the cell's): the branch-free test.
                             keep_in_range(kernel, shapes, &runs, i, len, skin, partners);
                         } else {
                             let frozen_i = motion[i].inv_mass == 0.0;
