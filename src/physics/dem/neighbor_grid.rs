@@ -150,7 +150,7 @@ impl CellGrid {
     /// wraps. A periodic axis of one or two cells yields the same cell under different images,
     /// each checked (the box is more than twice the cut-off, so at most one image of a pair is
     /// in range).
-    fn runs(&self, c: [usize; 3], start: &[u32], out: &mut Vec<Run>) {
+    fn runs(&self, c: [usize; 3], start: &[u32], len: V3, out: &mut Vec<Run>) {
         out.clear();
         // Each axis's neighbouring coordinates and images, offset -1, 0, +1 in turn.
         let opts = |a: usize| {
@@ -205,6 +205,7 @@ impl CellGrid {
                         lo: start[base + first] as usize,
                         hi: start[base + last + 1] as usize,
                         im,
+                        shift: std::array::from_fn(|a| im[a] as f64 * len[a]),
                         code: image_code(im) << INDEX_BITS,
                     });
                 }
@@ -350,6 +351,8 @@ impl NeighborList {
         max_radius: f64,
         kernel: Kernel,
     ) {
+        // (a kernel this CPU runs, as `keep_in_range` requires)
+        let kernel = kernel.min(Kernel::detect());
         let n = ps.len();
         let len = domain.len();
         self.shifts = (0..125)
@@ -496,7 +499,7 @@ impl NeighborList {
                     // the row's position, as the sort found it).
                     let cell = grid.coord(stored[i].pos);
                     let g1 = (start[grid.linear(cell) + 1] as usize).min(hi);
-                    grid.runs(cell, start, &mut runs);
+                    grid.runs(cell, start, len, &mut runs);
                     // runs wholly before the group's first row hold nothing for it
                     runs.retain(|r| r.hi > i + 1);
                     for i in i..g1 {
@@ -505,16 +508,15 @@ impl NeighborList {
                         if simple {
                             // No exclusions and no clump members (whose images would add to
                             // the cell's): the branch-free test.
-                            keep_in_range(kernel, shapes, &runs, i, len, skin, partners);
+                            keep_in_range(kernel, shapes, &runs, i, skin, partners);
                         } else {
                             let frozen_i = motion[i].inv_mass == 0.0;
                             let im_i = image(i);
                             for r in &runs {
                                 let a = r.lo.clamp(i + 1, r.hi);
-                                let shift: V3 = std::array::from_fn(|k| r.im[k] as f64 * len[k]);
                                 for j in a..r.hi {
                                     let sj = shapes[j];
-                                    let d = sub(add(sj.pos, shift), si.pos);
+                                    let d = sub(add(sj.pos, r.shift), si.pos);
                                     let rr = si.radius + sj.radius + skin;
                                     // exclusions tested only for the few candidates in range
                                     if norm2(d) < rr * rr
@@ -638,13 +640,13 @@ const KEEP_SLACK: usize = 3;
 /// Appends to `partners` the list entries of row `i`'s partners among the candidates of `runs`
 /// after it (those closer than the sum of the radii and the skin), in run order and ascending
 /// within each run. Every candidate is written and the count advanced for the kept ones (the
-/// test is unpredictable: no branch on it).
+/// test is unpredictable: no branch on it). `kernel` must be one this CPU runs (at most
+/// [`Kernel::detect`]'s).
 fn keep_in_range(
     kernel: Kernel,
     shapes: &[Shape],
     runs: &[Run],
     i: usize,
-    len: V3,
     skin: f64,
     partners: &mut Vec<u32>,
 ) {
@@ -653,10 +655,10 @@ fn keep_in_range(
     partners.resize(before + total + KEEP_SLACK, 0);
     let out = &mut partners[before..];
     #[cfg(target_arch = "x86_64")]
-    if kernel >= Kernel::Avx2 && Kernel::detect() >= Kernel::Avx2 {
-        // SAFETY: this CPU has AVX2 (checked just above), and `out` has room for every
-        // candidate after the row and `KEEP_SLACK` more.
-        let cnt = unsafe { keep_in_range_avx2(shapes, runs, i, len, skin, out) };
+    if kernel >= Kernel::Avx2 {
+        // SAFETY: this CPU runs `kernel` (the caller's contract), so it has AVX2, and `out`
+        // has room for every candidate after the row and `KEEP_SLACK` more.
+        let cnt = unsafe { keep_in_range_avx2(shapes, runs, i, skin, out) };
         partners.truncate(before + cnt);
         return;
     }
@@ -666,7 +668,7 @@ fn keep_in_range(
     let mut cnt = 0usize;
     for r in runs {
         let a = r.lo.clamp(i + 1, r.hi);
-        let [sx, sy, sz]: V3 = std::array::from_fn(|k| r.im[k] as f64 * len[k]);
+        let [sx, sy, sz] = r.shift;
         for (j, sj) in (a..r.hi).zip(&shapes[a..r.hi]) {
             let dx = (sj.pos[0] + sx) - xi;
             let dy = (sj.pos[1] + sy) - yi;
@@ -714,7 +716,6 @@ unsafe fn keep_in_range_avx2(
     shapes: &[Shape],
     runs: &[Run],
     i: usize,
-    len: V3,
     skin: f64,
     out: &mut [u32],
 ) -> usize {
@@ -729,9 +730,9 @@ unsafe fn keep_in_range_avx2(
     let mut cnt = 0usize;
     for r in runs {
         let a = r.lo.clamp(i + 1, r.hi);
-        let sx = _mm256_set1_pd(r.im[0] as f64 * len[0]);
-        let sy = _mm256_set1_pd(r.im[1] as f64 * len[1]);
-        let sz = _mm256_set1_pd(r.im[2] as f64 * len[2]);
+        let sx = _mm256_set1_pd(r.shift[0]);
+        let sy = _mm256_set1_pd(r.shift[1]);
+        let sz = _mm256_set1_pd(r.shift[2]);
         let mut j = a;
         while j < r.hi {
             let valid = (1u32 << (r.hi - j).min(4)) - 1;
@@ -798,6 +799,8 @@ struct Run {
     hi: usize,
     /// The image (periods per axis).
     im: [i64; 3],
+    /// The image's shift (m).
+    shift: V3,
     /// The image's shift code, in a list entry's high bits.
     code: u32,
 }
