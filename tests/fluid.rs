@@ -1349,3 +1349,91 @@ fn flow_changes_continuously_as_a_structure_moves() {
         r.boundary_outflow
     );
 }
+
+/// Grains outside the fluid grid (issue 26): a grain above the grid's top but under the free
+/// water's level feels its buoyancy ρ g V_p and no drag, however fast it moves; one above the
+/// level feels nothing; neither adds to any cell's porosity (every cell reads what it reads
+/// without them, to 1e-14, and the bed's grains feel the same forces to 1e-6 of a grain's
+/// buoyancy: the pressure solve's rounding, the order of its sums being another). Folding them into the top cells, as clamped weights did, gave the
+/// fast grain a drag and the top cells its volume.
+#[test]
+fn grains_outside_the_grid_feel_buoyancy_only() {
+    let d = 2e-3;
+    let m = [6, 4, 4];
+    let grid_hi = [6.0 * d, 4.0 * d, 6.0 * d];
+    let box_hi = [6.0 * d, 4.0 * d, 20.0 * d];
+    let level = 12.0 * d;
+    let build = |extra: &[SphereSpec]| {
+        let params = DemParams {
+            dt: None,
+            gravity: [0.0, 0.0, -G],
+            skin: None,
+            local_damping: 0.0,
+            domain: Domain {
+                lo: [0.0; 3],
+                hi: box_hi,
+                periodic: [false; 3],
+            },
+        };
+        let mut b = WorldBuilder::new(params, ContactTable::single(contact()));
+        for s in lattice(d, d, m).iter().chain(extra) {
+            b.add_sphere(*s);
+        }
+        let dem = b.build().expect("valid world");
+        let grid = FluidGrid::over([0.0; 3], grid_hi, [3, 2, 3]);
+        let fluid = FluidParams {
+            viscosity: 0.1,
+            ..FluidParams::default()
+        };
+        let fl = Fluid::new(grid, fluid, G, vec![Patch::whole(Face::ZMax, 0)]).unwrap();
+        let mut w = CoupledWorld::new(dem, fl, 1).unwrap();
+        w.fluid.set_level(0, level);
+        w.step().unwrap();
+        w
+    };
+    let mut wet = SphereSpec::new([3.0 * d, 2.0 * d, 6.0 * d + 0.6 * d], 0.5 * d, RHO_S);
+    wet.vel = [0.05, 0.0, 0.3];
+    let dry = SphereSpec::new([3.0 * d, 2.0 * d, level + 2.0 * d], 0.5 * d, RHO_S);
+    let with = build(&[wet, dry]);
+    let without = build(&[]);
+    let n_bed = m.iter().product::<usize>();
+    let f = with.particle_fluid_forces();
+    let vp = std::f64::consts::PI / 6.0 * d.powi(3);
+    let buoyancy = 1000.0 * G * vp;
+    let fw = f[n_bed];
+    assert_eq!(fw[0], 0.0, "drag along x on the wet grain: {fw:?}");
+    assert_eq!(fw[1], 0.0, "{fw:?}");
+    assert!(
+        rel(fw[2], buoyancy) < 1e-12,
+        "F_z {} against ρ g V_p {buoyancy}",
+        fw[2]
+    );
+    assert_eq!(f[n_bed + 1], [0.0; 3], "the dry grain");
+    for (c, (a, b)) in with
+        .fluid
+        .porosity
+        .iter()
+        .zip(&without.fluid.porosity)
+        .enumerate()
+    {
+        // to rounding: the storage order, and so the order of a cell's sum, differs
+        assert!(
+            (a - b).abs() < 1e-14,
+            "porosity of cell {c}: {a} against {b}"
+        );
+    }
+    // the bed's grains feel what they feel without the two
+    for (k, (a, b)) in f
+        .iter()
+        .zip(without.particle_fluid_forces())
+        .take(n_bed)
+        .enumerate()
+    {
+        for ax in 0..3 {
+            assert!(
+                (a[ax] - b[ax]).abs() < 1e-6 * buoyancy,
+                "bed grain {k}: {a:?} against {b:?}"
+            );
+        }
+    }
+}

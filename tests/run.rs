@@ -73,6 +73,16 @@ fn tiny_levee_runs_and_writes_outputs() {
             "rise"
         ]
     );
+    // the ground and the placement (issue 26): the base placed at or above the ground, with
+    // no grain overlapping the structure; the head is the upstream level over that ground
+    let ground = summary["ground_level_m"].as_f64().unwrap();
+    let placed = &summary["placement"][0];
+    assert_eq!(placed["ground_level_m"].as_f64(), Some(ground));
+    assert!(
+        placed["base_placed_m"].as_f64().unwrap() >= ground - 1e-12,
+        "{placed}"
+    );
+    assert_eq!(placed["overlapping_grains"], 0, "{placed}");
     let ic = summary["initial_critical_gradient_toe"].as_f64().unwrap();
     assert!(ic > 0.0 && ic < 1.65, "i_c = {ic}");
 
@@ -88,10 +98,26 @@ fn tiny_levee_runs_and_writes_outputs() {
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
     let last = rows.last().unwrap();
     let dh: f64 = last[col("head_difference_m")].parse().unwrap();
+    let head: f64 = last[col("head_m")].parse().unwrap();
+    let up: f64 = last[col("upstream_level_m")].parse().unwrap();
+    assert!(
+        (head - (up - ground)).abs() < 1e-9,
+        "head {head}, upstream {up}, ground {ground}"
+    );
+    // the deposit stays under the grid's top (0.7 m): no grain outside, and the highest
+    // ground beside the structure between the ground under it and the grid's top
+    let outside: u64 = last[col("grains_outside_grid")].parse().unwrap();
+    assert_eq!(outside, 0);
+    let high: f64 = last[col("highest_ground_m")].parse().unwrap();
+    assert!(high > 0.5 * ground && high < 0.7, "highest ground {high}");
     // the upstream level rose from 0.75 m to 0.95 m against 0.70 m downstream
     assert!((dh - 0.25).abs() < 0.02, "final head difference {dh}");
-    // the smallest safety factor's head and head difference (the only event of this run)
-    assert_eq!(heads_match_probes(&dir), ["min_safety_factor"]);
+    // the heads and head differences of the first settlement and the smallest safety factor
+    // (no failure: its thresholds are out of reach)
+    assert_eq!(
+        heads_match_probes(&dir),
+        ["first_settlement", "min_safety_factor"]
+    );
     // (no uplift check here: this structure on 100 grains tilts when the water comes in)
 
     let bytes = std::fs::read(dir.join("trajectory.mcap")).unwrap();
@@ -250,11 +276,11 @@ fn tiny_levee_runs_and_writes_outputs() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The tiny levee with complete failure at a tilt of 10° (its slab tilts by 44° in the rise):
-/// the failure's head difference is reported too.
+/// The tiny levee with complete failure at a tilt of 0.5° (its slab tilts about a degree in
+/// the rise): the failure's head difference is reported too.
 #[test]
 fn tiny_levee_failure_reports_the_head_difference() {
-    let (dir, scenario) = tiny_variant("fail", |v| v["failure"]["failure_tilt_deg"] = 10.0.into());
+    let (dir, scenario) = tiny_variant("fail", |v| v["failure"]["failure_tilt_deg"] = 0.5.into());
     let out_dir = dir.join("out");
     let summary = run_levee(&[
         "run",
@@ -265,7 +291,7 @@ fn tiny_levee_failure_reports_the_head_difference() {
     assert!(summary["failure_head_m"].is_number(), "{summary}");
     assert_eq!(
         heads_match_probes(&out_dir),
-        ["failure", "min_safety_factor"]
+        ["first_settlement", "failure", "min_safety_factor"]
     );
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -732,10 +758,12 @@ fn killed_run_is_recoverable() {
     let dir = std::env::temp_dir().join(format!("levee-kill-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    // the tiny levee with a rise long enough to be killed in
+    // the tiny levee with a rise long enough to be killed in, without its structure (which
+    // tips over on three layers of grains in so long a rise, and the run ends at the failure)
     let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
     let mut v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+    v["structures"] = serde_json::json!([]);
     v["water_levels"]["upstream"]["rise_rate_pa_s"] = 100.into();
     v["water_levels"]["upstream"]["max_m"] = 1.2.into();
     let long = dir.join("long.json");

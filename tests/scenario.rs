@@ -308,3 +308,72 @@ fn validator_and_physics_agree_on_the_step_limit() {
     let err = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default()).unwrap_err();
     assert!(err.0.iter().any(|p| p.pointer == "/dem/dt_s"), "{err}");
 }
+
+/// A single-size scenario (5 mm grains, model = prototype at 1 g) with `cells` fluid cells
+/// over a 0.3 × 0.02 × 0.2 m box whose grid ends at 0.2 m, over a lattice bed.
+fn cell_size_case(cells: [usize; 3]) -> serde_json::Value {
+    serde_json::json!({
+        "name": "cells",
+        "centrifuge": { "g_level": 1 },
+        "domain": { "length_m": 0.3, "width_m": 0.02, "height_m": 0.2 },
+        "fluid_grid": { "cells": cells },
+        "soil": {
+            "grading": { "kind": "single", "diameter_m": 0.005 },
+            "source": { "kind": "lattice", "counts": [60, 4, 10] }
+        },
+        "water_levels": { "top": { "initial_m": 0.2 } },
+        "boundaries": [ { "face": "z_max", "from_m": [-1, -1], "to_m": [1, 1], "level": "top" } ]
+    })
+}
+
+/// Fluid cells against the grains (issue 26), on both sides of the edge of 3 d50: 19 cells over
+/// 0.3 m of 5 mm grains (15.8 mm, 3.16 d50) pass without a warning; 21 (14.3 mm, 2.86 d50)
+/// warn at `/fluid_grid/cells`, naming the axis and the ratio; cells under one d50 (61 cells:
+/// 4.9 mm) are refused. The vertical edge counts too (0.2 m over 14 cells: 2.86 d50).
+#[test]
+fn fluid_cells_against_the_grain_size() {
+    let parse = |v: &serde_json::Value| {
+        Scenario::parse(&serde_json::to_vec(v).unwrap(), &Limits::default())
+    };
+    let ok = parse(&cell_size_case([19, 1, 10])).unwrap();
+    assert!(ok.warnings().is_empty(), "{:?}", ok.warnings());
+    let w = parse(&cell_size_case([21, 1, 10])).unwrap().warnings();
+    assert_eq!(w.len(), 1, "{w:?}");
+    assert_eq!(w[0].pointer, "/fluid_grid/cells");
+    assert!(
+        w[0].reason.contains("2.86 median grain diameters along x"),
+        "{}",
+        w[0].reason
+    );
+    let w = parse(&cell_size_case([19, 1, 14])).unwrap().warnings();
+    assert!(w[0].reason.contains("along z"), "{}", w[0].reason);
+    let err = parse(&cell_size_case([61, 1, 10])).expect_err("cells under one grain");
+    assert!(
+        err.0.iter().any(|p| p.pointer == "/fluid_grid/cells"),
+        "{err}"
+    );
+}
+
+/// A frozen generated deposit is refused (issue 26): it would be frozen where the generator
+/// put it, before it settles (a bed at porosity about 0.7), and the message says what to use
+/// instead. A frozen lattice stays valid.
+#[test]
+fn a_frozen_deposit_is_refused() {
+    let mut v: serde_json::Value = serde_json::from_slice(&example("quick-levee")).unwrap();
+    v["soil"]["frozen"] = serde_json::json!(true);
+    let err = Scenario::parse(&serde_json::to_vec(&v).unwrap(), &Limits::default())
+        .expect_err("a frozen deposit");
+    let p = err
+        .0
+        .iter()
+        .find(|p| p.pointer == "/soil/frozen")
+        .expect("/soil/frozen");
+    assert!(
+        p.reason.contains("before it") || p.reason.contains("settles"),
+        "{}",
+        p.reason
+    );
+    let mut lat = cell_size_case([19, 1, 10]);
+    lat["soil"]["frozen"] = serde_json::json!(true);
+    Scenario::parse(&serde_json::to_vec(&lat).unwrap(), &Limits::default()).unwrap();
+}

@@ -11,6 +11,7 @@ mod fews;
 mod fleet;
 mod fluid;
 mod layers;
+mod placement;
 mod run;
 mod scenario;
 mod screening;

@@ -54,6 +54,9 @@ pub fn validate(path: &Path) -> ExitCode {
     match load(path) {
         Ok(s) => {
             print!("{}", levee::scenario::scaling::report(&s));
+            for w in s.warnings() {
+                println!("warning: {w}");
+            }
             ExitCode::SUCCESS
         }
         Err(code) => code,
@@ -80,6 +83,9 @@ pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOpt
         Ok(s) => s,
         Err(code) => return code,
     };
+    for w in s.warnings() {
+        eprintln!("warning: {w}");
+    }
     if threads == 0 {
         eprintln!("error: --threads must be at least 1");
         return ExitCode::FAILURE;

@@ -17,7 +17,7 @@ use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever the fields of a saved type (physics or run state) change.
-pub const VERSION: u32 = 6;
+pub const VERSION: u32 = 7;
 
 /// Encodes a state.
 pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>> {

@@ -7,9 +7,10 @@
 //!    with PFC local damping 0.3, a preparation device) until their mean speed is below the
 //!    scenario's threshold or the stage's time limit;
 //! 2. `settle_ng`: the same at N g;
-//! 3. `place_structure`: the structures are placed on the deposit surface and the whole
-//!    settles again (the world is rebuilt with the clumps: the grains keep their positions and
-//!    velocities, the contact history restarts);
+//! 3. `place_structure`: each structure is placed on the deposit surface, its base where a
+//!    vertical drop first touches a grain ([`placement`]), its weight is ramped in ([`seat`])
+//!    and the whole settles again (the world is rebuilt with the clumps: the grains keep
+//!    their positions and velocities, the contact history restarts);
 //! 4. `seepage`: pore water on: its load on the grains and structures is ramped in with the
 //!    local damping still on and the whole settles submerged; then, undamped from
 //!    here on, the levels stay at their initial heights for the scenario's seepage time;
@@ -19,13 +20,15 @@
 //! A frozen bed skips the settling stages; a dry scenario stops after stage 3.
 //!
 //! Probes are sampled every `probes.interval_s` of prototype time in stages 4 and 5, all in
-//! prototype units. The structure's *head* is the upstream level above the ground (the base of
-//! the first structure as placed).
+//! prototype units. The structure's *head* is the upstream level above the ground: the
+//! surface grains' tops under the first structure's footprint before it is placed
+//! ([`placement`]), `ground_level_m` in `summary.json`.
 
 pub mod checkpoint;
 pub mod export;
 pub mod fews;
 pub mod inspect;
+pub mod placement;
 pub mod plot;
 pub mod recover;
 pub mod verify;
@@ -129,8 +132,10 @@ pub struct Stopped {
 
 /// How a stage ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Flow {
+pub enum Flow {
+    /// It ran to its end.
     Done,
+    /// A stop was requested.
     Stopped,
     /// A settling stage stopped at the end of a check for a checkpoint, to go on after it.
     Paused,
@@ -196,11 +201,12 @@ pub struct ProbeSample {
     pub exit_gradient_toe: f64,
     /// i_c / i (null when the flow at the toe is not upward).
     pub safety_factor: Option<f64>,
-    /// Structure settlement (m, down positive).
+    /// Structure settlement (m, down positive) since the submerged equilibrium at the end of
+    /// the water's arrival (the seated pose before it).
     pub settlement_m: f64,
     /// Structure horizontal displacement (m, downstream positive).
     pub horizontal_displacement_m: f64,
-    /// Structure rotation since placement (degrees).
+    /// Structure rotation since the submerged equilibrium (degrees).
     pub tilt_deg: f64,
     /// Upward flow out of the ground downstream of the structure, per metre (m³/s/m).
     pub discharge_m3_s_per_m: f64,
@@ -208,6 +214,12 @@ pub struct ProbeSample {
     pub kinetic_energy_j: f64,
     /// Mean contacts per grain.
     pub coordination: f64,
+    /// Grains whose centre lies outside the fluid grid (above its top): they feel buoyancy
+    /// under the free water and nothing above it, and count in no cell.
+    pub grains_outside_grid: u64,
+    /// The highest ground beside the structures (m above the floor): the mean of the highest
+    /// grain tops across the width, in the highest strip two mean diameters wide along x.
+    pub highest_ground_m: f64,
 }
 
 /// An event, with the head when it happened.
@@ -226,13 +238,13 @@ pub struct Event {
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
-    /// Head at the first significant settlement: the upstream level above the settled ground
-    /// (m).
+    /// Head at the first significant settlement: the upstream level above the ground
+    /// (`ground_level_m`, m).
     pub first_settlement_head_m: Option<f64>,
     /// The upstream level minus the downstream level then (m): the head difference H that the
     /// paper's figures are plotted against.
     pub first_settlement_head_difference_m: Option<f64>,
-    /// Head at complete failure: the upstream level above the settled ground (m).
+    /// Head at complete failure: the upstream level above the ground (m).
     pub failure_head_m: Option<f64>,
     /// The upstream minus the downstream level then (m).
     pub failure_head_difference_m: Option<f64>,
@@ -242,10 +254,21 @@ pub struct Summary {
     pub safety_factor_at_first_settlement: Option<f64>,
     /// Smallest safety factor.
     pub min_safety_factor: Option<f64>,
-    /// Head at the smallest safety factor: the upstream level above the settled ground (m).
+    /// Head at the smallest safety factor: the upstream level above the ground (m).
     pub min_safety_factor_head_m: Option<f64>,
     /// The upstream minus the downstream level then (m).
     pub min_safety_factor_head_difference_m: Option<f64>,
+    /// The ground under the first structure's footprint (m above the floor), the reference
+    /// of the heads: the surface grains' tops there ([`placement`]).
+    pub ground_level_m: Option<f64>,
+    /// How each structure was placed and seated.
+    pub placement: Vec<placement::PlacementReport>,
+    /// How far the structure settled (m, down positive) while the water's load came in, from
+    /// its seated pose to the submerged equilibrium; settlements, displacements and tilts of
+    /// the probes are measured from that equilibrium.
+    pub wetting_settlement_m: Option<f64>,
+    /// How far it turned then (degrees).
+    pub wetting_tilt_deg: Option<f64>,
     /// Settlement at the end (m).
     pub final_settlement_m: Option<f64>,
     /// Tilt at the end (degrees).
@@ -362,6 +385,36 @@ fn settle(
     Ok(Flow::Done)
 }
 
+/// Steps between updates of the structures' weight while [`seat`] ramps it in.
+pub const SEAT_RAMP_STEPS: u64 = 20;
+
+/// Seats the structures of a world just placed on its grains ([`place_structures`]: each
+/// touching one grain, none overlapping): their weight ramps from 0 to 1 over `ramp` model
+/// seconds (an upward force `−(1 − s) m g` on each, updated every [`SEAT_RAMP_STEPS`]
+/// steps), so that they come to bear on the surface as under a crane, with no fall onto it;
+/// the grains keep the preparation's local damping. Ends with the full weight on.
+pub fn seat(w: &mut World, ramp: f64, stop: &Stop) -> Result<Flow> {
+    let g = Vector3::from(w.params().gravity);
+    let steps = (ramp / w.dt()).ceil() as u64;
+    let mut done = 0;
+    while done < steps {
+        if stop.requested() {
+            return Ok(Flow::Stopped);
+        }
+        let s = done as f64 / steps as f64;
+        for c in w.clumps.iter_mut() {
+            c.ext_force = -g * (c.mass * (1.0 - s));
+        }
+        let k = (steps - done).min(SEAT_RAMP_STEPS);
+        w.run(k)?;
+        done += k;
+    }
+    for c in w.clumps.iter_mut() {
+        c.ext_force = Vector3::zeros();
+    }
+    Ok(Flow::Done)
+}
+
 /// Checks of the settling speed over which the water's load is ramped in.
 const WET_IN_CHECKS: f64 = 5.0;
 
@@ -415,8 +468,15 @@ fn wet_in(
 }
 
 /// Rebuilds `w` with its grains where they are now and the scenario's structures placed on
-/// the deposit surface; returns the world and the ground height (model m).
-fn place_structures(s: &Scenario, w: &World, specs: &[SphereSpec]) -> Result<(World, f64)> {
+/// the deposit surface ([`placement`]): each base where a vertical drop of the structure
+/// first touches a grain. Returns the world and, per structure, how it was placed (prototype
+/// units; `base_seated_m` still the placed base). An overlap at placement beyond
+/// [`placement::OVERLAP_LIMIT`] of a grain's radius is an error of the set-up.
+pub fn place_structures(
+    s: &Scenario,
+    w: &World,
+    specs: &[SphereSpec],
+) -> Result<(World, Vec<placement::PlacementReport>)> {
     let ps = &w.particles;
     let grains: Vec<SphereSpec> = specs
         .iter()
@@ -430,7 +490,12 @@ fn place_structures(s: &Scenario, w: &World, specs: &[SphereSpec]) -> Result<(Wo
             g
         })
         .collect();
-    let mut ground = 0.0f64;
+    let across = placement::Across {
+        width: build::model_box(s)[1],
+        periodic: s.spec.domain.periodic_width,
+    };
+    let to_proto = |z: f64| s.scaling.length_to_prototype(z);
+    let mut reports = Vec::new();
     let mut b = build::builder(s, &grains, w.params().gravity[2].abs(), 0.3)?;
     for (i, st) in s.spec.structures.iter().enumerate() {
         let l = |x: f64| s.scaling.length_to_model(x);
@@ -438,24 +503,31 @@ fn place_structures(s: &Scenario, w: &World, specs: &[SphereSpec]) -> Result<(Wo
             l(st.centre_x_m - 0.5 * st.length_m),
             l(st.centre_x_m + 0.5 * st.length_m),
         );
-        // the surface under the footprint: the 90th percentile of the grains' tops there
-        let mut tops: Vec<f64> = grains
-            .iter()
-            .filter(|g| g.pos[0] >= x0 && g.pos[0] <= x1)
-            .map(|g| g.pos[2] + g.radius)
-            .collect();
-        tops.sort_by(f64::total_cmp);
-        let surface = if tops.is_empty() {
-            0.0
-        } else {
-            tops[(0.9 * (tops.len() - 1) as f64) as usize]
-        };
-        if i == 0 {
-            ground = surface;
+        let ground = placement::surface(&grains, x0, x1, across).unwrap_or(0.0);
+        let at_zero = build::structure_clump(s, i, 0.0);
+        let base = placement::contact_shift(&at_zero.spheres, &grains, across)
+            .unwrap_or(ground)
+            .max(0.0);
+        let clump = build::structure_clump(s, i, base);
+        let (overlapping, largest) = placement::overlaps(&clump.spheres, &grains, across);
+        if largest > placement::OVERLAP_LIMIT {
+            anyhow::bail!(
+                "structure {i} overlaps {overlapping} grains at placement, the deepest by {:.1} % \
+                 of its radius (the limit is {:.0} %): the set-up is inconsistent",
+                100.0 * largest,
+                100.0 * placement::OVERLAP_LIMIT
+            );
         }
-        b.add_clump(build::structure_clump(s, i, surface));
+        reports.push(placement::PlacementReport {
+            ground_level_m: to_proto(ground),
+            base_placed_m: to_proto(base),
+            base_seated_m: to_proto(base),
+            overlapping_grains: overlapping,
+            largest_overlap_of_radius: largest,
+        });
+        b.add_clump(clump);
     }
-    Ok((b.build()?, ground))
+    Ok((b.build()?, reports))
 }
 
 /// The probe writer: CSV rows and MCAP messages as samples come. The MCAP file is written to
@@ -522,7 +594,7 @@ impl std::io::Seek for Fenced {
 
 /// Column names of `probes.csv` with their units,
 /// followed by `uplift_p0_kpa` … `uplift_p9_kpa`, the base profile upstream to downstream.
-pub const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination";
+pub const CSV_HEADER: &str = "stage,time_s,upstream_level_m,downstream_level_m,head_m,head_difference_m,uplift_kn_per_m,toe_porosity,critical_gradient_toe,exit_gradient_toe,safety_factor,settlement_m,horizontal_displacement_m,tilt_deg,discharge_m3_s_per_m,kinetic_energy_j,coordination,grains_outside_grid,highest_ground_m";
 
 /// Particle positions and radii in a frame are rounded to at most this fraction of the
 /// smallest grain's radius (see [`frame_quantum`]).
@@ -724,7 +796,7 @@ impl Sinks {
         let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
         write!(
             self.csv,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             p.stage,
             p.time_s,
             p.upstream_level_m,
@@ -741,7 +813,9 @@ impl Sinks {
             p.tilt_deg,
             p.discharge_m3_s_per_m,
             p.kinetic_energy_j,
-            p.coordination
+            p.coordination,
+            p.grains_outside_grid,
+            p.highest_ground_m
         )?;
         for k in 0..PROFILE_POINTS {
             match p.uplift_profile_kpa.get(k) {
@@ -1239,6 +1313,10 @@ pub fn checkpoint_model_time(path: &Path) -> Result<f64> {
     Ok(st.model_time())
 }
 
+/// The event of the ground beside the structures first rising within one cell of the fluid
+/// grid's top.
+pub const GROUND_NEAR_GRID_TOP: &str = "ground_near_grid_top";
+
 /// The stages, in order.
 pub const STAGES: [&str; 5] = [
     "settle_1g",
@@ -1266,7 +1344,8 @@ pub(crate) struct RunState {
     /// Model time and DEM steps of worlds replaced by a rebuild.
     time_offset: f64,
     steps_offset: u64,
-    /// Ground height (model m) and the structure's pose at placement.
+    /// Ground height (model m) and the structure's reference pose: seated, then the submerged
+    /// equilibrium once the water's load is in.
     ground: f64,
     pose0: (Vector3<f64>, UnitQuaternion<f64>),
     seepage_end: Option<f64>,
@@ -1521,25 +1600,52 @@ pub fn run(
                 if !sp.structures.is_empty() {
                     st.time_offset += w.time();
                     st.steps_offset += w.steps();
-                    let (mut nw, gr) = place_structures(s, w, &st.specs)?;
-                    st.ground = gr;
+                    let (mut nw, mut placed) = place_structures(s, w, &st.specs)?;
+                    st.ground = s.scaling.length_to_model(placed[0].ground_level_m);
+                    let z_placed: Vec<f64> = nw.clumps.iter().map(|c| c.pos[2]).collect();
                     // no checkpoint inside: a resume places the structure again
+                    let ramp = (WET_IN_CHECKS * check).min(0.5 * settle_t);
+                    if seat(&mut nw, ramp, &opts.stop)? == Flow::Stopped {
+                        flow = Flow::Stopped;
+                    }
                     let t0 = nw.time();
-                    flow = settle(
-                        &mut nw,
-                        v_settle,
-                        t0,
-                        settle_t,
-                        check,
-                        progress,
-                        name,
-                        st.time_offset,
-                        &opts.stop,
-                        None,
-                    )?;
+                    if flow != Flow::Stopped {
+                        flow = settle(
+                            &mut nw,
+                            v_settle,
+                            t0,
+                            settle_t,
+                            check,
+                            progress,
+                            name,
+                            st.time_offset,
+                            &opts.stop,
+                            None,
+                        )?;
+                    }
                     if let Some(c) = nw.clumps.first() {
                         st.pose0 = (c.pos, c.orientation);
                     }
+                    for ((p, c), z0) in placed.iter_mut().zip(&nw.clumps).zip(z_placed) {
+                        p.base_seated_m += s.scaling.length_to_prototype(c.pos[2] - z0);
+                    }
+                    for (i, p) in placed.iter().enumerate() {
+                        sinks.log(
+                            (st.time_offset + nw.time()) * s.scaling.n,
+                            &format!(
+                                "stage place_structure: structure {i}: ground {:.3} m, base \
+                                 placed at {:.3} m, seated at {:.3} m; {} grains overlapped it \
+                                 at placement (largest {:.2} % of a radius)",
+                                p.ground_level_m,
+                                p.base_placed_m,
+                                p.base_seated_m,
+                                p.overlapping_grains,
+                                100.0 * p.largest_overlap_of_radius
+                            ),
+                        )?;
+                    }
+                    st.summary.ground_level_m = placed.first().map(|p| p.ground_level_m);
+                    st.summary.placement = placed;
                     st.phase = Phase::Dry(Box::new(nw));
                 }
             }
@@ -1578,6 +1684,16 @@ pub fn run(
                             model_time_s: t,
                         }
                         .into());
+                    }
+                    // settlements are measured from the submerged equilibrium, as the paper's
+                    // (its deposit settles submerged before the flow starts): what the water's
+                    // arrival moved the structure is reported on its own
+                    if let Some(c) = cw.dem.clumps.first() {
+                        let n = s.scaling.n;
+                        st.summary.wetting_settlement_m = Some((st.pose0.0.z - c.pos.z) * n);
+                        st.summary.wetting_tilt_deg =
+                            Some((c.orientation * st.pose0.1.inverse()).angle().to_degrees());
+                        st.pose0 = (c.pos, c.orientation);
                     }
                     cw.dem.set_local_damping(0.0);
                     cw.set_load_scale(1.0);
@@ -1829,6 +1945,35 @@ fn wet_stage(
                     });
                 }
             }
+            // the ground within a cell of the grid's top: grains heaved further leave the
+            // grid (and the coupling; see physics::coupling)
+            let g = cw.fluid.grid();
+            let near_top = (g.hi()[2] - g.cell[2]) * s.scaling.n;
+            if p.highest_ground_m > near_top
+                && !st
+                    .summary
+                    .events
+                    .iter()
+                    .any(|e| e.kind == GROUND_NEAR_GRID_TOP)
+            {
+                st.summary.events.push(Event {
+                    kind: GROUND_NEAR_GRID_TOP.into(),
+                    time_s: p.time_s,
+                    head_m: (!sp.structures.is_empty()).then_some(p.head_m),
+                });
+                sinks.log(
+                    p.time_s,
+                    &format!(
+                        "stage {name}: warning: the ground beside the structure stands at \
+                         {:.3} m, within a \
+                         cell ({:.3} m) of the fluid grid's top at {:.3} m; grains above the \
+                         top feel buoyancy only",
+                        p.highest_ground_m,
+                        g.cell[2] * s.scaling.n,
+                        g.hi()[2] * s.scaling.n
+                    ),
+                )?;
+            }
             sinks.write(&p)?;
             sinks.structure(p.time_s, cw, s.scaling.n)?;
             if now >= st.next_frame - 1e-12 {
@@ -1958,6 +2103,48 @@ fn probe(
         coordination: 2.0 * cw.dem.touching_pairs() as f64 / cw.dem.particles.len().max(1) as f64,
         ..ProbeSample::default()
     };
+    let ps = &cw.dem.particles;
+    let soil = || {
+        (0..ps.len())
+            .filter(|&k| ps.clump[k] == crate::physics::dem::particles::NO_CLUMP)
+            .map(|k| (ps.shape[k].pos, ps.shape[k].radius))
+    };
+    p.grains_outside_grid = soil()
+        .filter(|&(x, _)| !crate::physics::coupling::inside_grid(&g, x))
+        .count() as u64;
+    let (count, sum_r) = soil().fold((0usize, 0.0), |(c, s), (_, r)| (c + 1, s + r));
+    let bx = build::model_box(s);
+    let excluded: Vec<(f64, f64)> = cw
+        .dem
+        .clumps
+        .iter()
+        .zip(cw.body_boxes())
+        .map(|(c, b)| {
+            let xs = (0..8).map(|m| {
+                let corner =
+                    Vector3::from_fn(|a, _| if m >> a & 1 == 1 { b.hi[a] } else { b.lo[a] });
+                c.pos[0] + c.orientation.transform_vector(&corner)[0]
+            });
+            xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                (lo.min(x), hi.max(x))
+            })
+        })
+        .collect();
+    p.highest_ground_m = placement::highest_ground(
+        soil(),
+        (0.0, bx[0]),
+        placement::Across {
+            width: bx[1],
+            periodic: s.spec.domain.periodic_width,
+        },
+        if count > 0 {
+            4.0 * sum_r / count as f64
+        } else {
+            0.0
+        },
+        &excluded,
+    )
+    .map_or(f64::NAN, |z| z * n);
     let Some(c) = cw.dem.clumps.first() else {
         return p;
     };

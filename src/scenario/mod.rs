@@ -104,10 +104,80 @@ pub struct Scenario {
 /// Safety factor of the automatic DEM step on the stability limit (as the physics layer).
 pub const AUTO_DT_SAFETY: f64 = crate::physics::params::AUTO_DT_SAFETY;
 
+/// Fewest median grain diameters along a fluid cell's edge that a scenario may have: below it
+/// a cell is smaller than its grains (refused).
+pub const MIN_CELL_D50: f64 = 1.0;
+
+/// Fewest median grain diameters along a fluid cell's edge for which the unresolved
+/// (volume-averaged) coupling is valid: the cells must hold several grains (CFDEM and most
+/// CFD–DEM codes recommend at least 3–5 diameters). Below it `levee validate` and `levee run`
+/// warn: with no viscous stress in the fluid, the drag on a grain then depends on the cell size
+/// (a settling sphere ran 6 % fast at cells of 4 d after ten relaxation times and ever faster
+/// later, and twice as fast at 2 d).
+pub const RECOMMENDED_CELL_D50: f64 = 3.0;
+
+/// The shortest edge of a fluid cell (model m) along an axis the flow resolves (x and z, and y
+/// when the grid has more than one cell across), with the axis's name.
+fn cell_edge(spec: &Spec, g: &spec::FluidGridSpec) -> (f64, &'static str) {
+    let scaling = Scaling::new(spec.centrifuge.g_level);
+    let d = &spec.domain;
+    let top = g.height_m.unwrap_or(d.height_m);
+    let edges = [
+        (d.length_m / g.cells[0].max(1) as f64, "x", true),
+        (d.width_m / g.cells[1].max(1) as f64, "y", g.cells[1] > 1),
+        (top / g.cells[2].max(1) as f64, "z", true),
+    ];
+    edges
+        .iter()
+        .filter(|e| e.2)
+        .map(|e| (scaling.length_to_model(e.0), e.1))
+        .fold((f64::INFINITY, "x"), |a, b| if b.0 < a.0 { b } else { a })
+}
+
 /// Porosity assumed to estimate a generated deposit's grain count.
 pub const DEPOSIT_POROSITY: f64 = 0.4;
 
 impl Scenario {
+    /// What is valid but outside the range in which the model is meant to work, each with its
+    /// field and the reason: fluid cells under [`RECOMMENDED_CELL_D50`] median diameters, and
+    /// a deposit whose nominal top lies within one cell of the fluid grid's top (grains heaved
+    /// above the grid leave the coupling).
+    pub fn warnings(&self) -> Vec<Problem> {
+        let mut out = Vec::new();
+        let Some(g) = &self.spec.fluid_grid else {
+            return out;
+        };
+        let (edge, axis) = cell_edge(&self.spec, g);
+        let d50 = build::median_diameter(&self.spec.soil.grading);
+        if edge < RECOMMENDED_CELL_D50 * d50 {
+            out.push(Problem {
+                pointer: "/fluid_grid/cells".into(),
+                reason: format!(
+                    "the cells are {:.2} median grain diameters along {axis}, under the \
+                     {RECOMMENDED_CELL_D50} d50 for which the volume-averaged coupling is valid: \
+                     the drag on a grain depends on the cell size there (a settling sphere runs \
+                     fast, twice as fast at 2 d)",
+                    edge / d50
+                ),
+            });
+        }
+        if let Source::Deposit { depth_m, .. } = self.spec.soil.source {
+            let top = g.height_m.unwrap_or(self.spec.domain.height_m);
+            let dz = top / g.cells[2].max(1) as f64;
+            if depth_m > top - dz {
+                out.push(Problem {
+                    pointer: "/fluid_grid/height_m".into(),
+                    reason: format!(
+                        "the deposit's nominal top ({depth_m} m) lies within one cell ({dz:.3} m) \
+                         of the grid's top ({top} m): grains heaved above the top leave the \
+                         coupling (buoyancy under the free water only, no drag)"
+                    ),
+                });
+            }
+        }
+        out
+    }
+
     /// Parses and validates a document.
     pub fn parse(bytes: &[u8], limits: &Limits) -> Result<Scenario, Invalid> {
         let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| {
@@ -378,6 +448,35 @@ impl Scenario {
                     ),
                 );
             }
+        }
+        if let Some(g) = &spec.fluid_grid {
+            let (edge, axis) = cell_edge(&spec, g);
+            let d50 = build::median_diameter(&spec.soil.grading);
+            if edge < MIN_CELL_D50 * d50 {
+                bad(
+                    "/fluid_grid/cells",
+                    format!(
+                        "the cells are {:.2} median grain diameters along {axis} ({:.4e} m \
+                         against d50 {d50:.4e} m, model): a cell smaller than a grain has no \
+                         porosity to speak of; use fewer cells (the coupling is meant for \
+                         cells of at least {RECOMMENDED_CELL_D50} d50)",
+                        edge / d50,
+                        edge,
+                    ),
+                );
+            }
+        }
+        // a fixed bed must be settled before it is frozen
+        if spec.soil.frozen && matches!(spec.soil.source, Source::Deposit { .. }) {
+            bad(
+                "/soil/frozen",
+                "a deposit is generated as a loose lattice and settles in the settle_1g and \
+                 settle_ng stages, which a frozen bed skips: frozen, it would stay where it was \
+                 generated (porosity about 0.7). For a fixed bed list the settled grains \
+                 (source kind list, model coordinates: a settled run's grains) or use a \
+                 lattice; or leave frozen false"
+                    .into(),
+            );
         }
         if !spec.boundaries.is_empty() && spec.fluid_grid.is_none() {
             bad(

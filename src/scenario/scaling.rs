@@ -57,6 +57,11 @@ impl Scaling {
         x / self.n
     }
 
+    /// Model length to prototype (m).
+    pub fn length_to_prototype(&self, x: f64) -> f64 {
+        x * self.n
+    }
+
     /// Prototype time to model (s).
     pub fn time_to_model(&self, t: f64) -> f64 {
         t / self.n

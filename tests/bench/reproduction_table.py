@@ -37,9 +37,11 @@ COLUMNS = [
 def rows_of(path: Path) -> list[dict]:
     out = []
     with path.open() as f:
-        for r in csv.DictReader(f):
+        reader = csv.DictReader(f)
+        last = reader.fieldnames[-1] if reader.fieldnames else None
+        for r in reader:
             # a run still writing may end in a partial line
-            if r.get("coordination") in (None, ""):
+            if last is None or r.get(last) is None:
                 continue
             out.append(r)
     return out
@@ -78,6 +80,17 @@ def main() -> None:
     s = json.loads((d / "summary.json").read_text()) if (d / "summary.json").exists() else {}
     print(f"rise samples: {len(rise)}, last at t = {num(rise[-1], 'time_s'):.0f} s prototype")
     print(f"tailwater level {tail:.3f} m (z above the floor)")
+    ground = num(rise[0], "upstream_level_m") - num(rise[0], "head_m")
+    print(f"ground {ground:.3f} m (z above the floor): the tailwater {tail - ground:.3f} m above it")
+    if "highest_ground_m" in rise[0]:
+        hg = max(rise, key=lambda r: num(r, "highest_ground_m"))
+        print(
+            f"highest ground beside the structure: {num(rise[0], 'highest_ground_m'):.3f} m at the "
+            f"start of the rise, {num(hg, 'highest_ground_m'):.3f} m at most (H = "
+            f"{num(hg, 'head_difference_m'):.3f} m), {num(rise[-1], 'highest_ground_m'):.3f} m at "
+            f"the end; grains outside the grid at most "
+            f"{max(int(num(r, 'grains_outside_grid')) for r in rise)}"
+        )
 
     first = next((r for r in rise if num(r, "settlement_m") >= 0.05), None)
     print("first significant settlement (0.05 m):", line(first) if first else "not reached")
@@ -101,6 +114,8 @@ def main() -> None:
     if s:
         # its scalar fields (DESIGN §3.1 and the run's counts)
         print("summary.json:", {k: v for k, v in s.items() if not isinstance(v, (list, dict))})
+        for p in s.get("placement", []):
+            print("  placement:", p)
         for st in s.get("stages", []):
             print(f"  stage {st['stage']}: {st.get('wall_s', st)}")
 

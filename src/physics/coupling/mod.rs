@@ -31,6 +31,16 @@
 //!    act at the centre of mass.
 //! 4. **K DEM steps** ([`World::run`]).
 //!
+//! **Grains outside the grid** (a centre above its top: a grain thrown up by a heave, or a
+//! deposit higher than the grid) belong to no cell. They add
+//! nothing to any cell's porosity, solid velocity or diameter, and feel no drag. The water
+//! outside the grid is the still free water under the top face's levels: a grain whose
+//! centre is under the level of the top-face patch above it gets its buoyancy `ρ g V_p`
+//! alone, and one above that level (or where no level covers it) is dry and gets nothing.
+//! Folding such grains into the top cells, as clamped weights would, puts solid into cells it
+//! is not in (a heaved mound metres above the grid lowers the top cells' porosity and
+//! head). [`inside_grid`] is the test; the run's probes count the grains outside.
+//!
 //! Everything here runs in a fixed order (particles in storage order, cells in index order),
 //! so a coupled run is bitwise the same for any thread count, like the DEM engine.
 
@@ -266,6 +276,10 @@ impl CoupledWorld {
                 continue;
             }
             let s = ps.shape[k];
+            if !inside_grid(&g, s.pos) {
+                // outside the grid a grain is in no cell: it takes no share of any
+                continue;
+            }
             let v = ps.motion[k].vel;
             let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
             let d = 2.0 * s.radius;
@@ -315,6 +329,8 @@ impl CoupledWorld {
         let active = self.fluid.active();
         let beta = &self.fluid.beta_per_solid;
         let scale = self.load_scale;
+        let patches = self.fluid.patches();
+        let levels = self.fluid.levels();
         let ps = &self.dem.particles;
         // Each particle's force on its own (by persistent id, in parallel): the same
         // arithmetic whatever the split.
@@ -330,8 +346,19 @@ impl CoupledWorld {
                         continue;
                     }
                     let s = ps.shape[k];
-                    let v = ps.motion[k].vel;
                     let vp = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+                    if !inside_grid(&g, s.pos) {
+                        // the free water over the grid is still: under its level buoyancy
+                        // alone, above it nothing
+                        let wet = free_level(patches, levels, s.pos).is_some_and(|h| s.pos[2] < h);
+                        *force = if wet {
+                            [0.0, 0.0, scale * vp * rho * grav]
+                        } else {
+                            ZERO
+                        };
+                        continue;
+                    }
+                    let v = ps.motion[k].vel;
                     let mut f = ZERO;
                     for &(c, wt) in &active_weights(&g, active, s.pos) {
                         if wt == 0.0 {
@@ -677,6 +704,30 @@ pub fn body_cover(
         kernel,
         faces,
     }
+}
+
+/// Whether a grain's centre lies in the fluid grid's height (a centre on its top or bottom
+/// counts as inside). The grid spans the box across (x and y, periodic or walled: a periodic
+/// axis may hold centres a little past the box until they are wrapped), so only z is checked.
+pub fn inside_grid(g: &crate::physics::fluid::FluidGrid, p: V3) -> bool {
+    p[2] >= g.lo[2] && p[2] <= g.hi()[2]
+}
+
+/// The level (model m above the floor) of the top-face patch over point `p`, the last one
+/// listed where patches overlap (as for the pressure on a body's faces); `None` where no
+/// level covers it.
+fn free_level(patches: &[crate::physics::fluid::Patch], levels: &[f64], p: V3) -> Option<f64> {
+    patches
+        .iter()
+        .rev()
+        .find(|q| {
+            q.face == Face::ZMax
+                && p[0] >= q.lo[0]
+                && p[0] <= q.hi[0]
+                && p[1] >= q.lo[1]
+                && p[1] <= q.hi[1]
+        })
+        .map(|q| levels[q.level])
 }
 
 fn check_substeps(substeps: u32) -> Result<(), PhysicsError> {
