@@ -83,6 +83,15 @@ fn tiny_levee_runs_and_writes_outputs() {
         "{placed}"
     );
     assert_eq!(placed["overlapping_grains"], 0, "{placed}");
+    // settlements are measured from the submerged equilibrium: the first sample, half a fluid
+    // step after it, has hardly moved (1e-5 m, 1e-3°), while the water's arrival moved the
+    // structure by more than that (reported on its own)
+    let wet_s = summary["wetting_settlement_m"].as_f64().unwrap();
+    let wet_t = summary["wetting_tilt_deg"].as_f64().unwrap();
+    assert!(
+        wet_s.abs() > 1e-5 && wet_t > 1e-3,
+        "wetting {wet_s} m, {wet_t}°"
+    );
     let ic = summary["initial_critical_gradient_toe"].as_f64().unwrap();
     assert!(ic > 0.0 && ic < 1.65, "i_c = {ic}");
 
@@ -96,6 +105,12 @@ fn tiny_levee_runs_and_writes_outputs() {
     // 0.5 s of seepage and 2 s of rise at 0.1 s: about 26 samples
     assert!((24..=28).contains(&rows.len()), "{} rows", rows.len());
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let first: f64 = rows[0][col("settlement_m")].parse().unwrap();
+    let first_tilt: f64 = rows[0][col("tilt_deg")].parse().unwrap();
+    assert!(
+        first.abs() < 1e-5 && first_tilt < 1e-3,
+        "first sample: settlement {first} m, tilt {first_tilt}°"
+    );
     let last = rows.last().unwrap();
     let dh: f64 = last[col("head_difference_m")].parse().unwrap();
     let head: f64 = last[col("head_m")].parse().unwrap();
