@@ -125,9 +125,10 @@ fn the_structure_rests_on_a_lattice_of_any_depth() {
 /// under the footprint agrees with the ground beside it to 0.5 d50 (a rained surface varies
 /// by about a grain's radius from place to place). The 90th percentile of every grain's top
 /// under the footprint, the old rule, lies more than 0.5 d50 under the ground. The structure
-/// bears 20 kPa, a sixth or so of the bed's bearing capacity (0.5 γ B N_γ with N_γ ≈ 4):
-/// three times as tall, it sank on and on through these frictional spheres without rolling
-/// resistance.
+/// bears 20 kPa, a sixth or so of the bed's bearing capacity (0.5 γ B N_γ with N_γ ≈ 4). Three
+/// times as tall on a shallower bed of the same grains at a tenth of the gravity (three times
+/// the load for the bearing capacity), it sank on and on through these frictional spheres
+/// without rolling resistance.
 #[test]
 fn the_structure_rests_on_a_settled_random_deposit() {
     let json = r#"{
