@@ -415,19 +415,11 @@ impl CoupledWorld {
         // above (or beside) the grid: the water level over the point just outside the face
         // (a side face at a patch's edge sees the water on its own side)
         let q = x + n * (0.5 * hmin);
-        let level = self
-            .fluid
-            .patches()
-            .iter()
-            .rev()
-            .find(|p| {
-                p.face == Face::ZMax
-                    && q[0] >= p.lo[0]
-                    && q[0] <= p.hi[0]
-                    && q[1] >= p.lo[1]
-                    && q[1] <= p.hi[1]
-            })
-            .map(|p| self.fluid.levels()[p.level]);
+        let level = free_level(
+            self.fluid.patches(),
+            self.fluid.levels(),
+            [q[0], q[1], q[2]],
+        );
         match level {
             Some(h) => rho * grav * (h - x[2]).max(0.0),
             None => 0.0,
