@@ -1,4 +1,4 @@
-//! Checkpoints (issue 4): a coupled run resumed from a checkpoint ends bitwise where the
+//! Checkpoints: a coupled run resumed from a checkpoint ends bitwise where the
 //! uninterrupted run ends.
 
 use levee::physics::clump::MemberSphere;

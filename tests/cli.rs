@@ -56,7 +56,7 @@ fn bench_dem_json_has_the_documented_fields() {
     assert!(v["particle_steps_per_s"].as_f64().unwrap() > 0.0);
     // released at rest: after 60 steps of free fall at 9.81 m/s² every particle moves at
     // g t = 0.02354 m/s (none has landed yet), so KE = ½ M (g t)²
-    let init = levee::bench::generate_init(1500, 20_240_611);
+    let init = levee::tools::bench::generate_init(1500, 20_240_611);
     let m_total: f64 = init
         .spheres
         .iter()

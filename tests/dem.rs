@@ -1,7 +1,6 @@
 //! DEM engine verification (DESIGN §5). Each test names its reference and asserts numbers with a
 //! stated tolerance.
 
-use levee::bench::{generate_init, settle_world};
 use levee::physics::PhysicsError;
 use levee::physics::dem::contact::{
     ContactProps, Damping, NormalLaw, damping_ratio_for_restitution, restitution_linear,
@@ -10,6 +9,7 @@ use levee::physics::dem::particles::{MaterialId, ParticleId};
 use levee::physics::dem::walls::Wall;
 use levee::physics::params::{ContactTable, DemParams, Domain};
 use levee::physics::world::{SphereSpec, World, WorldBuilder};
+use levee::tools::bench::{generate_init, settle_world};
 use rand_core::{Rng, SeedableRng};
 
 use crate::common::{RHO, mass, params, rel, with_threads, world};
@@ -569,7 +569,7 @@ fn settle_scene_is_bitwise_identical_for_any_thread_count() {
 
 /// The scene of the test below: Hertz–Mindlin with restitution damping, rolling resistance,
 /// local damping, two materials, a periodic axis, walls and a clump.
-fn hertz_rolling_clump_world(init: &levee::bench::SettleInit) -> World {
+fn hertz_rolling_clump_world(init: &levee::tools::bench::SettleInit) -> World {
     use levee::physics::clump::MemberSphere;
     use levee::physics::world::ClumpSpec;
     use nalgebra::Vector3;
@@ -804,7 +804,10 @@ fn neighbour_list_holds_exactly_the_pairs_within_reach() {
                 periodic,
             },
         };
-        let mut b = WorldBuilder::new(p, ContactTable::single(levee::bench::settle_contact()));
+        let mut b = WorldBuilder::new(
+            p,
+            ContactTable::single(levee::tools::bench::settle_contact()),
+        );
         // about 12 % solid: some overlaps, most pairs apart
         let n = (0.12 * hi.iter().product::<f64>() / (4.19 * 1e-9)) as usize;
         for k in 0..n {

@@ -1,4 +1,4 @@
-//! The deployment files (issue 7): what can be checked without Docker, Kubernetes, systemd or
+//! The deployment files: what can be checked without Docker, Kubernetes, systemd or
 //! Slurm. The YAML parses and holds the pieces `deploy/README.md` describes, and every `levee`
 //! command line in the files is accepted by the binary's own argument parser.
 

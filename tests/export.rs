@@ -1,8 +1,9 @@
-//! Probe exports for flood-forecasting platforms (issue 7): Delft-FEWS PI-XML and PI-JSON time
+//! Probe exports for flood-forecasting platforms: Delft-FEWS PI-XML and PI-JSON time
 //! series and long-format CSV, checked against the structure `pi_timeseries.xsd` requires.
 
-use levee::run::export::{self, Format, MISSING};
-use levee::run::{CSV_HEADER, PROFILE_POINTS};
+use levee::run::PROFILE_POINTS;
+use levee::run::probes::csv_header;
+use levee::tools::export::{self, Format, MISSING};
 
 const PI: &str = "http://www.wldelft.nl/fews/PI";
 
@@ -41,10 +42,7 @@ const REQUIRED: [&str; 7] = [
 
 /// A probe table of three samples (the second without a safety factor) and a row cut short.
 fn table() -> String {
-    let mut head = CSV_HEADER.to_string();
-    for k in 0..PROFILE_POINTS {
-        head.push_str(&format!(",uplift_p{k}_kpa"));
-    }
+    let head = csv_header();
     let profile = |base: f64| {
         (0..PROFILE_POINTS)
             .map(|k| format!(",{}", base - k as f64))

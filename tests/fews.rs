@@ -1,10 +1,10 @@
-//! `levee fews-adapter` (issue 7): a Delft-FEWS General Adapter run from a PI run file and a
+//! `levee fews-adapter`: a Delft-FEWS General Adapter run from a PI run file and a
 //! PI-XML upstream water level series, in a time zone an hour east of UTC and a datum two
 //! metres above the model's floor.
 
 use std::path::Path;
 
-use levee::run::fews;
+use levee::tools::fews;
 
 const RUN: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
 <Run xmlns="http://www.wldelft.nl/fews/PI" version="1.5">

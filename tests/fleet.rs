@@ -1,4 +1,4 @@
-//! The fleet (issue 7) on the real PostgreSQL: one API node (`levee serve --workers 0`) and
+//! The fleet on the real PostgreSQL: one API node (`levee serve --workers 0`) and
 //! three worker processes (`levee worker`) share a database and a data directory; one worker is
 //! killed with SIGKILL in the middle of a job.
 

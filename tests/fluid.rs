@@ -1,4 +1,4 @@
-//! Pore fluid and coupling verification (DESIGN §5, issue 3). Each test names its reference and
+//! Pore fluid and coupling verification (DESIGN §5). Each test names its reference and
 //! asserts numbers with a stated tolerance.
 
 use levee::physics::coupling::CoupledWorld;
@@ -103,8 +103,8 @@ fn solve_increasing(f: impl Fn(f64) -> f64, hi: f64) -> f64 {
     0.5 * (a + b)
 }
 
-/// The drag on one particle by each law's published form (the formulas of
-/// `shared/reference/physics-notes.md`, written out here independently of the library), for
+/// The drag on one particle by each law's published form (the formulas of the
+/// references each law names, written out here independently of the library), for
 /// interstitial slip `ur` (N).
 fn published_particle_drag(law: DragLaw, n: f64, d: f64, ur: f64, rho: f64, mu: f64) -> f64 {
     let phi = 1.0 - n;
@@ -1211,8 +1211,8 @@ fn body_cover_of_an_aligned_box_is_exact() {
 
 /// Seepage under a structure that moves across the cells: the discharge through the
 /// downstream water face changes gradually with the structure's position, for a box aligned
-/// with the grid and for one tilted by 2°, where masking whole cells by their centres (the
-/// sessions 1–5 mask) makes it jump. The structure, 8.4 cells long and embedded 0.6 cells in
+/// with the grid and for one tilted by 2°, where masking whole cells by their centres makes it
+/// jump. The structure, 8.4 cells long and embedded 0.6 cells in
 /// a 24 × 8 permeable layer, moves 1.2 cells downstream in steps of 1/20 cell. No step
 /// changes the discharge by 1 % (measured: 0.45 % and 0.33 %, at the step where the toe's
 /// top face closes, the discharge having a kink there); the centre mask's largest change is
@@ -1350,7 +1350,7 @@ fn flow_changes_continuously_as_a_structure_moves() {
     );
 }
 
-/// Grains outside the fluid grid (issue 26): a grain above the grid's top but under the free
+/// Grains outside the fluid grid: a grain above the grid's top but under the free
 /// water's level feels its buoyancy ρ g V_p and no drag, however fast it moves; one above the
 /// level feels nothing; neither adds to any cell's porosity (every cell reads what it reads
 /// without them, to 1e-14, and the bed's grains feel the same forces to 1e-6 of a grain's

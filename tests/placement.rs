@@ -1,4 +1,4 @@
-//! Placing the structure on the deposit (issue 26): the base rests on the surface grains,
+//! Placing the structure on the deposit: the base rests on the surface grains,
 //! whatever the deposit's depth, and nothing overlaps the structure when it appears.
 
 use levee::physics::dem::particles::ParticleId;

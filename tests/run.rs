@@ -1,4 +1,4 @@
-//! `levee run` (issue 4): stages, probes and the output files of DESIGN §3.1.
+//! `levee run`: stages, probes and the output files of DESIGN §3.1.
 
 use std::process::Command;
 
@@ -73,7 +73,7 @@ fn tiny_levee_runs_and_writes_outputs() {
             "rise"
         ]
     );
-    // the ground and the placement (issue 26): the base placed at or above the ground, with
+    // the ground and the placement: the base placed at or above the ground, with
     // no grain overlapping the structure; the head is the upstream level over that ground
     let ground = summary["ground_level_m"].as_f64().unwrap();
     let placed = &summary["placement"][0];
@@ -349,8 +349,8 @@ fn heads_match_probes(dir: &std::path::Path) -> Vec<&'static str> {
 /// The exit gradient probe on a known column of heads: a linear head profile in the soil
 /// (gradient i₀ = 0.3 upward) under hydrostatic free water at the tailwater level. The
 /// probe reads i₀ within 1e-12 wherever the ground falls within a cell (el-shamy's grid: 8
-/// cells of 1.325 m). The definition of sessions 1–4 (toe cell minus the cell above, over Δz)
-/// read 0.089 for the ground at 9.005 m.
+/// cells of 1.325 m). The toe cell's head minus the cell above's, over Δz, would read 0.089 for
+/// the ground at 9.005 m.
 #[test]
 fn exit_gradient_reads_the_soils_gradient_at_the_toe() {
     let (dz, tail, i0) = (1.325, 10.7, 0.3);
@@ -904,7 +904,7 @@ fn slow_disk_delays_but_never_corrupts_the_trajectory() {
 /// files: stopped in the rise with the abandon flag up, it returns the stop, leaves no
 /// `trajectory.mcap`, no checkpoint of the rise, a partial trajectory that was not finished
 /// (no summary and closing magic: dropping the writer would have written them) and no file
-/// of its own open (the trajectory writer was leaked with its handle until session 5).
+/// of its own open (the trajectory writer is not leaked with its handle).
 #[test]
 fn an_abandoned_run_writes_nothing_more_and_closes_its_files() {
     use levee::run::{RunOptions, Stop, run};
@@ -929,17 +929,14 @@ fn an_abandoned_run_writes_nothing_more_and_closes_its_files() {
     };
     let mut stopped_in_rise = false;
     let res = run(&s, &dir, &opts, &mut |p| {
-        if p.stage == "rise" && !stopped_in_rise {
+        if p.stage == levee::run::Stage::Rise && !stopped_in_rise {
             stopped_in_rise = true;
             abandon.store(true, Ordering::SeqCst);
             flag.store(true, Ordering::SeqCst);
         }
     });
     let err = res.expect_err("the run was stopped");
-    assert!(
-        err.downcast_ref::<levee::run::Stopped>().is_some(),
-        "{err:#}"
-    );
+    assert!(err.stopped().is_some(), "{err:#}");
     assert!(!dir.join("trajectory.mcap").exists());
     assert!(!dir.join("checkpoints/rise.ckpt").exists());
     assert!(stopped_in_rise);

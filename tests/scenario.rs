@@ -1,4 +1,4 @@
-//! The scenario document (issue 4): schema and rule checks with JSON pointers, the examples,
+//! The scenario document: schema and rule checks with JSON pointers, the examples,
 //! the centrifuge scaling, and `levee validate`.
 
 use levee::scenario::{Limits, Scenario};
@@ -141,7 +141,7 @@ fn rule_problems_all_at_once_with_pointers() {
     assert!(dt.reason.contains("stability limit"), "{}", dt.reason);
 }
 
-/// A hydrograph (issue 7) replaces the rate: it may not come with one, its times increase
+/// A hydrograph replaces the rate: it may not come with one, its times increase
 /// (the schema keeps them at 0 or later), its levels are heights above the floor; each problem
 /// has its pointer. A valid one sets the rise's length (in the scaling report) and its levels.
 #[test]
@@ -184,8 +184,8 @@ fn hydrograph_rules_and_levels() {
 }
 
 /// A water level held on the top face must not lie below the fluid grid's top (the grid
-/// would clamp it to the top: a seepage face there, the water 0.5 m higher than asked in the
-/// quick-levee preset of session 4). Checked at the level's lowest: its initial value or a
+/// would clamp it to the top: a seepage face there, the water 0.5 m higher than asked in a
+/// quick-levee with the grid's top under the tailwater). Checked at the level's lowest: its initial value or a
 /// hydrograph's lowest point; a level at the top itself is accepted.
 #[test]
 fn top_face_levels_must_cover_the_fluid_grid() {
@@ -326,7 +326,7 @@ fn cell_size_case(cells: [usize; 3]) -> serde_json::Value {
     })
 }
 
-/// Fluid cells against the grains (issue 26), on both sides of the edge of 3 d50: 19 cells over
+/// Fluid cells against the grains, on both sides of the edge of 3 d50: 19 cells over
 /// 0.3 m of 5 mm grains (15.8 mm, 3.16 d50) pass without a warning; 21 (14.3 mm, 2.86 d50)
 /// warn at `/fluid_grid/cells`, naming the axis and the ratio; cells under one d50 (61 cells:
 /// 4.9 mm) are refused. The vertical edge counts too (0.2 m over 14 cells: 2.86 d50).
@@ -354,7 +354,7 @@ fn fluid_cells_against_the_grain_size() {
     );
 }
 
-/// A frozen generated deposit is refused (issue 26): it would be frozen where the generator
+/// A frozen generated deposit is refused: it would be frozen where the generator
 /// put it, before it settles (a bed at porosity about 0.7), and the message says what to use
 /// instead. A frozen lattice stays valid.
 #[test]

@@ -1,4 +1,4 @@
-//! The screening checks (issue 7) against hand-computed textbook cases, and the synchronous
+//! The screening checks against hand-computed textbook cases, and the synchronous
 //! OGC process `levee-screening`.
 //!
 //! The case is the paper's structure (El Shamy's Table 1, the `el-shamy` example): a base of

@@ -1,4 +1,4 @@
-//! The service (issue 6): the OGC API story on SQLite and on the real PostgreSQL, bad input,
+//! The service: the OGC API story on SQLite and on the real PostgreSQL, bad input,
 //! dismissal, the live stream, the OpenAPI document against the routes, and the migrations.
 
 use std::path::{Path, PathBuf};
@@ -913,16 +913,26 @@ async fn a_slow_subscriber_gets_lagged_notices_and_never_slows_the_job() {
     let m = text(&c, format!("{b}/metrics")).await;
     assert!(m.contains("levee_websocket_clients 1\n"), "{m}");
 
-    let pad = "x".repeat(2000);
+    use levee::run::frame::{Frame, JobStatus, StatusFrame};
+    // probe frames numbered by their time, each padded to about 2 kB by a long profile
+    let probe = |n: u64| {
+        let mut p = levee::run::ProbeSample::new(levee::run::Stage::Rise, n as f64);
+        p.uplift_profile_kpa = vec![1.234567; 250];
+        Frame::Probe(p)
+    };
     let t = Instant::now();
     for n in 1..=N {
-        feed.publish(json!({ "type": "probe", "n": n, "pad": pad }).to_string());
+        feed.publish(&probe(n));
     }
     let publish_s = t.elapsed().as_secs_f64();
-    feed.close(
-        json!({ "type": "status", "jobID": id, "status": "successful", "progress": 100 })
-            .to_string(),
-    );
+    feed.close(&Frame::Status(StatusFrame {
+        job_id: id.clone(),
+        process_id: "levee-failure".into(),
+        status: JobStatus::Successful,
+        progress: 100,
+        message: String::new(),
+        info: serde_json::Map::new(),
+    }));
     eprintln!("published {N} frames in {publish_s:.3} s with a stalled subscriber");
     assert!(
         publish_s < 2.0,
@@ -939,7 +949,7 @@ async fn a_slow_subscriber_gets_lagged_notices_and_never_slows_the_job() {
         let v: Value = serde_json::from_str(&t).unwrap();
         match v["type"].as_str().unwrap() {
             "probe" => {
-                let n = v["n"].as_u64().unwrap();
+                let n = v["time_s"].as_f64().unwrap() as u64;
                 assert!(n > last_n, "frames in order: {n} after {last_n}");
                 last_n = n;
                 got += 1;
@@ -1083,7 +1093,7 @@ async fn cors_pings_and_closing_streams_at_shutdown() {
     assert!(reason.contains("shutting down"), "{reason}");
 }
 
-/// Without a shared data directory (issue 7): an API node and a worker node with data
+/// Without a shared data directory: an API node and a worker node with data
 /// directories of their own share a database and an artifact store (`file://` here, the same
 /// code as `s3://`). The worker uploads the finished job's files before the job reads
 /// `successful`; the API node, which never saw them, serves the trajectory (with a Range

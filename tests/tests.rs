@@ -10,6 +10,7 @@ mod export;
 mod fews;
 mod fleet;
 mod fluid;
+mod frames;
 mod layers;
 mod placement;
 mod run;

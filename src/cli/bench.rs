@@ -5,16 +5,16 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use levee::bench::{
+use levee::physics::dem::Kernel;
+use levee::tools::bench::{
     SETTLE_PARTICLES, SettleInit, coupled_world, fluid_scene, generate_init, parse_init_csv,
     settle_world,
 };
-use levee::physics::dem::Kernel;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// The DEM settle benchmark: spheres released from a lattice into a box, timed over a fixed
-    /// number of steps (the same work as shared/peers/liggghts/in.settle).
+    /// number of steps (the same work as tests/bench/liggghts/in.settle).
     Dem(DemArgs),
     /// The coupled benchmark: the settle scene in pore water on the paper's fluid grid, with
     /// the time split between DEM substeps, fluid steps and the coupling.
@@ -79,7 +79,7 @@ pub struct FluidArgs {
 
 #[derive(Args, Debug)]
 pub struct DemArgs {
-    /// Initial state `id,x,y,z,d` (SI) from shared/peers/common/gen_settle_init.py; without it
+    /// Initial state `id,x,y,z,d` (SI) from tests/bench/gen_settle_init.py; without it
     /// the same lattice is generated here.
     #[arg(long)]
     init: Option<PathBuf>,
@@ -110,7 +110,7 @@ pub struct DemArgs {
     kernel: Option<Kernel>,
     /// Particle count of a second generated lattice, stepped in turn with the first,
     /// `--slice` steps at a time, and the ratio of its rate to the first's: a host whose speed
-    /// drifts then slows both alike (issue 2's scaling target, 400,000 against 22,303).
+    /// drifts then slows both alike (the scaling target, 400,000 against 22,303).
     #[arg(long)]
     against: Option<usize>,
     /// Steps per turn with `--against`.

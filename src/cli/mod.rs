@@ -49,7 +49,7 @@ enum Command {
         threads: usize,
         /// Stop after this stage (its checkpoint is in DIR/checkpoints/STAGE.ckpt).
         #[arg(long)]
-        stop_after: Option<String>,
+        stop_after: Option<levee::run::Stage>,
         /// Resume the run in --out from its latest checkpoint.
         #[arg(long, conflicts_with = "from")]
         resume: bool,
@@ -95,7 +95,7 @@ enum Command {
         /// A run's output directory (with probes.csv).
         dir: std::path::PathBuf,
         /// pi-xml, pi-json or csv-long.
-        #[arg(long, default_value = "pi-xml", value_parser = clap::builder::PossibleValuesParser::new(levee::run::export::Format::NAMES))]
+        #[arg(long, default_value = "pi-xml", value_parser = clap::builder::PossibleValuesParser::new(levee::tools::export::Format::NAMES))]
         format: String,
         /// The time of prototype time zero (RFC 3339); 1970-01-01T00:00:00Z by default.
         #[arg(long)]
@@ -165,12 +165,12 @@ pub fn main() -> ExitCode {
         }
         Command::Preset { name, list } => return run::preset(name.as_deref(), list),
         Command::Verify { quick, json } => {
-            return match levee::run::verify::run_all(quick) {
+            return match levee::tools::verify::run_all(quick) {
                 Ok(cases) => {
                     if json {
                         println!("{}", serde_json::to_string(&cases).unwrap_or_default());
                     } else {
-                        print!("{}", levee::run::verify::table(&cases));
+                        print!("{}", levee::tools::verify::table(&cases));
                     }
                     if cases.iter().all(|c| c.pass) {
                         ExitCode::SUCCESS
@@ -184,8 +184,8 @@ pub fn main() -> ExitCode {
                 }
             };
         }
-        Command::Inspect { file } => levee::run::inspect::inspect(&file).map(|r| print!("{r}")),
-        Command::Recover { file, out } => levee::run::recover::recover(&file, &out).map(|r| {
+        Command::Inspect { file } => levee::tools::inspect::inspect(&file).map(|r| print!("{r}")),
+        Command::Recover { file, out } => levee::tools::recover::recover(&file, &out).map(|r| {
             println!(
                 "{}: {} messages, {} metadata records, {} attachments{}",
                 out.display(),
@@ -205,13 +205,14 @@ pub fn main() -> ExitCode {
             t0,
             out,
         } => export(&dir, &format, t0.as_deref(), out.as_deref()),
-        Command::FewsAdapter { run_file, threads } => levee::run::fews::adapter(&run_file, threads)
-            .map(|r| {
+        Command::FewsAdapter { run_file, threads } => {
+            levee::tools::fews::adapter(&run_file, threads).map(|r| {
                 for (level, line) in &r.diagnostics {
                     eprintln!("levee: [{level}] {line}");
                 }
-            }),
-        Command::Plot { dir } => levee::run::plot::plot(&dir).map(|files| {
+            })
+        }
+        Command::Plot { dir } => levee::tools::plot::plot(&dir).map(|files| {
             for f in files {
                 println!("{}", f.display());
             }
@@ -232,7 +233,7 @@ fn export(
     t0: Option<&str>,
     out: Option<&std::path::Path>,
 ) -> anyhow::Result<()> {
-    use levee::run::export;
+    use levee::tools::export;
     let f = export::Format::parse(format).expect("clap checked the name");
     let t0 = match t0 {
         Some(s) => export::parse_t0(s)?,

@@ -70,15 +70,6 @@ pub fn validate(path: &Path) -> ExitCode {
 /// `probes.csv` keep what ran, and the command says how to resume and exits with 128 + the
 /// signal's number. A second signal ends the process at once.
 pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOptions) -> ExitCode {
-    if let Some(stage) = &opts.stop_after
-        && !levee::run::STAGES.contains(&stage.as_str())
-    {
-        eprintln!(
-            "error: --stop-after {stage:?}: the stages are {}",
-            levee::run::STAGES.join(", ")
-        );
-        return ExitCode::FAILURE;
-    }
     let s = match load(path) {
         Ok(s) => s,
         Err(code) => return code,
@@ -121,7 +112,7 @@ pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOpt
     } else {
         None
     };
-    let mut last_stage = String::new();
+    let mut last_stage = None;
     let mut last_log = Instant::now();
     let n = s.scaling.n;
     let mut on_progress = |p: &Progress| {
@@ -149,13 +140,13 @@ pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOpt
                 b.set_message(msg);
             }
             None => {
-                if p.stage != last_stage || last_log.elapsed() > Duration::from_secs(5) {
+                if Some(p.stage) != last_stage || last_log.elapsed() > Duration::from_secs(5) {
                     eprintln!("{msg}");
                     last_log = Instant::now();
                 }
             }
         }
-        last_stage = p.stage.to_string();
+        last_stage = Some(p.stage);
     };
     let result = pool.install(|| levee::run::run(&s, out, &opts, &mut on_progress));
     if let Some(b) = &bar {
@@ -173,14 +164,14 @@ pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOpt
             );
             ExitCode::SUCCESS
         }
-        Err(e) => match e.downcast_ref::<levee::run::Stopped>() {
+        Err(e) => match e.stopped() {
             Some(stopped) => {
                 let sig = signal.load(Ordering::SeqCst);
                 eprintln!("{}", interrupted(path, out, stopped, n, sig));
                 ExitCode::from(128 + sig.min(127) as u8)
             }
             None => {
-                eprintln!("error: {e:#}");
+                eprintln!("error: {:#}", anyhow::Error::from(e));
                 ExitCode::FAILURE
             }
         },

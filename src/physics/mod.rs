@@ -14,6 +14,8 @@ pub mod clump;
 pub mod counters;
 pub mod coupling;
 pub mod dem;
+pub mod domain;
+pub mod drag;
 pub mod error;
 pub mod fluid;
 pub mod math;

@@ -4,29 +4,7 @@ use crate::physics::dem::contact::{ContactProps, PairParams};
 use crate::physics::dem::particles::MaterialId;
 use crate::physics::math::V3;
 
-/// The simulated box. Particles live in `[lo, hi]`; an axis is either periodic or bounded by
-/// whatever walls the world has (a particle that leaves a non-periodic axis is still simulated,
-/// it just has no neighbours there).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Domain {
-    /// Lower corner (m).
-    pub lo: V3,
-    /// Upper corner (m).
-    pub hi: V3,
-    /// Periodic axes (x, y, z).
-    pub periodic: [bool; 3],
-}
-
-impl Domain {
-    /// Edge lengths (m).
-    pub fn len(&self) -> V3 {
-        [
-            self.hi[0] - self.lo[0],
-            self.hi[1] - self.lo[1],
-            self.hi[2] - self.lo[2],
-        ]
-    }
-}
+pub use crate::physics::domain::Domain;
 
 /// Safety factor applied to the stability limit when the time step is chosen automatically.
 ///

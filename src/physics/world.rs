@@ -29,8 +29,9 @@ use rayon::prelude::*;
 use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
 use crate::physics::counters::{Counters, lap};
 use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
+use crate::physics::dem::kernel::Kernel;
 use crate::physics::dem::neighbor_grid::{MAX_PARTICLES, NeighborList, chunk_rows};
-use crate::physics::dem::pairs::{Kernel, pair_forces};
+use crate::physics::dem::pairs::pair_forces;
 use crate::physics::dem::particles::{
     Load, MaterialId, Motion, NO_CLUMP, ParticleId, ParticleSet, Shape,
 };

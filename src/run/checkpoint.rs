@@ -9,54 +9,102 @@
 //! start). Rebuild scratch space, which every rebuild overwrites, is left out. Files are written
 //! to a temporary name and renamed, so a checkpoint file is always complete.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever the fields of a saved type (physics or run state) change.
-pub const VERSION: u32 = 7;
+pub const VERSION: u32 = 8;
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The file could not be read, written or renamed.
+    #[error("{what} {}", path.display())]
+    Io {
+        /// What was being done (`reading`, `writing`, `renaming to`).
+        what: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The state could not be encoded.
+    #[error("encoding the checkpoint: {0}")]
+    Encode(postcard::Error),
+    /// The bytes are not a levee checkpoint.
+    #[error("not a levee checkpoint")]
+    NotACheckpoint,
+    /// A checkpoint of another format version.
+    #[error("checkpoint format {0}, this levee reads format {VERSION}")]
+    Version(u32),
+    /// The bytes do not decode.
+    #[error(
+        "decoding the checkpoint ({0}): the file is damaged or cut short, or it was \
+         written by a levee build whose state types differ from this one's although the \
+         format number is the same (this is levee {version}, format {VERSION}); re-run the \
+         stage that wrote it with this build",
+        version = env!("CARGO_PKG_VERSION")
+    )]
+    Decode(postcard::Error),
+    /// A file that could not be read as a checkpoint.
+    #[error("reading {}", path.display())]
+    In {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: Box<CheckpointError>,
+    },
+}
 
 /// Encodes a state.
-pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>> {
+pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>, CheckpointError> {
     let mut out = MAGIC.to_vec();
     out.extend_from_slice(&VERSION.to_le_bytes());
-    out.extend(postcard::to_allocvec(state).context("encoding the checkpoint")?);
+    out.extend(postcard::to_allocvec(state).map_err(CheckpointError::Encode)?);
     Ok(out)
 }
 
 /// Decodes a state written by [`to_bytes`] (of the same format version).
-pub fn from_bytes<T: DeserializeOwned>(bytes: &[u8]) -> Result<T> {
+pub fn from_bytes<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CheckpointError> {
     if bytes.len() < 12 || &bytes[..8] != MAGIC {
-        bail!("not a levee checkpoint");
+        return Err(CheckpointError::NotACheckpoint);
     }
     let v = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
     if v != VERSION {
-        bail!("checkpoint format {v}, this levee reads format {VERSION}");
+        return Err(CheckpointError::Version(v));
     }
-    postcard::from_bytes(&bytes[12..]).map_err(|e| {
-        anyhow!(
-            "decoding the checkpoint ({e}): the file is damaged or cut short, or it was \
-             written by a levee build whose state types differ from this one's although the \
-             format number is the same (this is levee {}, format {VERSION}); re-run the stage \
-             that wrote it with this build",
-            env!("CARGO_PKG_VERSION")
-        )
-    })
+    postcard::from_bytes(&bytes[12..]).map_err(CheckpointError::Decode)
 }
 
 /// Writes a state to `path` atomically (temporary file, then rename).
-pub fn save<T: Serialize>(path: &Path, state: &T) -> Result<()> {
+pub fn save<T: Serialize>(path: &Path, state: &T) -> Result<(), CheckpointError> {
     let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, to_bytes(state)?).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
+    std::fs::write(&tmp, to_bytes(state)?).map_err(|source| CheckpointError::Io {
+        what: "writing",
+        path: tmp.clone(),
+        source,
+    })?;
+    std::fs::rename(&tmp, path).map_err(|source| CheckpointError::Io {
+        what: "renaming to",
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Reads a state from `path`.
-pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))
+pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        what: "reading",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    from_bytes(&bytes).map_err(|e| CheckpointError::In {
+        path: path.to_path_buf(),
+        source: Box::new(e),
+    })
 }

@@ -1,4 +1,4 @@
-//! The scenario document (DESIGN §1 `scenario`, issue 4): JSON bytes in, a validated
+//! The scenario document (DESIGN §1 `scenario`): JSON bytes in, a validated
 //! [`Scenario`] out, or every problem at once, each with the JSON pointer of the field it is
 //! about.
 //!
@@ -16,6 +16,7 @@
 pub mod build;
 pub mod presets;
 pub mod scaling;
+pub mod schedule;
 pub mod screening;
 pub mod spec;
 
@@ -23,6 +24,7 @@ use std::fmt;
 
 use crate::physics::coupling::drag::DragLaw;
 use scaling::Scaling;
+pub use schedule::{LevelSchedule, ModelSchedule};
 use spec::{Grading, Source, Spec};
 
 /// The scenario schema (draft 2020-12), as served under `api/schemas`.
@@ -99,6 +101,8 @@ pub struct Scenario {
     pub dem_dt_limit_s: f64,
     /// The DEM step the run will use (model s).
     pub dem_dt_s: f64,
+    /// Its times, loads and levels in model units.
+    pub model: ModelSchedule,
 }
 
 /// Safety factor of the automatic DEM step on the stability limit (as the physics layer).
@@ -575,7 +579,7 @@ impl Scenario {
 
         // server limits: loading time and output size
         let mut rise_time: f64 = 0.0;
-        let rho_g = spec.pore_fluid.density_kg_m3 * 9.81;
+        let rho_g = spec.pore_fluid.density_kg_m3 * crate::constants::STANDARD_GRAVITY;
         for w in spec.water_levels.values() {
             rise_time = rise_time.max(w.rise_duration_s(rho_g));
         }
@@ -608,6 +612,7 @@ impl Scenario {
 
         if p.is_empty() {
             Ok(Scenario {
+                model: ModelSchedule::new(&spec, dt),
                 spec,
                 scaling,
                 particles,

@@ -67,6 +67,11 @@ impl Scaling {
         t / self.n
     }
 
+    /// Model time to prototype (s).
+    pub fn time_to_prototype(&self, t: f64) -> f64 {
+        t * self.n
+    }
+
     /// Prototype pressure rate to model (Pa/s).
     pub fn rate_to_model(&self, r: f64) -> f64 {
         r * self.n

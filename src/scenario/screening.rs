@@ -1,4 +1,4 @@
-//! The classical design checks for a scenario's structure (issue 7): answered in microseconds,
+//! The classical design checks for a scenario's structure: answered in microseconds,
 //! for screening before a full simulation (the OGC process `levee-screening`).
 //!
 //! The structure is a flat impervious base of length `b` on the deposit's surface, the water
@@ -30,9 +30,7 @@ use serde::Serialize;
 
 use super::spec::{Grading, Source};
 use super::{DEPOSIT_POROSITY, Scenario, build};
-
-/// g for prototype weights (m/s²).
-const G: f64 = 9.81;
+use crate::constants::STANDARD_GRAVITY as G;
 
 /// One check.
 #[derive(Clone, Debug, Serialize, PartialEq)]

@@ -22,9 +22,9 @@ use tokio::sync::watch;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use uuid::Uuid;
 
-use super::live::is_final_status;
 use super::store::{Job, JobFilter, NewJob, Status};
 use super::{Service, StopReason, key_hash};
+use crate::run::frame::{Frame, StatusFrame};
 use crate::scenario::{Limits, Scenario};
 
 /// The OpenAPI document, written by hand.
@@ -941,7 +941,7 @@ async fn dismiss(
     if let Some(f) = svc.hub.get(uid)
         && before.status == Status::Accepted
     {
-        f.close(super::worker::status_frame(
+        f.close(&super::worker::status_frame(
             &j,
             Status::Dismissed,
             j.progress,
@@ -1070,15 +1070,15 @@ async fn probes(
         ]));
     }
     let name = fq.format.as_deref().or(fq.f.as_deref());
-    if let Some(fmt) = name.and_then(crate::run::export::Format::parse) {
+    if let Some(fmt) = name.and_then(crate::tools::export::Format::parse) {
         let t0 = match fq.t0.as_deref() {
-            Some(t) => crate::run::export::parse_t0(t).map_err(|e| {
+            Some(t) => crate::tools::export::parse_t0(t).map_err(|e| {
                 invalid(vec![json!({ "pointer": "t0", "reason": format!("{e:#}") })])
             })?,
             None => jiff::Timestamp::UNIX_EPOCH,
         };
-        let series = crate::run::export::series_of_csv(&text)?;
-        let body = crate::run::export::write(&series, fmt, t0, &format!("levee job {id}"));
+        let series = crate::tools::export::series_of_csv(&text)?;
+        let body = crate::tools::export::write(&series, fmt, t0, &format!("levee job {id}"));
         return Ok(([(header::CONTENT_TYPE, fmt.media_type())], body).into_response());
     }
     match name {
@@ -1086,24 +1086,8 @@ async fn probes(
             Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], text).into_response())
         }
         None | Some("json") => {
-            let mut lines = text.lines();
-            let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-            let mut cols: Vec<Vec<Value>> = vec![Vec::new(); head.len()];
-            for l in lines {
-                for (k, x) in l.split(',').enumerate().take(head.len()) {
-                    cols[k].push(match x.parse::<f64>() {
-                        Ok(v) if v.is_finite() => json!(v),
-                        Ok(_) => Value::Null,
-                        Err(_) if x.is_empty() => Value::Null,
-                        Err(_) => json!(x),
-                    });
-                }
-            }
-            let series: serde_json::Map<String, Value> = head
-                .iter()
-                .zip(cols)
-                .map(|(h, c)| (h.to_string(), Value::Array(c)))
-                .collect();
+            let samples = crate::run::probes::read_csv(&text).map_err(anyhow::Error::from)?;
+            let series = crate::run::probes::column_series(&samples);
             Ok(Json(json!({ "jobID": id, "units": "prototype (see the column names)", "series": series })).into_response())
         }
         Some(other) => Err(invalid(vec![
@@ -1204,6 +1188,34 @@ async fn foxglove(
         .on_upgrade(move |socket| super::foxglove_ws::serve_client(svc, j, socket, closing)))
 }
 
+/// The first frame of a connection: the job's whole statusInfo as a status frame.
+fn first_status(job: &Job, b: &str) -> Frame {
+    let mut info = match status_info(job, b) {
+        Value::Object(m) => m,
+        _ => serde_json::Map::new(),
+    };
+    // the statusInfo's `type` ("process") gives way to the frame's
+    info.remove("type");
+    let mut text = |k: &str| match info.remove(k) {
+        Some(Value::String(s)) => s,
+        _ => String::new(),
+    };
+    let (job_id, process_id, message) = (text("jobID"), text("processID"), text("message"));
+    info.remove("status");
+    let progress = info
+        .remove("progress")
+        .and_then(|v| v.as_i64())
+        .unwrap_or(0);
+    Frame::Status(StatusFrame {
+        job_id,
+        process_id,
+        status: job.status,
+        progress,
+        message,
+        info,
+    })
+}
+
 /// Sends a job's frames to one WebSocket client: the status, the frames so far, then the
 /// live ones; `lagged` when it fell behind; pings every 15 s (`Config::ws_ping`); closes after
 /// the final status, or with 1001 and a reason when the server shuts down.
@@ -1215,9 +1227,9 @@ async fn feed_socket(
     mut closing: watch::Receiver<bool>,
 ) {
     svc.metrics.ws_clients.inc();
-    let mut first = status_info(&job, &b);
-    first["type"] = "status".into();
-    let _ = socket.send(Message::Text(first.to_string().into())).await;
+    let _ = socket
+        .send(Message::Text(first_status(&job, &b).to_json().into()))
+        .await;
     let Some(feed) = svc
         .hub
         .get(job.id)
@@ -1236,11 +1248,11 @@ async fn feed_socket(
     let (replay, closed, mut rx) = feed.subscribe();
     let mut last = 0u64;
     let mut done = false;
-    for (seq, text) in replay {
-        last = seq;
-        done = is_final_status(&text);
+    for f in replay {
+        last = f.seq;
+        done = f.last;
         if socket
-            .send(Message::Text(text.to_string().into()))
+            .send(Message::Text(f.text.to_string().into()))
             .await
             .is_err()
         {
@@ -1253,15 +1265,15 @@ async fn feed_socket(
     while !(done || closed && rx.is_empty()) {
         tokio::select! {
             m = rx.recv() => match m {
-                Ok((seq, text)) => {
-                    if seq <= last { continue; }
-                    last = seq;
-                    done = is_final_status(&text);
-                    if socket.send(Message::Text(text.to_string().into())).await.is_err() { break; }
+                Ok(f) => {
+                    if f.seq <= last { continue; }
+                    last = f.seq;
+                    done = f.last;
+                    if socket.send(Message::Text(f.text.to_string().into())).await.is_err() { break; }
                 }
                 Err(RecvError::Lagged(n)) => {
                     svc.metrics.dropped_frames.inc_by(n);
-                    let t = json!({ "type": "lagged", "missed": n }).to_string();
+                    let t = Frame::Lagged { missed: n }.to_json();
                     if socket.send(Message::Text(t.into())).await.is_err() { break; }
                 }
                 Err(RecvError::Closed) => break,

@@ -1,4 +1,4 @@
-//! Job artifacts in object storage (issue 7), for nodes that do not share a data directory.
+//! Job artifacts in object storage, for nodes that do not share a data directory.
 //!
 //! By default every node mounts one shared data directory and the artifacts are files there.
 //! With `--artifacts URL` (`s3://bucket/prefix` for S3 or an S3-compatible store such as

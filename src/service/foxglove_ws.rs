@@ -18,8 +18,10 @@ use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::watch;
 
 use super::Service;
+use super::live::Published;
 use super::store::Job;
-use crate::run::{EVENT_SCHEMA, PROBE_SCHEMA};
+use crate::run::frame::{Frame, FrameKind};
+use crate::run::output::mcap::{EVENT_SCHEMA, PROBE_SCHEMA};
 
 /// The subprotocols accepted.
 pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
@@ -47,38 +49,27 @@ fn advertise() -> Value {
 }
 
 /// The channel and payload of a live frame, when it has one here.
-fn translate(text: &str) -> Option<(u32, u64, Vec<u8>)> {
-    let v: Value = serde_json::from_str(text).ok()?;
-    let t = v["time_s"].as_f64().unwrap_or(0.0);
-    let ns = crate::run::log_time(t);
-    match v["type"].as_str()? {
-        "probe" => Some((PROBES, ns, text.as_bytes().to_vec())),
-        "event" => Some((EVENTS, ns, text.as_bytes().to_vec())),
-        "particles" => {
-            let col = |k: &str| -> Vec<f32> {
-                v[k].as_array()
-                    .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(0.0) as f32).collect())
-                    .unwrap_or_default()
-            };
-            let (x, z, r, s) = (col("x"), col("z"), col("r"), col("speed"));
-            let members: std::collections::HashSet<u64> = v["structure"]
-                .as_array()
-                .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
-                .unwrap_or_default();
-            let mut data = Vec::with_capacity(x.len() * 20);
-            for i in 0..x.len().min(z.len()).min(r.len()).min(s.len()) {
-                if members.contains(&(i as u64)) {
-                    continue;
-                }
-                for f in [x[i], 0.0, z[i], r[i], s[i]] {
-                    data.extend_from_slice(&f.to_le_bytes());
-                }
-            }
-            let msg = crate::run::point_cloud(t, data).ok()?;
-            Some((PARTICLES, ns, msg))
-        }
-        _ => None,
+fn translate(f: &Published) -> Option<(u32, u64, Vec<u8>)> {
+    let ns = crate::run::log_time(f.time_s?);
+    match f.kind {
+        FrameKind::Probe => return Some((PROBES, ns, f.text.as_bytes().to_vec())),
+        FrameKind::Event => return Some((EVENTS, ns, f.text.as_bytes().to_vec())),
+        FrameKind::Particles => {}
+        _ => return None,
     }
+    let Frame::Particles(p) = f.frame()? else {
+        return None;
+    };
+    let members: std::collections::HashSet<u32> = p.structure.iter().copied().collect();
+    let n = p.x.len().min(p.z.len()).min(p.r.len()).min(p.speed.len());
+    let mut data = Vec::with_capacity(n * 20);
+    for i in (0..n).filter(|i| !members.contains(&(*i as u32))) {
+        for v in [p.x[i], 0.0, p.z[i], p.r[i], p.speed[i]] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let msg = crate::run::point_cloud(p.time_s, data).ok()?;
+    Some((PARTICLES, ns, msg))
 }
 
 fn binary(sub: u32, ns: u64, payload: &[u8]) -> Message {
@@ -148,9 +139,9 @@ pub async fn serve_client(
                             }
                             // the frames so far, of the channels just subscribed
                             let (replay, _, _) = feed.subscribe();
-                            for (seq, text) in replay {
-                                last = last.max(seq);
-                                if let Some((ch, ns, p)) = translate(&text)
+                            for f in replay {
+                                last = last.max(f.seq);
+                                if let Some((ch, ns, p)) = translate(&f)
                                     && new.contains(&ch)
                                     && socket.send(binary(subs[&ch], ns, &p)).await.is_err()
                                 {
@@ -169,10 +160,10 @@ pub async fn serve_client(
                 _ => {}
             },
             m = rx.recv() => match m {
-                Ok((seq, text)) => {
-                    if seq <= last { continue; }
-                    last = seq;
-                    if let Some((ch, ns, p)) = translate(&text)
+                Ok(f) => {
+                    if f.seq <= last { continue; }
+                    last = f.seq;
+                    if let Some((ch, ns, p)) = translate(&f)
                         && let Some(&sub) = subs.get(&ch)
                         && socket.send(binary(sub, ns, &p)).await.is_err()
                     {

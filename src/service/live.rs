@@ -1,6 +1,6 @@
-//! Live feeds of running jobs (DESIGN §3.3): each job's probe, event and status frames as JSON
-//! text, kept in a bounded replay buffer for late subscribers and broadcast to the connected
-//! ones. Publishing never waits: a subscriber that falls behind the broadcast buffer is told
+//! Live feeds of running jobs (DESIGN §3.3): each job's frames ([`crate::run::frame::Frame`],
+//! serialised once when published), kept in a bounded replay buffer for late subscribers and
+//! broadcast to the connected ones. Publishing never waits: a subscriber that falls behind the broadcast buffer is told
 //! how many frames it missed (`lagged`) and goes on from the newest.
 
 use std::collections::{HashMap, VecDeque};
@@ -10,7 +10,8 @@ use serde_json::{Value, json};
 use tokio::sync::{broadcast, mpsc};
 use uuid::Uuid;
 
-use super::store::{JobStore, RELAY_MAX_BYTES, Status};
+use super::store::{JobStore, RELAY_MAX_BYTES};
+use crate::run::frame::{Frame, FrameKind};
 
 /// Frames kept for late subscribers, per job.
 pub const REPLAY_FRAMES: usize = 20_000;
@@ -19,18 +20,38 @@ pub const BROADCAST_FRAMES: usize = 1_024;
 /// Feeds of finished jobs kept in memory (the oldest go first).
 const FINISHED_FEEDS: usize = 64;
 
-/// One frame: its sequence number and its JSON text.
-pub type Frame = (u64, Arc<str>);
+/// One published frame: its sequence number, its JSON text, and what the feed's readers need
+/// to know of it without parsing the text.
+#[derive(Clone, Debug)]
+pub struct Published {
+    /// Sequence number in the feed, from 1.
+    pub seq: u64,
+    /// The frame as JSON.
+    pub text: Arc<str>,
+    /// Whether it is the job's final status.
+    pub last: bool,
+    /// Its prototype time (s), where it has one.
+    pub time_s: Option<f64>,
+    /// Its kind.
+    pub kind: FrameKind,
+}
+
+impl Published {
+    /// The frame, read back from its text.
+    pub fn frame(&self) -> Option<Frame> {
+        serde_json::from_str(&self.text).ok()
+    }
+}
 
 /// The feed of one job.
 pub struct Feed {
     inner: Mutex<FeedInner>,
-    tx: broadcast::Sender<Frame>,
+    tx: broadcast::Sender<Published>,
 }
 
 struct FeedInner {
     seq: u64,
-    replay: VecDeque<Frame>,
+    replay: VecDeque<Published>,
     closed: bool,
 }
 
@@ -46,11 +67,22 @@ impl Feed {
         }
     }
 
-    /// Publishes a frame (a JSON object with a `type`).
-    pub fn publish(&self, text: String) {
+    /// Publishes a frame.
+    pub fn publish(&self, frame: &Frame) {
+        self.publish_text(frame, frame.to_json());
+    }
+
+    /// Publishes a frame with its JSON text (made once by whoever has it already).
+    pub fn publish_text(&self, frame: &Frame, text: String) {
         let mut g = self.inner.lock().unwrap_or_else(|e| e.into_inner());
         g.seq += 1;
-        let f: Frame = (g.seq, Arc::from(text));
+        let f = Published {
+            seq: g.seq,
+            text: Arc::from(text),
+            last: frame.is_final_status(),
+            time_s: frame.time_s(),
+            kind: frame.kind(),
+        };
         if g.replay.len() == REPLAY_FRAMES {
             g.replay.pop_front();
         }
@@ -60,14 +92,19 @@ impl Feed {
     }
 
     /// Publishes the last frame (the final status) and marks the feed closed.
-    pub fn close(&self, text: String) {
-        self.publish(text);
+    pub fn close(&self, frame: &Frame) {
+        self.publish(frame);
+        self.inner.lock().unwrap_or_else(|e| e.into_inner()).closed = true;
+    }
+
+    /// Marks the feed closed (after its final status).
+    fn mark_closed(&self) {
         self.inner.lock().unwrap_or_else(|e| e.into_inner()).closed = true;
     }
 
     /// The frames so far, whether the feed is closed, and a receiver for the ones to come
     /// (taken together, so that nothing falls between them).
-    pub fn subscribe(&self) -> (Vec<Frame>, bool, broadcast::Receiver<Frame>) {
+    pub fn subscribe(&self) -> (Vec<Published>, bool, broadcast::Receiver<Published>) {
         let g = self.inner.lock().unwrap_or_else(|e| e.into_inner());
         let rx = self.tx.subscribe();
         (g.replay.iter().cloned().collect(), g.closed, rx)
@@ -122,17 +159,6 @@ impl Hub {
     pub fn subscribers(&self) -> usize {
         let g = self.feeds.lock().unwrap_or_else(|e| e.into_inner());
         g.map.values().map(|f| f.subscribers()).sum()
-    }
-}
-
-/// Whether a frame is a job's final status.
-pub fn is_final_status(text: &str) -> bool {
-    text.contains("\"type\":\"status\"") && {
-        let v: Value = serde_json::from_str(text).unwrap_or_default();
-        v["status"]
-            .as_str()
-            .and_then(Status::parse)
-            .is_some_and(|s| s.is_final())
     }
 }
 
@@ -240,12 +266,15 @@ pub fn receive_relayed(
             } else {
                 v["frame"].to_string()
             };
+            let Ok(frame) = serde_json::from_str::<Frame>(&text) else {
+                continue;
+            };
             let feed = hub.open(job);
-            if is_final_status(&text) {
-                feed.close(text);
+            let last = frame.is_final_status();
+            feed.publish_text(&frame, text);
+            if last {
+                feed.mark_closed();
                 hub.retire(job);
-            } else {
-                feed.publish(text);
             }
         }
     });

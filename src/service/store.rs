@@ -26,56 +26,8 @@ use sqlx::{AnyPool, Row};
 use tokio::sync::Notify;
 use uuid::Uuid;
 
-/// A job's status (OGC API – Processes `statusCode`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Status {
-    /// Queued.
-    Accepted,
-    /// Claimed by a worker.
-    Running,
-    /// Finished with results.
-    Successful,
-    /// Finished with an error.
-    Failed,
-    /// Dismissed by a client.
-    Dismissed,
-}
-
-impl Status {
-    /// All statuses.
-    pub const ALL: [Status; 5] = [
-        Status::Accepted,
-        Status::Running,
-        Status::Successful,
-        Status::Failed,
-        Status::Dismissed,
-    ];
-
-    /// The wire name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Status::Accepted => "accepted",
-            Status::Running => "running",
-            Status::Successful => "successful",
-            Status::Failed => "failed",
-            Status::Dismissed => "dismissed",
-        }
-    }
-
-    /// Parses a wire name.
-    pub fn parse(s: &str) -> Option<Status> {
-        Status::ALL.into_iter().find(|x| x.as_str() == s)
-    }
-
-    /// Whether the job is over.
-    pub fn is_final(self) -> bool {
-        matches!(
-            self,
-            Status::Successful | Status::Failed | Status::Dismissed
-        )
-    }
-}
+/// A job's status (OGC API – Processes `statusCode`): the live frames' type.
+pub use crate::run::frame::JobStatus as Status;
 
 /// A job as stored.
 #[derive(Clone, Debug)]

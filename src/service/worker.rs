@@ -15,7 +15,8 @@ use tokio::task::JoinHandle;
 
 use super::store::{Job, Outcome, Status};
 use super::{RunningJob, Service, StopReason};
-use crate::run::{self, Live, LiveTap, Progress, RunOptions, Stop, Stopped};
+use crate::run::frame::{Frame, StatusFrame};
+use crate::run::{self, LiveTap, Progress, RunError, RunOptions, Stop};
 use crate::scenario::{Limits, Scenario};
 
 /// How often a worker with nothing to do looks at the queue (besides wake-ups).
@@ -65,12 +66,11 @@ type Slot = Arc<Mutex<(i64, String)>>;
 
 /// Percent done of a run from its progress report.
 fn percent(p: &Progress) -> i64 {
-    let (lo, hi, f) = match p.stage {
-        "settle_1g" => (0.0, 10.0, p.stage_fraction),
-        "settle_ng" => (10.0, 15.0, p.stage_fraction),
-        "place_structure" => (15.0, 20.0, p.stage_fraction),
-        "seepage" => (20.0, 25.0, 0.0),
-        _ => (25.0, 99.0, p.rise_fraction),
+    let (lo, hi) = p.stage.progress_span();
+    let f = match p.stage {
+        run::Stage::Seepage => 0.0,
+        run::Stage::Rise => p.rise_fraction,
+        _ => p.stage_fraction,
     };
     (lo + (hi - lo) * f.clamp(0.0, 1.0)).floor() as i64
 }
@@ -85,48 +85,16 @@ fn message(p: &Progress) -> String {
     }
 }
 
-/// A `particles` frame: x, z and radius (prototype m, to the millimetre), speed (model m/s,
-/// three significant digits), and the indices of the structure's spheres.
-fn particles_frame(time_s: f64, points: &[[f32; 4]], structure: &[bool]) -> String {
-    use std::fmt::Write;
-    let mut o = String::with_capacity(points.len() * 24 + 64);
-    let _ = write!(o, "{{\"type\":\"particles\",\"time_s\":{time_s:.3}");
-    for (name, k) in [("x", 0), ("z", 1), ("r", 2)] {
-        let _ = write!(o, ",\"{name}\":[");
-        for (i, p) in points.iter().enumerate() {
-            let sep = if i > 0 { "," } else { "" };
-            let _ = write!(o, "{sep}{:.3}", p[k]);
-        }
-        o.push(']');
-    }
-    o.push_str(",\"speed\":[");
-    for (i, p) in points.iter().enumerate() {
-        let sep = if i > 0 { "," } else { "" };
-        let _ = write!(o, "{sep}{:.2e}", p[3]);
-    }
-    o.push_str("],\"structure\":[");
-    let mut first = true;
-    for (i, s) in structure.iter().enumerate() {
-        if *s {
-            let _ = write!(o, "{}{i}", if first { "" } else { "," });
-            first = false;
-        }
-    }
-    o.push_str("]}");
-    o
-}
-
-/// The statusInfo-like frame of the live stream.
-pub fn status_frame(job: &Job, status: Status, progress: i64, message: &str) -> String {
-    json!({
-        "type": "status",
-        "jobID": job.id.to_string(),
-        "processID": job.process_id,
-        "status": status.as_str(),
-        "progress": progress,
-        "message": message,
+/// The status frame of the live stream.
+pub fn status_frame(job: &Job, status: Status, progress: i64, message: &str) -> Frame {
+    Frame::Status(StatusFrame {
+        job_id: job.id.to_string(),
+        process_id: job.process_id.clone(),
+        status,
+        progress,
+        message: message.to_string(),
+        info: serde_json::Map::new(),
     })
-    .to_string()
 }
 
 async fn run_job(svc: &Arc<Service>, job: Job) {
@@ -146,12 +114,14 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         relay: svc.relay.clone(),
         id,
     };
-    out.send(
-        status_frame(&job, Status::Running, job.progress, "starting"),
-        false,
-    );
+    out.send(&status_frame(
+        &job,
+        Status::Running,
+        job.progress,
+        "starting",
+    ));
     let slot: Slot = Arc::new(Mutex::new((job.progress, "starting".into())));
-    let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary>>();
+    let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary, Failure>>();
     let dir = svc.job_dir(id);
     let threads = svc.cfg.threads_per_job.max(1);
     let interval = svc.cfg.checkpoint_interval_s;
@@ -171,29 +141,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
     }
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
     let out2 = out.clone();
-    let tap = LiveTap(Arc::new(move |l: Live<'_>| {
-        let v = match l {
-            Live::Probe(p) => {
-                let mut v = serde_json::to_value(p).unwrap_or_default();
-                v["type"] = "probe".into();
-                v
-            }
-            Live::Event(e) => {
-                let mut v = serde_json::to_value(e).unwrap_or_default();
-                v["type"] = "event".into();
-                v
-            }
-            Live::Particles {
-                time_s,
-                points,
-                structure,
-            } => {
-                out2.send(particles_frame(time_s, points, structure), true);
-                return;
-            }
-        };
-        out2.send(v.to_string(), false);
-    }));
+    let tap = LiveTap(Arc::new(move |f: &Frame| out2.send(f)));
     let slot2 = slot.clone();
     let spawned = std::thread::Builder::new()
         .name(format!("levee-job-{}", &id.to_string()[..8]))
@@ -207,14 +155,16 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                     .cloned()
                     .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "unknown".into());
-                Err(anyhow::anyhow!("the simulation panicked: {what}"))
+                Err(Failure::Other(anyhow::anyhow!(
+                    "the simulation panicked: {what}"
+                )))
             });
             let _ = tx.send(r);
         });
     let result = match spawned {
-        Err(e) => Err(anyhow::anyhow!(
+        Err(e) => Err(Failure::Other(anyhow::anyhow!(
             "could not start the simulation thread: {e}"
-        )),
+        ))),
         Ok(_) => {
             let mut beat = tokio::time::interval(HEARTBEAT);
             let mut last = (-1i64, String::new());
@@ -223,7 +173,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
             let mut renewed = Instant::now();
             loop {
                 tokio::select! {
-                    r = &mut rx => break r.unwrap_or_else(|_| Err(anyhow::anyhow!("the simulation thread ended without a result"))),
+                    r = &mut rx => break r.unwrap_or_else(|_| Err(Failure::Other(anyhow::anyhow!("the simulation thread ended without a result")))),
                     _ = beat.tick() => {
                         let (p, m) = slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
                         match svc.store.heartbeat(id, job.attempt, svc.cfg.lease, p, &m).await {
@@ -241,7 +191,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                             rj.request_stop(StopReason::LostLease);
                         }
                         if (p, &m) != (last.0, &last.1) {
-                            out.send(status_frame(&job, Status::Running, p, &m), false);
+                            out.send(&status_frame(&job, Status::Running, p, &m));
                             last = (p, m);
                         }
                     }
@@ -261,7 +211,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                 "done".to_string(),
             )
         }
-        Err(e) if e.downcast_ref::<Stopped>().is_some() => match rj.reason() {
+        Err(Failure::Run(RunError::Stopped(_))) => match rj.reason() {
             StopReason::Shutdown => (
                 Outcome::Requeue,
                 Status::Accepted,
@@ -279,7 +229,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
             ),
         },
         Err(e) => {
-            let m = format!("{e:#}");
+            let m = e.to_string();
             (Outcome::Failed(m.clone()), Status::Failed, m)
         }
     };
@@ -325,10 +275,10 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
     let last = status_frame(&job, status, progress, &msg);
     if status.is_final() {
         out.relay(&last);
-        feed.close(last);
+        feed.close(&last);
         svc.hub.retire(id);
     } else {
-        out.send(last, false);
+        out.send(&last);
     }
 }
 
@@ -342,18 +292,46 @@ struct Outlet {
 
 impl Outlet {
     /// Sends a frame to the other nodes only.
-    fn relay(&self, text: &str) {
+    fn relay(&self, frame: &Frame) {
         if self.relay.enabled() {
-            self.relay.send(self.id, text.to_string(), false);
+            let particles = matches!(frame, Frame::Particles(_));
+            self.relay.send(self.id, frame.to_json(), particles);
         }
     }
 
-    /// Publishes a frame here and sends it to the other nodes (`particles`: a particle frame).
-    fn send(&self, text: String, particles: bool) {
+    /// Publishes a frame here and sends it to the other nodes, serialised once.
+    fn send(&self, frame: &Frame) {
+        let text = frame.to_json();
         if self.relay.enabled() {
+            let particles = matches!(frame, Frame::Particles(_));
             self.relay.send(self.id, text.clone(), particles);
         }
-        self.feed.publish(text);
+        self.feed.publish_text(frame, text);
+    }
+}
+
+/// Why a job's simulation did not give a summary: the run's own error (a stop among them),
+/// or something around it (the stored inputs, the thread pool, a panic).
+#[derive(Debug)]
+enum Failure {
+    Run(RunError),
+    Other(anyhow::Error),
+}
+
+impl std::fmt::Display for Failure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Failure::Run(e) => {
+                write!(f, "{e}")?;
+                let mut cause = std::error::Error::source(e);
+                while let Some(c) = cause {
+                    write!(f, ": {c}")?;
+                    cause = c.source();
+                }
+                Ok(())
+            }
+            Failure::Other(e) => write!(f, "{e:#}"),
+        }
     }
 }
 
@@ -366,14 +344,19 @@ fn simulate(
     stop: Stop,
     live: LiveTap,
     slot: &Slot,
-) -> Result<run::Summary> {
-    let doc: serde_json::Value = serde_json::from_str(inputs).context("the stored inputs")?;
-    let bytes = serde_json::to_vec_pretty(&doc["scenario"])?;
-    let s = Scenario::parse(&bytes, &Limits::default()).map_err(|e| anyhow::anyhow!("{e}"))?;
+) -> Result<run::Summary, Failure> {
+    let other = Failure::Other;
+    let doc: serde_json::Value = serde_json::from_str(inputs)
+        .context("the stored inputs")
+        .map_err(other)?;
+    let bytes = serde_json::to_vec_pretty(&doc["scenario"]).map_err(|e| other(e.into()))?;
+    let s =
+        Scenario::parse(&bytes, &Limits::default()).map_err(|e| other(anyhow::anyhow!("{e}")))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|k| format!("levee-sim-{k}"))
-        .build()?;
+        .build()
+        .map_err(|e| other(e.into()))?;
     let ckpt = dir.join("checkpoints").join("latest.ckpt");
     let opts = RunOptions {
         from: ckpt.exists().then_some(ckpt),
@@ -387,9 +370,11 @@ fn simulate(
     let mut on_progress = |p: &Progress| {
         *slot.lock().unwrap_or_else(|e| e.into_inner()) = (percent(p), message(p));
     };
-    let summary = pool.install(|| run::run(&s, dir, &opts, &mut on_progress))?;
+    let summary = pool
+        .install(|| run::run(&s, dir, &opts, &mut on_progress))
+        .map_err(Failure::Run)?;
     // the figures are a convenience: a run without probes (a dry scenario) has none
-    if let Err(e) = run::plot::plot(dir) {
+    if let Err(e) = crate::tools::plot::plot(dir) {
         eprintln!("levee: {}: no plots: {e:#}", dir.display());
     }
     Ok(summary)

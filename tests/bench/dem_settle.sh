@@ -3,16 +3,15 @@
 # initial state, same machine, one run. Results go to BENCHMARKS.md by hand.
 #
 #   bash tests/bench/dem_settle.sh                 # levee + LIGGGHTS, 1 g and 100 g, 1 and 2 threads
-#   PEERS="liggghts lammps" REPEATS=3 bash tests/bench/dem_settle.sh
+#   REPEATS=1 bash tests/bench/dem_settle.sh
 #   SCALING=1 GRAVITIES= bash tests/bench/dem_settle.sh   # only levee at 22k, 100k, 400k particles
 #                                                         # (alone, then each in turn with 22k)
 #
 # Knobs: NSTEPS (20000), REPEATS (3), GRAVITIES ("9.81 981"), THREADS ("1 2"), PEERS
-# ("liggghts"), OUTDIR (/tmp/levee-bench), LEVEE (target/release/levee), SCALING (0),
+# ("liggghts", the peers under tests/bench/), OUTDIR (/tmp/levee-bench), LEVEE (target/release/levee), SCALING (0),
 # SCALING_STEPS (5000), SCALING_GRAVITY (981).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
-SHARED="${SHARED:-$ROOT/../shared}"
 NSTEPS="${NSTEPS:-20000}"
 REPEATS="${REPEATS:-3}"
 GRAVITIES="${GRAVITIES-9.81 981}"
@@ -26,7 +25,7 @@ SCALING_STEPS="${SCALING_STEPS:-5000}"
 SCALING_GRAVITY="${SCALING_GRAVITY:-981}"
 
 mkdir -p "$OUTDIR"
-python3 "$SHARED/peers/common/gen_settle_init.py" "$OUTDIR" >/dev/null
+python3 "$ROOT/tests/bench/gen_settle_init.py" "$OUTDIR" >/dev/null
 [ -x "$LEVEE" ] || (cd "$ROOT" && cargo build --release)
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 echo "levee: $("$LEVEE" --version)"
@@ -43,7 +42,7 @@ for g in $GRAVITIES; do
     done
     echo "SUMMARY levee g=$g threads=$t median_particle_steps_per_s=$(median "${rates[@]}")"
     for peer in $PEERS; do
-      out=$(G="$g" NP="$t" NSTEPS="$NSTEPS" REPEATS="$REPEATS" OUTDIR="$OUTDIR/$peer" bash "$SHARED/peers/$peer/run.sh" 2>&1)
+      out=$(G="$g" NP="$t" NSTEPS="$NSTEPS" REPEATS="$REPEATS" OUTDIR="$OUTDIR/$peer" bash "$ROOT/tests/bench/$peer/run.sh" 2>&1)
       echo "$out" | sed "s/^/$peer g=$g np=$t | /"
       echo "SUMMARY $peer g=$g np=$t $(echo "$out" | grep '^particle_steps_per_s=' | tail -1)"
     done

@@ -1,4 +1,4 @@
-"""Fleet benchmark (issue 7): job throughput with 1, 2 and 4 `levee worker` processes sharing one
+"""Fleet benchmark: job throughput with 1, 2 and 4 `levee worker` processes sharing one
 PostgreSQL with an API node (`levee serve --workers 0`), for short jobs (the tiny levee of
 tests/data), and the claim latency (submission to start): for the batch (which waits in the
 queue behind the running jobs) and for single jobs submitted to idle workers.

@@ -1,4 +1,4 @@
-"""Load benchmark of the service (issue 6): while one simulation runs, 200 WebSocket subscribers
+"""Load benchmark of the service: while one simulation runs, 200 WebSocket subscribers
 follow it and 1,000 jobs are submitted; reports the p50/p99 latency of GET /jobs/{id}, whether
 every subscriber that was not told it lagged received every frame, the server's peak memory,
 and the simulation's wall time against the same job run alone.

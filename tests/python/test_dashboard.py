@@ -1,4 +1,4 @@
-"""The dashboard in headless Chromium (issue 6): upload a scenario, submit it, see the live
+"""The dashboard in headless Chromium: upload a scenario, submit it, see the live
 plots fill and the side view of the particles drawn, see the job finish."""
 
 import shutil

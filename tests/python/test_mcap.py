@@ -1,4 +1,4 @@
-"""levee's trajectory read with the PyPI `mcap` reader and its protobuf support (issue 5):
+"""levee's trajectory read with the PyPI `mcap` reader and its protobuf support:
 channels, schema names, message counts, one point per grain, probe values in the JSON."""
 
 import csv

@@ -1,4 +1,4 @@
-"""levee's service with independent clients (issue 6): OWSLib, a standard OGC API - Processes
+"""levee's service with independent clients: OWSLib, a standard OGC API - Processes
 client (landing page, conformance, processes, description, execution), plain HTTP for the job
 routes, and schemathesis against the OpenAPI document at /api (no server errors)."""
 

@@ -44,7 +44,8 @@
 //! Everything here runs in a fixed order (particles in storage order, cells in index order),
 //! so a coupled run is bitwise the same for any thread count, like the DEM engine.
 
-pub mod drag;
+/// The drag laws (kept in [`crate::physics::drag`], which the fluid uses too).
+pub use crate::physics::drag;
 
 /// Sample points per cell edge for the share of a cell (and face) a body covers.
 pub const COVER_SAMPLES: usize = 8;

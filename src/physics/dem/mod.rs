@@ -2,9 +2,10 @@
 //! functions of one step. [`crate::physics::world::World`] composes them.
 
 pub mod contact;
+pub mod kernel;
 pub mod neighbor_grid;
 pub(crate) mod pairs;
 pub mod particles;
 pub mod walls;
 
-pub use pairs::Kernel;
+pub use kernel::Kernel;

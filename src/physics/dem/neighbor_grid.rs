@@ -15,10 +15,10 @@
 
 use rayon::prelude::*;
 
-use crate::physics::dem::pairs::Kernel;
+use crate::physics::dem::kernel::Kernel;
 use crate::physics::dem::particles::{NO_CLUMP, ParticleSet, Shape};
+use crate::physics::domain::Domain;
 use crate::physics::math::{V3, ZERO, add, norm2, scale, sub};
-use crate::physics::params::Domain;
 
 /// Rows (particles) per work chunk in a world of `n` particles: [`MAX_CHUNK`], or in a world of
 /// fewer than 8 × [`MAX_CHUNK`] particles an eighth of them rounded up to a multiple of 64,

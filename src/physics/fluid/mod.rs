@@ -53,7 +53,7 @@ pub mod solver;
 /// system's conditioning.
 pub const MIN_OPEN: f64 = 0.02;
 
-use crate::physics::coupling::drag::DragLaw;
+use crate::physics::drag::DragLaw;
 use crate::physics::error::PhysicsError;
 use crate::physics::math::V3;
 pub use solver::{Pcg, SolveReport, StencilMatrix};

@@ -4,9 +4,9 @@
 //! 0.53 × 0.05 × 0.30 m, periodic in y, with walls at both x ends and the floor; linear
 //! spring-dashpot with `kn = kt = 1e5 N/m`, constant normal damping 1.2689553 N·s/m, no
 //! tangential damping, friction 0.5, `dt = 2e-5 s`, skin 1 mm; released at rest from a loose
-//! jittered lattice. The same work as `shared/peers/liggghts/in.settle`.
+//! jittered lattice. The same work as `tests/bench/liggghts/in.settle`.
 //!
-//! The initial state is either read from the CSV that `shared/peers/common/gen_settle_init.py`
+//! The initial state is either read from the CSV that `tests/bench/gen_settle_init.py`
 //! writes (`id,x,y,z,d`, SI units), so that every program starts from the same bits, or
 //! generated here with the same lattice for any particle count (the box grows in x, so every
 //! slab of the box holds the same number of particles and the per-particle work stays the same).

@@ -1,4 +1,4 @@
-//! The probe series in the formats flood-forecasting platforms read (issue 7): Delft-FEWS PI
+//! The probe series in the formats flood-forecasting platforms read: Delft-FEWS PI
 //! time series as XML (`pi_timeseries.xsd`, the Published Interface of Delft-FEWS) and as JSON
 //! (PI-JSON, the same header and events), and a long-format CSV (one row per value).
 //!
@@ -16,7 +16,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, anyhow};
 
-use super::PROFILE_POINTS;
+use crate::run::probes;
 
 /// The value written where a probe has no value.
 pub const MISSING: f64 = -999.0;
@@ -69,33 +69,6 @@ pub struct Series {
     pub events: Vec<(f64, f64)>,
 }
 
-/// Which probe columns become which series: column, location, parameter, unit.
-const SERIES: [(&str, &str, &str, &str); 13] = [
-    ("upstream_level_m", "upstream", "water_level", "m"),
-    ("downstream_level_m", "downstream", "water_level", "m"),
-    ("head_m", "upstream", "head_above_ground", "m"),
-    ("head_difference_m", "structure", "head_difference", "m"),
-    ("uplift_kn_per_m", "structure", "uplift_force", "kN/m"),
-    ("settlement_m", "structure", "settlement", "m"),
-    (
-        "horizontal_displacement_m",
-        "structure",
-        "horizontal_displacement",
-        "m",
-    ),
-    ("tilt_deg", "structure", "tilt", "deg"),
-    (
-        "discharge_m3_s_per_m",
-        "structure",
-        "seepage_discharge",
-        "m3/s/m",
-    ),
-    ("toe_porosity", "toe", "porosity", "-"),
-    ("critical_gradient_toe", "toe", "critical_gradient", "-"),
-    ("exit_gradient_toe", "toe", "exit_gradient", "-"),
-    ("safety_factor", "toe", "safety_factor", "-"),
-];
-
 /// The export of a run folder's probes in `format`, with the scenario's name (from
 /// `summary.json`, when the run got that far) as the station name.
 pub fn export_dir(dir: &Path, format: Format, t0: jiff::Timestamp) -> Result<String> {
@@ -125,39 +98,24 @@ pub fn read_series(dir: &Path) -> Result<Vec<Series>> {
 
 /// The series of a probe table's text.
 pub fn series_of_csv(text: &str) -> Result<Vec<Series>> {
-    let mut lines = text.lines();
-    let head: Vec<&str> = lines
-        .next()
-        .ok_or_else(|| anyhow!("the probe table is empty"))?
-        .split(',')
-        .collect();
-    let col = |name: &str| head.iter().position(|h| *h == name);
-    let t = col("time_s").ok_or_else(|| anyhow!("the probe table has no time_s column"))?;
-    let rows: Vec<Vec<&str>> = lines
-        .map(|l| l.split(',').collect::<Vec<_>>())
-        .filter(|r| r.len() == head.len())
-        .collect();
-    let value = |s: &str| s.parse::<f64>().unwrap_or(f64::NAN);
-    let mut out = Vec::new();
-    let mut push = |c: usize, loc: String, par: &str, unit: &str| {
-        out.push(Series {
-            location_id: loc,
-            parameter_id: par.to_string(),
-            units: unit.to_string(),
-            events: rows.iter().map(|r| (value(r[t]), value(r[c]))).collect(),
-        });
-    };
-    for (name, loc, par, unit) in SERIES {
-        if let Some(c) = col(name) {
-            push(c, loc.to_string(), par, unit);
-        }
-    }
-    for k in 0..PROFILE_POINTS {
-        if let Some(c) = col(&format!("uplift_p{k}_kpa")) {
-            push(c, format!("base_p{k}"), "uplift_pressure", "kPa");
-        }
-    }
-    Ok(out)
+    Ok(series(&probes::read_csv(text)?))
+}
+
+/// One series per probe column with a Delft-FEWS location and parameter
+/// ([`probes::COLUMNS`]), over `samples`.
+pub fn series(samples: &[probes::ProbeSample]) -> Vec<Series> {
+    probes::COLUMNS
+        .iter()
+        .filter_map(|c| {
+            let (location, parameter) = c.fews?;
+            Some(Series {
+                location_id: location.to_string(),
+                parameter_id: parameter.to_string(),
+                units: c.unit.to_string(),
+                events: samples.iter().map(|p| (p.time_s, c.number(p))).collect(),
+            })
+        })
+        .collect()
 }
 
 /// Date and time (UTC) of `t0` plus `t_s` seconds: `("YYYY-MM-DD", "HH:MM:SS[.mmm]")`, the

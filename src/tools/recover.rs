@@ -40,7 +40,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
         BufWriter::new(File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?);
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
-        .compression_level(super::ZSTD_LEVEL)
+        .compression_level(crate::run::output::mcap::ZSTD_LEVEL)
         .create(f)?;
     let mut out = Recovered::default();
     let opts = Options::IgnoreEndMagic.into();

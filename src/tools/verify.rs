@@ -5,6 +5,8 @@
 
 use serde::Serialize;
 
+use crate::constants::STANDARD_GRAVITY as G;
+
 use crate::physics::clump::MemberSphere;
 use crate::physics::coupling::CoupledWorld;
 use crate::physics::coupling::drag::DragLaw;
@@ -182,7 +184,7 @@ fn coupled(
 ) -> anyhow::Result<CoupledWorld> {
     let params = DemParams {
         dt: None,
-        gravity: [0.0, 0.0, -9.81],
+        gravity: [0.0, 0.0, -G],
         skin: None,
         local_damping: 0.0,
         domain: Domain {
@@ -204,7 +206,7 @@ fn coupled(
         b.add_sphere(*s);
     }
     let dem = b.build()?;
-    let f = Fluid::new(FluidGrid::over([0.0; 3], hi, dims), fluid, 9.81, patches)?;
+    let f = Fluid::new(FluidGrid::over([0.0; 3], hi, dims), fluid, G, patches)?;
     Ok(CoupledWorld::new(dem, f, 5)?)
 }
 
@@ -237,7 +239,7 @@ fn ergun(layers: usize, mu: f64, head: f64) -> anyhow::Result<Case> {
         / (g.dims[0] * g.dims[1]) as f64;
     let n = w.fluid.porosity.iter().sum::<f64>() / w.fluid.porosity.len() as f64;
     // Ergun: ΔP/L = 150 μ U (1−n)²/(n³ d²) + 1.75 ρ U² (1−n)/(n³ d), solved for U
-    let grad = 1000.0 * 9.81 * head / hi[2];
+    let grad = 1000.0 * G * head / hi[2];
     let (a, b) = (
         1.75 * 1000.0 * (1.0 - n) / (n.powi(3) * d),
         150.0 * mu * (1.0 - n).powi(2) / (n.powi(3) * d * d),
@@ -277,7 +279,7 @@ fn hydrostatic() -> anyhow::Result<Case> {
     Ok(case(
         "hydrostatic null test",
         "Archimedes: ρ g ΣV_p",
-        1000.0 * 9.81 * vol,
+        1000.0 * G * vol,
         fz,
         1e-3,
         "N",
@@ -310,7 +312,7 @@ fn settling(t_end: f64) -> anyhow::Result<Case> {
     let n: f64 = wts.iter().map(|&(c, wt)| wt * w.fluid.porosity[c]).sum();
     // Di Felice (1994): ⅛ C_d ρ π d² n^(2−χ) u² = (ρ_s − ρ) g π d³/6, solved by bisection
     let (rho, mu) = (1000.0, 0.1);
-    let weight = 1650.0 * 9.81 * std::f64::consts::PI / 6.0 * d.powi(3);
+    let weight = 1650.0 * G * std::f64::consts::PI / 6.0 * d.powi(3);
     let drag = |u: f64| {
         let re = rho * n * d * u / mu;
         let cd = (0.63 + 4.8 / re.sqrt()).powi(2);
@@ -421,7 +423,7 @@ fn seepage_uplift() -> anyhow::Result<Case> {
     let g = *w.fluid.grid();
     let (mut up, mut up_ref) = (0.0, 0.0);
     for i in b0..b1 {
-        up += (w.fluid.pressure[g.index([i, 0, nz - 1])] / (1000.0 * 9.81) - hd) * h;
+        up += (w.fluid.pressure[g.index([i, 0, nz - 1])] / (1000.0 * G) - hd) * h;
         up_ref += (fine[(r * i + 1) + r * nx * (r * nz - 2)] - hd) * h;
     }
     Ok(case(
@@ -445,7 +447,7 @@ fn heave() -> anyhow::Result<Case> {
     let height = 0.08;
     let params = DemParams {
         dt: None,
-        gravity: [0.0, 0.0, -9.81],
+        gravity: [0.0, 0.0, -G],
         skin: None,
         local_damping: 0.3,
         domain: Domain {
@@ -487,7 +489,7 @@ fn heave() -> anyhow::Result<Case> {
             viscosity: 0.02,
             ..FluidParams::default()
         },
-        9.81,
+        G,
         vec![Patch::whole(Face::ZMin, 0), Patch::whole(Face::ZMax, 1)],
     )?;
     let mut w = CoupledWorld::new(dem, f, 10)?;

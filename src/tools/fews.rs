@@ -1,4 +1,4 @@
-//! `levee fews-adapter`: the execute step of a Delft-FEWS General Adapter run (issue 7).
+//! `levee fews-adapter`: the execute step of a Delft-FEWS General Adapter run.
 //!
 //! FEWS exports a PI run file (`pi_run.xml`: time zero, work directory, input and output
 //! files, properties) and the input time series as PI-XML, then calls the adapter. levee reads
@@ -19,9 +19,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
 
-use super::export::{self, Format};
-use super::{Progress, RunOptions};
+use crate::run::{Progress, RunOptions};
 use crate::scenario::{Limits, Scenario};
+use crate::tools::export::{self, Format};
 
 const PI: &str = "http://www.wldelft.nl/fews/PI";
 
@@ -343,11 +343,11 @@ fn adapter_inner(
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))
         .build()?;
-    let summary = pool.install(|| super::run(&s, &out_dir, &opts, &mut |_: &Progress| {}))?;
+    let summary = pool.install(|| crate::run::run(&s, &out_dir, &opts, &mut |_: &Progress| {}))?;
     let rise_start = summary
         .events
         .iter()
-        .find(|e| e.kind == "stage_end:seepage")
+        .find(|e| e.kind == crate::run::summary::stage_end(crate::run::Stage::Seepage))
         .map_or(0.0, |e| e.time_s);
     // the probe times are prototype seconds from the start of the run; the rise starts at
     // FEWS's time zero

@@ -11,7 +11,6 @@
 //!
 //! Text is drawn with the DejaVu Sans font of the system (`fonts-dejavu-core` on Debian).
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -19,8 +18,10 @@ use anyhow::{Context, Result, anyhow, bail};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::checkpoint;
-use super::{PROFILE_POINTS, Phase, RunState};
+use crate::run::checkpoint;
+use crate::run::probes::{self, PROFILE_POINTS, ProbeSample};
+use crate::run::stage::Stage;
+use crate::run::state::RunState;
 
 const FONT_PATHS: [&str; 3] = [
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
@@ -45,52 +46,6 @@ fn ensure_font() -> Result<()> {
     })
     .clone()
     .map_err(|e| anyhow!(e))
-}
-
-/// The probe table: column name to values (NaN where empty).
-struct Table {
-    cols: HashMap<String, Vec<f64>>,
-    stage: Vec<String>,
-}
-
-impl Table {
-    fn read(path: &Path) -> Result<Table> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut lines = text.lines();
-        let header: Vec<String> = lines
-            .next()
-            .ok_or_else(|| anyhow!("{} is empty", path.display()))?
-            .split(',')
-            .map(String::from)
-            .collect();
-        let mut cols: HashMap<String, Vec<f64>> =
-            header.iter().map(|h| (h.clone(), Vec::new())).collect();
-        let mut stage = Vec::new();
-        for line in lines {
-            // a line cut short (a run still writing, a killed run) is skipped
-            if line.split(',').count() != header.len() {
-                continue;
-            }
-            for (h, v) in header.iter().zip(line.split(',')) {
-                if h == "stage" {
-                    stage.push(v.to_string());
-                } else {
-                    cols.get_mut(h)
-                        .expect("a header column")
-                        .push(v.parse().unwrap_or(f64::NAN));
-                }
-            }
-        }
-        Ok(Table { cols, stage })
-    }
-
-    fn col(&self, name: &str) -> Result<&[f64]> {
-        self.cols
-            .get(name)
-            .map(|v| v.as_slice())
-            .ok_or_else(|| anyhow!("probes.csv has no column {name}"))
-    }
 }
 
 fn range(v: &[f64]) -> (f64, f64) {
@@ -280,30 +235,25 @@ fn side_view<DB: DrawingBackend>(
 /// Writes every figure that the run's outputs allow; returns the files written.
 pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     ensure_font()?;
-    let t = Table::read(&dir.join("probes.csv"))?;
+    let path = dir.join("probes.csv");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let all = probes::read_csv(&text).with_context(|| format!("reading {}", path.display()))?;
     let out = dir.join("plots");
     std::fs::create_dir_all(&out)?;
     let mut files = Vec::new();
-    // rows of the rise stage, or all rows when there is none
-    let rise: Vec<usize> = (0..t.stage.len())
-        .filter(|&i| t.stage[i] == "rise")
-        .collect();
-    let rows: Vec<usize> = if rise.is_empty() {
-        (0..t.stage.len()).collect()
+    // the samples of the rise stage, or all when there is none
+    let rise: Vec<&ProbeSample> = all.iter().filter(|p| p.stage == Stage::Rise).collect();
+    let rows: Vec<&ProbeSample> = if rise.is_empty() {
+        all.iter().collect()
     } else {
         rise
     };
     if rows.is_empty() {
-        bail!(
-            "{} holds no probe samples to plot",
-            dir.join("probes.csv").display()
-        );
+        bail!("{} holds no probe samples to plot", path.display());
     }
-    let pick = |name: &str| -> Result<Vec<f64>> {
-        let c = t.col(name)?;
-        Ok(rows.iter().map(|&i| c[i]).collect())
-    };
-    let level = pick("upstream_level_m")?;
+    let pick = |f: fn(&ProbeSample) -> f64| -> Vec<f64> { rows.iter().map(|p| f(p)).collect() };
+    let level = pick(|p| p.upstream_level_m);
     let x_label = "upstream level (m above the floor)";
     macro_rules! figure {
         ($stem:expr, $size:expr, $draw:expr) => {{
@@ -315,7 +265,7 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
             files.push(svg);
         }};
     }
-    let (set, tilt) = (pick("settlement_m")?, pick("tilt_deg")?);
+    let (set, tilt) = (pick(|p| p.settlement_m), pick(|p| p.tilt_deg));
     figure!("settlement_tilt", (900, 700), |a| panels(
         a,
         "Structure settlement and tilt",
@@ -323,7 +273,7 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         &level,
         &[("settlement (m)", &set), ("tilt (deg)", &tilt)]
     ));
-    let (por, ic) = (pick("toe_porosity")?, pick("critical_gradient_toe")?);
+    let (por, ic) = (pick(|p| p.toe_porosity), pick(|p| p.critical_gradient_toe));
     figure!("toe_porosity_gradient", (900, 700), |a| panels(
         a,
         "Downstream toe: porosity and critical gradient",
@@ -331,7 +281,10 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         &level,
         &[("porosity", &por), ("critical gradient i_c", &ic)]
     ));
-    let (ie, fs) = (pick("exit_gradient_toe")?, pick("safety_factor")?);
+    let (ie, fs) = (
+        pick(|p| p.exit_gradient_toe),
+        pick(|p| p.safety_factor.unwrap_or(f64::NAN)),
+    );
     figure!("exit_gradient_safety", (900, 700), |a| panels(
         a,
         "Exit gradient and safety factor against piping",
@@ -340,10 +293,15 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         &[("exit gradient i", &ie), ("FS = i_c / i", &fs)]
     ));
     // profiles at up to six heads spread over the rows
-    let heads = pick("head_m")?;
+    let heads = pick(|p| p.head_m);
+    let point = |p: &ProbeSample, k: usize| p.uplift_profile_kpa.get(k).copied();
     let prof: Vec<Vec<f64>> = (0..PROFILE_POINTS)
-        .map(|k| pick(&format!("uplift_p{k}_kpa")))
-        .collect::<Result<_>>()?;
+        .map(|k| {
+            rows.iter()
+                .map(|p| point(p, k).unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
     let picks = 6.min(rows.len());
     let curves: Vec<(f64, Vec<f64>)> = (0..picks)
         .map(|j| {
@@ -364,14 +322,7 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         let a: RunState = checkpoint::load(&placed)?;
         let b: RunState = checkpoint::load(&last)?;
         let n = b.summary.scaling.get("length").map_or(1.0, |f| 1.0 / f);
-        let world = |s: &RunState| -> Option<crate::physics::world::World> {
-            match &s.phase {
-                Phase::Dry(w) => Some((**w).clone()),
-                Phase::Wet(c) => Some(c.dem.clone()),
-                Phase::Moving => None,
-            }
-        };
-        if let (Some(wa), Some(wb)) = (world(&a), world(&b)) {
+        if let (Some(wa), Some(wb)) = (a.phase.dem(), b.phase.dem()) {
             let ps = &wb.particles;
             let mut grains = Vec::new();
             let mut max_d = 0.0f64;
