@@ -88,12 +88,7 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
         ground,
         pose0,
     } = *at;
-    let gs = s.model.specific_gravity;
     let n = s.scaling.n;
-    let f = &cw.fluid;
-    let g = *f.grid();
-    let rho = f.params().density;
-    let grav = f.gravity();
     let upl = up.unwrap_or(f64::NAN);
     let dnl = down.unwrap_or(f64::NAN);
     let mut p = ProbeSample {
@@ -105,6 +100,37 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
         coordination: 2.0 * cw.dem.touching_pairs() as f64 / cw.dem.particles.len().max(1) as f64,
         ..ProbeSample::new(stage, time_s)
     };
+    grains(&mut p, cw, s);
+    let Some(c) = cw.dem.clumps.first() else {
+        return p;
+    };
+    let base = base_profile(cw);
+    p.uplift_profile_kpa = base.profile_kpa;
+    // per metre of levee, prototype: force per unit length scales as 1/N
+    p.uplift_kn_per_m = base.uplift * n / 1000.0;
+    // the tailwater's head at the ground, where it stands above it
+    let tailwater = (dnl.is_finite() && dnl / n >= ground).then_some(dnl / n);
+    toe(
+        &mut p,
+        cw,
+        s.model.specific_gravity,
+        base.x_down,
+        ground,
+        tailwater,
+    );
+    // structure motion
+    p.settlement_m = (pose0.0.z - c.pos.z) * n;
+    p.horizontal_displacement_m = (c.pos.x - pose0.0.x) * n;
+    p.tilt_deg = (c.orientation * pose0.1.inverse()).angle().to_degrees();
+    p.discharge_m3_s_per_m = discharge(cw, base.x_down, n);
+    p
+}
+
+/// The grains' probes: how many lie outside the fluid grid, and the highest ground beside the
+/// structures (prototype m).
+fn grains(p: &mut ProbeSample, cw: &CoupledWorld, s: &Scenario) {
+    let n = s.scaling.n;
+    let g = *cw.fluid.grid();
     let ps = &cw.dem.particles;
     let soil = || {
         (0..ps.len())
@@ -114,6 +140,7 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
     p.grains_outside_grid = soil().filter(|&(x, _)| !inside_grid(&g, x)).count() as u64;
     let (count, sum_r) = soil().fold((0usize, 0.0), |(c, s), (_, r)| (c + 1, s + r));
     let bx = build::model_box(s);
+    // the structures' extents along x, left out of the ground
     let excluded: Vec<(f64, f64)> = cw
         .dem
         .clumps
@@ -145,11 +172,24 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
         &excluded,
     )
     .map_or(f64::NAN, |z| z * n);
-    let Some(c) = cw.dem.clumps.first() else {
-        return p;
-    };
+}
+
+/// The water's pressure under the first structure's base.
+struct BaseProfile {
+    /// At [`PROFILE_POINTS`] points along the base, upstream to downstream (kPa).
+    profile_kpa: Vec<f64>,
+    /// Its integral over the base's length (model N/m).
+    uplift: f64,
+    /// Where the toe begins: half a point's spacing downstream of the last point (model m).
+    x_down: f64,
+}
+
+/// The pore pressure at points along the first structure's lowest face, mid-width (there
+/// must be a structure).
+fn base_profile(cw: &CoupledWorld) -> BaseProfile {
+    let c = &cw.dem.clumps[0];
     let b = cw.body_boxes()[0];
-    // base profile: ten points along the body's lowest face, mid-width
+    // the body axis closest to the world's down, and the one closest to x along the base
     let down_n = c
         .orientation
         .inverse_transform_vector(&Vector3::new(0.0, 0.0, -1.0));
@@ -187,14 +227,30 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
     if pts.first() > pts.last() {
         profile.reverse();
     }
-    p.uplift_profile_kpa = profile;
-    // per metre of levee, prototype: force per unit length scales as 1/N
-    p.uplift_kn_per_m = uplift * n / 1000.0;
-    // toe: half a cell downstream of the structure, just below the ground, interpolated
-    // between the two columns of cells around it (so the probe does not jump from one column
-    // to the next as the structure moves)
     let x_down = pts.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
         + 0.5 * len_body / PROFILE_POINTS as f64;
+    BaseProfile {
+        profile_kpa: profile,
+        uplift,
+        x_down,
+    }
+}
+
+/// The toe's probes: half a cell downstream of the structure (`x_down`), just below the
+/// `ground` (model m), interpolated between the two columns of cells around it (so the probe
+/// does not jump from one column to the next as the structure moves): porosity, critical and
+/// exit gradients, safety factor. `gs` is the grains' specific gravity, `tailwater` the head
+/// at the ground (model m) where the tailwater stands above it.
+fn toe(
+    p: &mut ProbeSample,
+    cw: &CoupledWorld,
+    gs: f64,
+    x_down: f64,
+    ground: f64,
+    tailwater: Option<f64>,
+) {
+    let f = &cw.fluid;
+    let g = *f.grid();
     let toe = g.cell_of([
         x_down + 0.5 * g.cell[0],
         0.5 * g.hi()[1],
@@ -207,6 +263,7 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
         .sum();
     p.toe_porosity = por;
     p.critical_gradient_toe = (gs - 1.0) * (1.0 - por);
+    let (rho, grav) = (f.params().density, f.gravity());
     let head = |c: usize| f.pressure[c] / (rho * grav);
     let column: Vec<f64> = (0..g.dims[2])
         .map(|k| {
@@ -216,15 +273,16 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
                 .sum()
         })
         .collect();
-    let tailwater = (dnl.is_finite() && dnl / n >= ground).then_some(dnl / n);
     let i_exit = exit_gradient(&column, g.lo[2], g.cell[2], ground, tailwater);
     p.exit_gradient_toe = i_exit;
     p.safety_factor = (i_exit > 0.0).then(|| p.critical_gradient_toe / i_exit);
-    // structure motion
-    p.settlement_m = (pose0.0.z - c.pos.z) * n;
-    p.horizontal_displacement_m = (c.pos.x - pose0.0.x) * n;
-    p.tilt_deg = (c.orientation * pose0.1.inverse()).angle().to_degrees();
-    // exit flow through the top faces downstream of the structure
+}
+
+/// The upward flow through the grid's top faces downstream of `x_down` (model m), per metre
+/// of the prototype width (m³/s/m).
+fn discharge(cw: &CoupledWorld, x_down: f64, n: f64) -> f64 {
+    let f = &cw.fluid;
+    let g = *f.grid();
     let mut q = 0.0;
     for j in 0..g.dims[1] {
         for i in 0..g.dims[0] {
@@ -237,6 +295,5 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
     }
     // Q scales as N² (velocity 1, area N²); per metre of the prototype width
     let width_proto = g.hi()[1] * n;
-    p.discharge_m3_s_per_m = q * n * n / width_proto;
-    p
+    q * n * n / width_proto
 }

@@ -1,0 +1,568 @@
+//! Jobs: execution, status, the job list, dismissal, results and the job's files.
+
+use super::*;
+
+/// `POST /processes/{id}/execution`: runs `echo` and `levee-screening` at once (or queues
+/// `echo` with `Prefer: respond-async`), and queues a `levee-failure` job. Every problem of
+/// the request is reported at once, and nothing is queued then.
+pub(super) async fn execute(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    Query(kq): Query<KeyQuery>,
+    headers: HeaderMap,
+    Body_(body): Body_,
+) -> ApiResult<Response> {
+    if id != FAILURE && id != ECHO && id != SCREENING {
+        return Err(no_process(&id));
+    }
+    let key = caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
+    if svc.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "urn:levee:error:shutting-down",
+            "Shutting down",
+            "the server is shutting down and takes no new jobs",
+        ));
+    }
+    let mut req = ExecuteRequest::read(&id, &body, &headers)?;
+    if id == ECHO {
+        return execute_echo(&svc, req, key, &headers).await;
+    }
+    let (scenario_doc, parsed, prism_depth) = scenario_inputs(&id, &mut req);
+    if !req.problems.is_empty() {
+        return Err(invalid(req.problems));
+    }
+    if id == SCREENING {
+        let s = parsed.expect("a valid scenario when there are no problems");
+        return match crate::scenario::screening::screen(&s, prism_depth) {
+            Ok(r) => Ok((StatusCode::OK, Json(json!({ "screening": r }))).into_response()),
+            Err(reason) => Err(invalid(vec![
+                json!({ "pointer": "/inputs/scenario", "reason": reason }),
+            ])),
+        };
+    }
+    if let Some(k) = &key {
+        let active = svc.store.active_jobs(&k.id).await?;
+        if active >= k.max_concurrent_jobs {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "urn:levee:error:too-many-jobs",
+                "Too many jobs",
+                format!(
+                    "the key {:?} has {active} queued or running jobs, its limit",
+                    k.name
+                ),
+            ));
+        }
+    }
+    let job = svc
+        .store
+        .create(NewJob {
+            process_id: FAILURE.into(),
+            inputs: json!({ "scenario": scenario_doc }).to_string(),
+            api_key_id: key.map(|k| k.id),
+            max_attempts: svc.cfg.max_attempts,
+            done_results: None,
+        })
+        .await?;
+    Ok(created(&job, &headers))
+}
+
+/// An execute request's envelope: its inputs, whether it asks to run asynchronously, and the
+/// problems found so far.
+pub(super) struct ExecuteRequest {
+    inputs: serde_json::Map<String, Value>,
+    /// Whether the request had an `inputs` object.
+    inputs_given: bool,
+    prefer_async: bool,
+    problems: Vec<Value>,
+}
+
+impl ExecuteRequest {
+    /// Reads the body and the `Prefer` header of an execute request to process `id`.
+    fn read(id: &str, body: &[u8], headers: &HeaderMap) -> ApiResult<Self> {
+        let doc: Value = serde_json::from_slice(body)
+            .map_err(|e| ApiError::bad(format!("the request body is not valid JSON: {e}")))?;
+        let Value::Object(req) = &doc else {
+            return Err(ApiError::bad(
+                "the request body must be a JSON object with `inputs`",
+            ));
+        };
+        let mut problems = Vec::new();
+        for k in req.keys() {
+            if !["inputs", "outputs", "response", "subscriber"].contains(&k.as_str()) {
+                problems.push(json!({ "pointer": format!("/{}", crate::scenario::pointer_escape(k)), "reason": "unknown field; an execute request has inputs, outputs, response and subscriber" }));
+            }
+        }
+        if let Some(r) = req.get("response")
+            && r != "document"
+            && r != "raw"
+        {
+            problems.push(
+                json!({ "pointer": "/response", "reason": "must be \"document\" or \"raw\"" }),
+            );
+        }
+        let inputs = match req.get("inputs") {
+            Some(Value::Object(m)) => m.clone(),
+            Some(_) => {
+                problems.push(json!({ "pointer": "/inputs", "reason": "must be an object" }));
+                serde_json::Map::new()
+            }
+            None if id == ECHO => serde_json::Map::new(),
+            None => {
+                problems.push(
+                    json!({ "pointer": "/inputs", "reason": "missing; give inputs.scenario" }),
+                );
+                serde_json::Map::new()
+            }
+        };
+        let prefer_async = headers
+            .get_all("prefer")
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .any(|v| v.contains("respond-async"));
+        Ok(ExecuteRequest {
+            inputs,
+            inputs_given: req.get("inputs").is_some_and(|v| v.is_object()),
+            prefer_async,
+            problems,
+        })
+    }
+}
+
+/// The `echo` process: its inputs back as outputs, at once or as a finished job.
+async fn execute_echo(
+    svc: &Service,
+    mut req: ExecuteRequest,
+    key: Option<crate::service::store::ApiKey>,
+    headers: &HeaderMap,
+) -> ApiResult<Response> {
+    let names: Vec<&str> = echo_io().iter().map(|x| x.0).collect();
+    for k in req.inputs.keys() {
+        if !names.contains(&k.as_str()) {
+            req.problems.push(json!({ "pointer": format!("/inputs/{}", crate::scenario::pointer_escape(k)), "reason": format!("unknown input; echo takes {}", names.join(", ")) }));
+        }
+    }
+    if !req.problems.is_empty() {
+        return Err(invalid(req.problems));
+    }
+    let outputs = Value::Object(
+        req.inputs
+            .iter()
+            .map(|(k, v)| {
+                let v = v.get("value").cloned().unwrap_or_else(|| v.clone());
+                (k.clone(), v)
+            })
+            .collect(),
+    );
+    if !req.prefer_async {
+        return Ok((StatusCode::OK, Json(outputs)).into_response());
+    }
+    let job = svc
+        .store
+        .create(NewJob {
+            process_id: ECHO.into(),
+            inputs: Value::Object(req.inputs).to_string(),
+            api_key_id: key.map(|k| k.id),
+            max_attempts: 1,
+            done_results: Some(outputs.to_string()),
+        })
+        .await?;
+    Ok(created(&job, headers))
+}
+
+/// The inputs of `levee-failure` and `levee-screening`: the scenario document as given, the
+/// scenario parsed, and the screening's prism depth; their problems go into `req`.
+fn scenario_inputs(
+    id: &str,
+    req: &mut ExecuteRequest,
+) -> (Option<Value>, Option<Scenario>, Option<f64>) {
+    let (inputs, problems) = (&req.inputs, &mut req.problems);
+    for k in inputs.keys() {
+        if k == "prism_depth_m" && id == SCREENING {
+            continue;
+        }
+        if k != "scenario" {
+            let takes = if id == SCREENING {
+                "levee-screening takes `scenario` and `prism_depth_m`"
+            } else {
+                "levee-failure takes `scenario`"
+            };
+            problems.push(json!({ "pointer": format!("/inputs/{}", crate::scenario::pointer_escape(k)), "reason": format!("unknown input; {takes}") }));
+        }
+    }
+    let prism_depth = match inputs.get("prism_depth_m") {
+        None => None,
+        Some(v) => match v.get("value").unwrap_or(v).as_f64() {
+            Some(d) if d > 0.0 && d.is_finite() => Some(d),
+            _ => {
+                problems.push(json!({ "pointer": "/inputs/prism_depth_m", "reason": "must be a positive number of metres" }));
+                None
+            }
+        },
+    };
+    let scenario = match inputs.get("scenario") {
+        // a qualified value ({"value": …}) or the document itself
+        Some(Value::Object(m)) if m.contains_key("value") && m.len() <= 2 => {
+            Some(m["value"].clone())
+        }
+        Some(v) => Some(v.clone()),
+        None => {
+            if req.inputs_given {
+                problems.push(json!({ "pointer": "/inputs/scenario", "reason": "missing: the scenario document" }));
+            }
+            None
+        }
+    };
+    let Some(sv) = scenario else {
+        return (None, None, prism_depth);
+    };
+    let bytes = serde_json::to_vec(&sv).expect("a JSON value always serialises");
+    match Scenario::parse(&bytes, &Limits::default()) {
+        Ok(s) => (Some(sv), Some(s), prism_depth),
+        Err(inv) => {
+            for p in inv.0 {
+                problems.push(json!({ "pointer": format!("/inputs/scenario{}", p.pointer), "reason": p.reason }));
+            }
+            (None, None, prism_depth)
+        }
+    }
+}
+
+pub(super) fn created(job: &Job, headers: &HeaderMap) -> Response {
+    let b = base(headers);
+    let mut r = (StatusCode::CREATED, Json(status_info(job, &b))).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("{b}/jobs/{}", job.id)) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    r
+}
+
+pub(super) fn rfc3339(ms: i64) -> Value {
+    jiff::Timestamp::from_millisecond(ms).map_or(Value::Null, |t| Value::String(t.to_string()))
+}
+
+/// The statusInfo of a job.
+pub fn status_info(j: &Job, b: &str) -> Value {
+    let mut links = vec![
+        link(
+            format!("{b}/jobs/{}", j.id),
+            "self",
+            "application/json",
+            "this job",
+        ),
+        link(
+            format!("{b}/jobs/{}/stream", j.id),
+            "monitor",
+            "application/json",
+            "live stream (WebSocket)",
+        ),
+    ];
+    if j.status == Status::Successful {
+        links.push(link(
+            format!("{b}/jobs/{}/results", j.id),
+            &format!("{REL}results"),
+            "application/json",
+            "results",
+        ));
+    }
+    let mut v = json!({
+        "processID": j.process_id,
+        "type": "process",
+        "jobID": j.id.to_string(),
+        "status": j.status.as_str(),
+        "message": match (&j.error, j.status) { (Some(e), Status::Failed) => e.clone(), _ => j.message.clone() },
+        "progress": j.progress.clamp(0, 100),
+        "created": rfc3339(j.created_ms),
+        "updated": rfc3339(j.updated_ms),
+        "links": links,
+    });
+    if let Some(s) = j.started_ms {
+        v["started"] = rfc3339(s);
+    }
+    if let Some(f) = j.finished_ms {
+        v["finished"] = rfc3339(f);
+    }
+    v
+}
+
+pub(super) fn parse_id(id: &str) -> ApiResult<Uuid> {
+    Uuid::parse_str(id).map_err(|_| ApiError::no_job(id))
+}
+
+pub(super) async fn load(svc: &Service, id: &str) -> ApiResult<Job> {
+    let uid = parse_id(id)?;
+    svc.store
+        .get(uid)
+        .await?
+        .ok_or_else(|| ApiError::no_job(id))
+}
+
+pub(super) async fn job(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Value>> {
+    let j = load(&svc, &id).await?;
+    Ok(Json(status_info(&j, &base(&headers))))
+}
+
+#[derive(serde::Deserialize)]
+pub(super) struct ListQuery {
+    pub(super) status: Option<String>,
+    #[serde(rename = "processID")]
+    pub(super) process_id: Option<String>,
+    #[serde(rename = "type")]
+    pub(super) kind: Option<String>,
+    pub(super) limit: Option<String>,
+    pub(super) offset: Option<String>,
+}
+
+pub(super) async fn jobs(
+    State((svc, _)): State<AppState>,
+    Query(q): Query<ListQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Value>> {
+    let mut problems = Vec::new();
+    let mut statuses = Vec::new();
+    for s in q.status.iter().flat_map(|s| s.split(',')) {
+        match Status::parse(s.trim()) {
+            Some(x) => statuses.push(x),
+            None => problems.push(json!({ "pointer": "status", "reason": format!("{s:?} is not a status (accepted, running, successful, failed, dismissed)") })),
+        }
+    }
+    if let Some(t) = &q.kind
+        && t != "process"
+    {
+        problems.push(json!({ "pointer": "type", "reason": "only \"process\" jobs exist" }));
+    }
+    let num = |v: &Option<String>,
+               name: &str,
+               lo: i64,
+               hi: i64,
+               def: i64,
+               problems: &mut Vec<Value>|
+     -> i64 {
+        match v {
+            None => def,
+            Some(s) => match s.parse::<i64>() {
+                Ok(n) if (lo..=hi).contains(&n) => n,
+                _ => {
+                    problems.push(json!({ "pointer": name, "reason": format!("must be an integer from {lo} to {hi}") }));
+                    def
+                }
+            },
+        }
+    };
+    let limit = num(&q.limit, "limit", 1, 1000, 10, &mut problems);
+    let offset = num(&q.offset, "offset", 0, i64::MAX, 0, &mut problems);
+    if !problems.is_empty() {
+        return Err(invalid(problems));
+    }
+    let (list, total) = svc
+        .store
+        .list(&JobFilter {
+            statuses,
+            process_id: q.process_id.clone(),
+            limit,
+            offset,
+        })
+        .await?;
+    let b = base(&headers);
+    let mut qs = String::new();
+    if let Some(s) = &q.status {
+        qs.push_str(&format!("&status={s}"));
+    }
+    if let Some(p) = &q.process_id {
+        qs.push_str(&format!("&processID={p}"));
+    }
+    let mut links = vec![link(
+        format!("{b}/jobs?limit={limit}&offset={offset}{qs}"),
+        "self",
+        "application/json",
+        "this page",
+    )];
+    if offset + limit < total {
+        links.push(link(
+            format!("{b}/jobs?limit={limit}&offset={}{qs}", offset + limit),
+            "next",
+            "application/json",
+            "next page",
+        ));
+    }
+    if offset > 0 {
+        links.push(link(
+            format!(
+                "{b}/jobs?limit={limit}&offset={}{qs}",
+                (offset - limit).max(0)
+            ),
+            "prev",
+            "application/json",
+            "previous page",
+        ));
+    }
+    Ok(Json(json!({
+        "jobs": list.iter().map(|j| status_info(j, &b)).collect::<Vec<_>>(),
+        "numberMatched": total,
+        "links": links,
+    })))
+}
+
+pub(super) async fn dismiss(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    Query(kq): Query<KeyQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Value>> {
+    caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
+    let uid = parse_id(&id)?;
+    let before = svc
+        .store
+        .get(uid)
+        .await?
+        .ok_or_else(|| ApiError::no_job(&id))?;
+    let j = svc
+        .store
+        .dismiss(uid)
+        .await?
+        .ok_or_else(|| ApiError::no_job(&id))?;
+    if let Some(rj) = svc
+        .running
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(&uid)
+    {
+        rj.request_stop(StopReason::Dismissed);
+    }
+    // a finished job's artifacts go with it (the standard's dismiss); a running one keeps
+    // what it wrote until it has stopped
+    if before.status.is_final() && before.status != Status::Dismissed {
+        let _ = std::fs::remove_dir_all(svc.job_dir(uid));
+    }
+    if let Some(f) = svc.hub.get(uid)
+        && before.status == Status::Accepted
+    {
+        f.close(&crate::service::worker::status_frame(
+            &j,
+            Status::Dismissed,
+            j.progress,
+            "dismissed",
+        ));
+    }
+    Ok(Json(status_info(&j, &base(&headers))))
+}
+
+pub(super) async fn results(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Value>> {
+    let j = load(&svc, &id).await?;
+    match j.status {
+        Status::Successful => {
+            let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))
+                .map_err(anyhow::Error::from)?;
+            let b = base(&headers);
+            if let Value::Object(m) = &mut doc {
+                for v in m.values_mut() {
+                    if let Some(h) = v.get("href").and_then(|h| h.as_str())
+                        && h.starts_with('/')
+                    {
+                        v["href"] = Value::String(format!("{b}{h}"));
+                    }
+                }
+            }
+            Ok(Json(doc))
+        }
+        Status::Failed => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "urn:levee:error:job-failed",
+            "The job failed",
+            j.error.unwrap_or_else(|| "the job failed".into()),
+        )),
+        Status::Dismissed => Err(ApiError::new(
+            StatusCode::GONE,
+            "urn:levee:error:job-dismissed",
+            "The job was dismissed",
+            "a dismissed job has no results",
+        )),
+        _ => Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "result-not-ready",
+            "Results not ready",
+            format!(
+                "the job is {}; results come when it is successful",
+                j.status.as_str()
+            ),
+        )),
+    }
+}
+
+pub(super) async fn job_file(svc: &Service, id: &str, name: &str) -> ApiResult<std::path::PathBuf> {
+    let j = load(svc, id).await?;
+    let p = svc.job_dir(j.id).join(name);
+    if p.is_file() {
+        Ok(p)
+    } else if let Some(a) = &svc.artifacts
+        && j.status.is_final()
+        && a.fetch(j.id, name, &p).await?
+    {
+        Ok(p)
+    } else {
+        Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "urn:levee:error:not-found",
+            "Not found",
+            format!("job {id} has no {name} (yet)"),
+        ))
+    }
+}
+
+pub(super) async fn serve_file(
+    path: std::path::PathBuf,
+    ty: &'static str,
+    req: Request,
+) -> ApiResult<Response> {
+    use tower::ServiceExt;
+    let r = tower_http::services::ServeFile::new_with_mime(
+        path,
+        &ty.parse().map_err(|_| anyhow::anyhow!("media type"))?,
+    )
+    .oneshot(req)
+    .await
+    .map_err(|e| anyhow::anyhow!("serving a file: {e}"))?;
+    Ok(r.map(Body::new))
+}
+
+pub(super) async fn trajectory(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    req: Request,
+) -> ApiResult<Response> {
+    let p = match job_file(&svc, &id, "trajectory.mcap").await {
+        Ok(p) => p,
+        // a running job's file so far
+        Err(_) => job_file(&svc, &id, "trajectory.mcap.partial").await?,
+    };
+    serve_file(p, "application/x-mcap", req).await
+}
+
+pub(super) async fn plot_file(
+    State((svc, _)): State<AppState>,
+    Path((id, file)): Path<(String, String)>,
+    req: Request,
+) -> ApiResult<Response> {
+    let ok = !file.contains('/')
+        && !file.contains("..")
+        && (file.ends_with(".png") || file.ends_with(".svg"));
+    if !ok {
+        return Err(ApiError::bad("a plot is NAME.png or NAME.svg"));
+    }
+    let p = job_file(&svc, &id, &format!("plots/{file}")).await?;
+    let ty = if file.ends_with(".png") {
+        "image/png"
+    } else {
+        "image/svg+xml"
+    };
+    serve_file(p, ty, req).await
+}
