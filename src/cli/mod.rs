@@ -179,26 +179,30 @@ pub fn main() -> ExitCode {
                     }
                 }
                 Err(e) => {
-                    eprintln!("error: {e:#}");
+                    eprintln!("error: {e}");
                     ExitCode::FAILURE
                 }
             };
         }
-        Command::Inspect { file } => levee::tools::inspect::inspect(&file).map(|r| print!("{r}")),
-        Command::Recover { file, out } => levee::tools::recover::recover(&file, &out).map(|r| {
-            println!(
-                "{}: {} messages, {} metadata records, {} attachments{}",
-                out.display(),
-                r.messages,
-                r.metadata,
-                r.attachments,
-                if r.truncated {
-                    " (the input was truncated)"
-                } else {
-                    ""
-                }
-            );
-        }),
+        Command::Inspect { file } => levee::tools::inspect::inspect(&file)
+            .map(|r| print!("{r}"))
+            .map_err(anyhow::Error::from),
+        Command::Recover { file, out } => levee::tools::recover::recover(&file, &out)
+            .map(|r| {
+                println!(
+                    "{}: {} messages, {} metadata records, {} attachments{}",
+                    out.display(),
+                    r.messages,
+                    r.metadata,
+                    r.attachments,
+                    if r.truncated {
+                        " (the input was truncated)"
+                    } else {
+                        ""
+                    }
+                );
+            })
+            .map_err(anyhow::Error::from),
         Command::Export {
             dir,
             format,
@@ -206,17 +210,21 @@ pub fn main() -> ExitCode {
             out,
         } => export(&dir, &format, t0.as_deref(), out.as_deref()),
         Command::FewsAdapter { run_file, threads } => {
-            levee::tools::fews::adapter(&run_file, threads).map(|r| {
-                for (level, line) in &r.diagnostics {
-                    eprintln!("levee: [{level}] {line}");
+            levee::tools::fews::adapter(&run_file, threads)
+                .map(|r| {
+                    for (level, line) in &r.diagnostics {
+                        eprintln!("levee: [{level}] {line}");
+                    }
+                })
+                .map_err(anyhow::Error::from)
+        }
+        Command::Plot { dir } => levee::tools::plot::plot(&dir)
+            .map(|files| {
+                for f in files {
+                    println!("{}", f.display());
                 }
             })
-        }
-        Command::Plot { dir } => levee::tools::plot::plot(&dir).map(|files| {
-            for f in files {
-                println!("{}", f.display());
-            }
-        }),
+            .map_err(anyhow::Error::from),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -18,13 +18,41 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
 use async_trait::async_trait;
 use serde::Serialize;
 use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Row};
 use tokio::sync::Notify;
 use uuid::Uuid;
+
+/// Why the job store could not answer.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// A database URL of neither dialect.
+    #[error("unsupported database URL {0:?}: use sqlite://PATH or postgres://…")]
+    Url(String),
+    /// The database could not be reached.
+    #[error("connecting to {url}")]
+    Connect {
+        /// The URL, its password redacted.
+        url: String,
+        /// Why.
+        #[source]
+        source: sqlx::Error,
+    },
+    /// The migrations failed.
+    #[error("migrating the database")]
+    Migrate(#[source] sqlx::migrate::MigrateError),
+    /// A query failed.
+    #[error(transparent)]
+    Database(#[from] sqlx::Error),
+    /// A stored value that this build cannot read.
+    #[error("{0} in the store")]
+    Corrupt(String),
+}
+
+/// A store operation's result.
+pub type Result<T, E = StoreError> = std::result::Result<T, E>;
 
 /// A job's status (OGC API – Processes `statusCode`): the live frames' type.
 pub use crate::run::frame::JobStatus as Status;
@@ -247,7 +275,7 @@ impl SqlStore {
         } else if url.starts_with("postgres:") || url.starts_with("postgresql:") {
             Dialect::Postgres
         } else {
-            anyhow::bail!("unsupported database URL {url:?}: use sqlite://PATH or postgres://…");
+            return Err(StoreError::Url(url.to_string()));
         };
         let connect_url = match dialect {
             Dialect::Sqlite if !url.contains('?') => format!("{url}?mode=rwc"),
@@ -274,12 +302,15 @@ impl SqlStore {
         let pool = opts
             .connect(&connect_url)
             .await
-            .with_context(|| format!("connecting to {}", redact(url)))?;
+            .map_err(|source| StoreError::Connect {
+                url: redact(url),
+                source,
+            })?;
         match dialect {
             Dialect::Sqlite => sqlx::migrate!("migrations/sqlite").run(&pool).await,
             Dialect::Postgres => sqlx::migrate!("migrations/postgres").run(&pool).await,
         }
-        .context("migrating the database")?;
+        .map_err(StoreError::Migrate)?;
         let store = Arc::new(SqlStore {
             pool,
             dialect,
@@ -375,10 +406,11 @@ fn job_of(r: &AnyRow) -> Result<Job> {
     let id: String = r.try_get("id")?;
     let status: String = r.try_get("status")?;
     Ok(Job {
-        id: Uuid::parse_str(&id).context("a job id in the store")?,
+        id: Uuid::parse_str(&id)
+            .map_err(|e| StoreError::Corrupt(format!("job id {id:?} ({e})")))?,
         process_id: r.try_get("process_id")?,
         status: Status::parse(&status)
-            .with_context(|| format!("status {status:?} in the store"))?,
+            .ok_or_else(|| StoreError::Corrupt(format!("status {status:?}")))?,
         progress: r.try_get("progress")?,
         message: r.try_get("message")?,
         inputs: r.try_get("inputs")?,

@@ -14,7 +14,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{Context, Result, anyhow};
+use super::error::{Result, ToolError};
 
 use crate::run::probes;
 
@@ -83,17 +83,19 @@ pub fn export_dir(dir: &Path, format: Format, t0: jiff::Timestamp) -> Result<Str
 
 /// Parses a T0 (RFC 3339, for example `2026-12-13T06:00:00Z`).
 pub fn parse_t0(s: &str) -> Result<jiff::Timestamp> {
-    s.parse::<jiff::Timestamp>()
-        .map_err(|e| anyhow!("{s:?} is not an RFC 3339 time such as 2026-12-13T06:00:00Z: {e}"))
+    s.parse::<jiff::Timestamp>().map_err(|e| {
+        ToolError::invalid(format!(
+            "{s:?} is not an RFC 3339 time such as 2026-12-13T06:00:00Z: {e}"
+        ))
+    })
 }
 
 /// The series of a run folder's `probes.csv` (rows cut short by a running or killed run are
 /// skipped).
 pub fn read_series(dir: &Path) -> Result<Vec<Series>> {
     let path = dir.join("probes.csv");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    series_of_csv(&text).with_context(|| format!("reading {}", path.display()))
+    let text = std::fs::read_to_string(&path).map_err(ToolError::io("reading", &path))?;
+    series_of_csv(&text).map_err(|e| e.context(format!("reading {}", path.display())))
 }
 
 /// The series of a probe table's text.

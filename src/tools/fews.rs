@@ -17,7 +17,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail};
+use super::error::{Result, ToolError, report};
 
 use crate::run::{Progress, RunOptions};
 use crate::scenario::{Limits, Scenario};
@@ -68,22 +68,21 @@ fn children<'a>(
 fn pi_time(n: roxmltree::Node<'_, '_>, tz_hours: f64) -> Result<jiff::Timestamp> {
     let date = n
         .attribute("date")
-        .ok_or_else(|| anyhow!("<{}> has no date", n.tag_name().name()))?;
+        .ok_or_else(|| ToolError::invalid(format!("<{}> has no date", n.tag_name().name())))?;
     let time = n.attribute("time").unwrap_or("00:00:00");
     let t: jiff::Timestamp = format!("{date}T{time}Z")
         .parse()
-        .with_context(|| format!("{date} {time} is not a PI date and time"))?;
+        .map_err(|e| ToolError::invalid(format!("{date} {time} is not a PI date and time: {e}")))?;
     let offset = jiff::SignedDuration::from_secs_f64(tz_hours * 3600.0);
     t.checked_sub(offset)
-        .map_err(|e| anyhow!("{date} {time}: {e}"))
+        .map_err(|e| ToolError::invalid(format!("{date} {time}: {e}")))
 }
 
 fn time_zone(root: roxmltree::Node<'_, '_>) -> Result<f64> {
     match child(root, "timeZone").and_then(|n| n.text()) {
-        Some(t) => t
-            .trim()
-            .parse()
-            .with_context(|| format!("timeZone {t:?} is not a number of hours")),
+        Some(t) => t.trim().parse().map_err(|e| {
+            ToolError::invalid(format!("timeZone {t:?} is not a number of hours: {e}"))
+        }),
         None => Ok(0.0),
     }
 }
@@ -91,13 +90,15 @@ fn time_zone(root: roxmltree::Node<'_, '_>) -> Result<f64> {
 /// Reads a PI run file; paths in it are taken relative to the work directory (and that one
 /// relative to the run file's folder).
 pub fn read_run_info(path: &Path) -> Result<RunInfo> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).map_err(ToolError::io("reading", path))?;
     let doc = roxmltree::Document::parse(&text)
-        .with_context(|| format!("{} is not XML", path.display()))?;
+        .map_err(|e| ToolError::invalid(format!("{} is not XML: {e}", path.display())))?;
     let root = doc.root_element();
     if root.tag_name().name() != "Run" || root.tag_name().namespace() != Some(PI) {
-        bail!("{} is not a PI run file (a <Run> in {PI})", path.display());
+        return Err(ToolError::invalid(format!(
+            "{} is not a PI run file (a <Run> in {PI})",
+            path.display()
+        )));
     }
     let tz = time_zone(root)?;
     let base = path.parent().unwrap_or(Path::new("."));
@@ -140,18 +141,21 @@ pub struct InputSeries {
 
 /// Reads the series of a PI-XML time series file.
 pub fn read_series(path: &Path) -> Result<Vec<InputSeries>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).map_err(ToolError::io("reading", path))?;
     let doc = roxmltree::Document::parse(&text)
-        .with_context(|| format!("{} is not XML", path.display()))?;
+        .map_err(|e| ToolError::invalid(format!("{} is not XML: {e}", path.display())))?;
     let root = doc.root_element();
     if root.tag_name().name() != "TimeSeries" {
-        bail!("{} is not a PI time series file", path.display());
+        return Err(ToolError::invalid(format!(
+            "{} is not a PI time series file",
+            path.display()
+        )));
     }
     let tz = time_zone(root)?;
     let mut out = Vec::new();
     for s in children(root, "series") {
-        let h = child(s, "header").ok_or_else(|| anyhow!("a <series> without <header>"))?;
+        let h =
+            child(s, "header").ok_or_else(|| ToolError::invalid("a <series> without <header>"))?;
         let text_of = |name: &str| {
             child(h, name)
                 .and_then(|n| n.text())
@@ -163,9 +167,11 @@ pub fn read_series(path: &Path) -> Result<Vec<InputSeries>> {
             let t = pi_time(e, tz)?;
             let v: f64 = e
                 .attribute("value")
-                .ok_or_else(|| anyhow!("an <event> without a value"))?
+                .ok_or_else(|| ToolError::invalid("an <event> without a value"))?
                 .parse()
-                .with_context(|| format!("event value {:?}", e.attribute("value")))?;
+                .map_err(|err| {
+                    ToolError::invalid(format!("event value {:?}: {err}", e.attribute("value")))
+                })?;
             if v.is_nan() || Some(v) == miss {
                 continue;
             }
@@ -196,7 +202,7 @@ pub fn write_diag(path: &Path, lines: &[(u8, String)]) -> Result<()> {
         ));
     }
     x.push_str("</Diag>\n");
-    std::fs::write(path, x).with_context(|| format!("writing {}", path.display()))
+    std::fs::write(path, x).map_err(ToolError::io("writing", path))
 }
 
 /// The outcome of an adapter run.
@@ -219,7 +225,7 @@ pub fn adapter(run_file: &Path, threads: usize) -> Result<AdapterRun> {
     let mut diag: Vec<(u8, String)> = Vec::new();
     let r = adapter_inner(&info, threads, &mut diag);
     if let Err(e) = &r {
-        diag.push((1, format!("{e:#}")));
+        diag.push((1, report(e)));
     }
     if let Some(d) = &info.diagnostics {
         write_diag(d, &diag)?;
@@ -239,19 +245,19 @@ fn adapter_inner(
 ) -> Result<(PathBuf, PathBuf, usize)> {
     let time0 = info
         .time0
-        .ok_or_else(|| anyhow!("the run file has no <time0>"))?;
+        .ok_or_else(|| ToolError::invalid("the run file has no <time0>"))?;
     let output = info
         .output
         .clone()
-        .ok_or_else(|| anyhow!("the run file has no <outputTimeSeriesFile>"))?;
+        .ok_or_else(|| ToolError::invalid("the run file has no <outputTimeSeriesFile>"))?;
     let scenario_path = info.work_dir.join(
         info.property("scenario")
-            .ok_or_else(|| anyhow!("the run file's properties have no \"scenario\" (the scenario document, relative to the work directory)"))?,
+            .ok_or_else(|| ToolError::invalid("the run file's properties have no \"scenario\" (the scenario document, relative to the work directory)"))?,
     );
     let floor: f64 = match info.property("floor_elevation_m") {
-        Some(v) => v
-            .parse()
-            .with_context(|| format!("floor_elevation_m {v:?} is not a number"))?,
+        Some(v) => v.parse().map_err(|e| {
+            ToolError::invalid(format!("floor_elevation_m {v:?} is not a number: {e}"))
+        })?,
         None => 0.0,
     };
     let mut all = Vec::new();
@@ -272,12 +278,12 @@ fn adapter_inner(
                 .iter()
                 .map(|s| format!("{}/{}", s.location_id, s.parameter_id))
                 .collect();
-            anyhow!(
+            ToolError::invalid(format!(
                 "no input series for the upstream level (location {}, parameter {}); the inputs hold [{}]",
                 loc.unwrap_or("any"),
                 par.unwrap_or("any"),
                 have.join(", ")
-            )
+            ))
         })?;
     let points: Vec<serde_json::Value> = series
         .events
@@ -289,12 +295,12 @@ fn adapter_inner(
         })
         .collect();
     if points.len() < 2 {
-        bail!(
+        return Err(ToolError::invalid(format!(
             "the upstream series {}/{} has {} values at or after time0 {time0}; the hydrograph needs two",
             series.location_id,
             series.parameter_id,
             points.len()
-        );
+        )));
     }
     diag.push((
         3,
@@ -310,17 +316,17 @@ fn adapter_inner(
         ),
     ));
     let text = std::fs::read_to_string(&scenario_path)
-        .with_context(|| format!("reading {}", scenario_path.display()))?;
+        .map_err(ToolError::io("reading", &scenario_path))?;
     let mut doc: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not JSON", scenario_path.display()))?;
+        .map_err(|e| ToolError::invalid(format!("{} is not JSON: {e}", scenario_path.display())))?;
     let up = doc
         .pointer_mut("/water_levels/upstream")
         .and_then(|u| u.as_object_mut())
         .ok_or_else(|| {
-            anyhow!(
+            ToolError::invalid(format!(
                 "{} has no /water_levels/upstream to drive",
                 scenario_path.display()
-            )
+            ))
         })?;
     up.remove("rise_rate_pa_s");
     up.remove("max_m");
@@ -329,12 +335,16 @@ fn adapter_inner(
         "hydrograph".into(),
         serde_json::Value::Array(points.clone()),
     );
-    let bytes = serde_json::to_vec_pretty(&doc)?;
-    let s = Scenario::parse(&bytes, &Limits::default())
-        .map_err(|e| anyhow!("the scenario with the FEWS hydrograph is not valid:\n{e}"))?;
+    let bytes = serde_json::to_vec_pretty(&doc).expect("a JSON value always serialises");
+    let s = Scenario::parse(&bytes, &Limits::default()).map_err(|e| {
+        ToolError::invalid(format!(
+            "the scenario with the FEWS hydrograph is not valid:\n{e}"
+        ))
+    })?;
     let out_dir = info.work_dir.join("levee-run");
-    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
-    std::fs::write(out_dir.join("scenario.json"), &bytes)?;
+    std::fs::create_dir_all(&out_dir).map_err(ToolError::io("creating", &out_dir))?;
+    let written = out_dir.join("scenario.json");
+    std::fs::write(&written, &bytes).map_err(ToolError::io("writing", &written))?;
     let opts = RunOptions {
         submitted: Some(bytes),
         threads,
@@ -342,7 +352,8 @@ fn adapter_inner(
     };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))
-        .build()?;
+        .build()
+        .map_err(|e| ToolError::invalid(format!("starting the thread pool: {e}")))?;
     let summary = pool.install(|| crate::run::run(&s, &out_dir, &opts, &mut |_: &Progress| {}))?;
     let rise_start = summary
         .events
@@ -353,9 +364,9 @@ fn adapter_inner(
     // FEWS's time zero
     let t0 = time0
         .checked_sub(jiff::SignedDuration::from_secs_f64(rise_start))
-        .map_err(|e| anyhow!("{e}"))?;
+        .map_err(|e| ToolError::invalid(e.to_string()))?;
     let xml = export::export_dir(&out_dir, Format::PiXml, t0)?;
-    std::fs::write(&output, xml).with_context(|| format!("writing {}", output.display()))?;
+    std::fs::write(&output, xml).map_err(ToolError::io("writing", &output))?;
     diag.push((
         3,
         format!(

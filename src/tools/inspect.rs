@@ -5,37 +5,39 @@ use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::path::Path;
 
-use anyhow::{Context, Result, bail};
+use super::error::{Result, ToolError};
 
 /// The report on one file.
 pub fn inspect(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = std::fs::read(path).map_err(ToolError::io("reading", path))?;
     if bytes.len() < 8 || &bytes[..8] != b"\x89MCAP0\r\n" {
-        bail!(
+        return Err(ToolError::invalid(format!(
             "{} is not an MCAP file (it does not start with the MCAP magic)",
             path.display()
-        );
+        )));
     }
     let summary = mcap::Summary::read(&bytes)
-        .with_context(|| {
-            format!(
+        .map_err(|e| {
+            ToolError::mcap(path)(e).context(format!(
                 "{}: unreadable summary: it may be truncated; `levee recover` rewrites it",
                 path.display()
-            )
+            ))
         })?
-        .with_context(|| {
-            format!(
+        .ok_or_else(|| {
+            ToolError::invalid(format!(
                 "{} has no summary section: it may be truncated; `levee recover` rewrites it",
                 path.display()
-            )
+            ))
         })?;
     let mut o = String::new();
     let _ = writeln!(o, "file: {} ({} bytes)", path.display(), bytes.len());
     let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
     let (mut t0, mut t1) = (u64::MAX, 0u64);
     let mut events = Vec::new();
-    for m in mcap::MessageStream::new(&bytes)? {
-        let m = m.with_context(|| format!("{}: a damaged record", path.display()))?;
+    for m in mcap::MessageStream::new(&bytes).map_err(ToolError::mcap(path))? {
+        let m = m.map_err(|e| {
+            ToolError::mcap(path)(e).context(format!("{}: a damaged record", path.display()))
+        })?;
         *counts.entry(m.channel.id).or_default() += 1;
         t0 = t0.min(m.log_time);
         t1 = t1.max(m.log_time);
@@ -73,7 +75,7 @@ pub fn inspect(path: &Path) -> Result<String> {
     }
     let _ = writeln!(o, "metadata:");
     for idx in &summary.metadata_indexes {
-        let md = mcap::read::metadata(&bytes, idx)?;
+        let md = mcap::read::metadata(&bytes, idx).map_err(ToolError::mcap(path))?;
         let _ = writeln!(o, "  {}:", md.name);
         for (k, v) in &md.metadata {
             let v = if v.len() > 80 {

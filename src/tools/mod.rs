@@ -2,9 +2,11 @@
 //! verification cases (`verify`), the figures (`plot`), the flood-forecasting exports
 //! (`export`) and the Delft-FEWS adapter (`fews`), a look inside an output file
 //! (`inspect`), the recovery of a cut trajectory (`recover`), and the benchmark scenes
-//! (`bench`). They use the runner and the physics; nothing below them uses a tool.
+//! (`bench`). They use the runner and the physics; nothing below them uses a tool. Their
+//! errors are [`error::ToolError`]s.
 
 pub mod bench;
+pub mod error;
 pub mod export;
 pub mod fews;
 pub mod inspect;

@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use anyhow::{Context, Result, anyhow, bail};
+use super::error::{Result, ToolError};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -45,7 +45,7 @@ fn ensure_font() -> Result<()> {
         ))
     })
     .clone()
-    .map_err(|e| anyhow!(e))
+    .map_err(ToolError::Invalid)
 }
 
 fn range(v: &[f64]) -> (f64, f64) {
@@ -64,8 +64,8 @@ fn range(v: &[f64]) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow!("drawing: {e:?}")
+fn err<E: std::fmt::Debug>(e: E) -> ToolError {
+    ToolError::invalid(format!("drawing: {e:?}"))
 }
 
 /// Stacked panels of series against one x axis.
@@ -236,11 +236,11 @@ fn side_view<DB: DrawingBackend>(
 pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     ensure_font()?;
     let path = dir.join("probes.csv");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let all = probes::read_csv(&text).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(&path).map_err(ToolError::io("reading", &path))?;
+    let all = probes::read_csv(&text)
+        .map_err(|e| ToolError::from(e).context(format!("reading {}", path.display())))?;
     let out = dir.join("plots");
-    std::fs::create_dir_all(&out)?;
+    std::fs::create_dir_all(&out).map_err(ToolError::io("creating", &out))?;
     let mut files = Vec::new();
     // the samples of the rise stage, or all when there is none
     let rise: Vec<&ProbeSample> = all.iter().filter(|p| p.stage == Stage::Rise).collect();
@@ -250,7 +250,10 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         rise
     };
     if rows.is_empty() {
-        bail!("{} holds no probe samples to plot", path.display());
+        return Err(ToolError::invalid(format!(
+            "{} holds no probe samples to plot",
+            path.display()
+        )));
     }
     let pick = |f: fn(&ProbeSample) -> f64| -> Vec<f64> { rows.iter().map(|p| f(p)).collect() };
     let level = pick(|p| p.upstream_level_m);

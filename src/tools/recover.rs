@@ -9,7 +9,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
-use anyhow::{Context, Result, bail};
+use super::error::{Result, ToolError};
 use mcap::read::{LinearReader, Options};
 use mcap::records::Record;
 
@@ -28,27 +28,27 @@ pub struct Recovered {
 
 /// Recovers `input` into `output` (written as `output.partial`, then renamed).
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
-    let bytes = std::fs::read(input).with_context(|| format!("reading {}", input.display()))?;
+    let bytes = std::fs::read(input).map_err(ToolError::io("reading", input))?;
     if bytes.len() < 8 || &bytes[..8] != b"\x89MCAP0\r\n" {
-        bail!(
+        return Err(ToolError::invalid(format!(
             "{} is not an MCAP file (it does not start with the MCAP magic)",
             input.display()
-        );
+        )));
     }
     let tmp = output.with_extension("mcap.partial");
-    let f =
-        BufWriter::new(File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?);
+    let f = BufWriter::new(File::create(&tmp).map_err(ToolError::io("creating", &tmp))?);
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_level(crate::run::output::mcap::ZSTD_LEVEL)
-        .create(f)?;
+        .create(f)
+        .map_err(ToolError::mcap(&tmp))?;
     let mut out = Recovered::default();
     let opts = Options::IgnoreEndMagic.into();
     let mut saw_footer = false;
-    for rec in LinearReader::new_with_options(&bytes, opts)? {
+    for rec in LinearReader::new_with_options(&bytes, opts).map_err(ToolError::mcap(input))? {
         match rec {
             Ok(Record::Metadata(m)) => {
-                w.write_metadata(&m)?;
+                w.write_metadata(&m).map_err(ToolError::mcap(&tmp))?;
                 out.metadata += 1;
             }
             Ok(Record::Attachment { header, data, .. }) => {
@@ -58,7 +58,8 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
                     name: header.name,
                     media_type: header.media_type,
                     data,
-                })?;
+                })
+                .map_err(ToolError::mcap(&tmp))?;
                 out.attachments += 1;
             }
             Ok(Record::Footer(_)) => saw_footer = true,
@@ -67,21 +68,25 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
         }
     }
     let mut channels: HashMap<u16, u16> = HashMap::new();
-    for m in mcap::MessageStream::new_with_options(&bytes, opts)? {
+    for m in mcap::MessageStream::new_with_options(&bytes, opts).map_err(ToolError::mcap(input))? {
         let Ok(m) = m else { break };
         let id = match channels.get(&m.channel.id) {
             Some(&id) => id,
             None => {
                 let schema = match &m.channel.schema {
-                    Some(s) => w.add_schema(&s.name, &s.encoding, &s.data)?,
+                    Some(s) => w
+                        .add_schema(&s.name, &s.encoding, &s.data)
+                        .map_err(ToolError::mcap(&tmp))?,
                     None => 0,
                 };
-                let id = w.add_channel(
-                    schema,
-                    &m.channel.topic,
-                    &m.channel.message_encoding,
-                    &m.channel.metadata,
-                )?;
+                let id = w
+                    .add_channel(
+                        schema,
+                        &m.channel.topic,
+                        &m.channel.message_encoding,
+                        &m.channel.metadata,
+                    )
+                    .map_err(ToolError::mcap(&tmp))?;
                 channels.insert(m.channel.id, id);
                 id
             }
@@ -94,12 +99,13 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
                 publish_time: m.publish_time,
             },
             &m.data,
-        )?;
+        )
+        .map_err(ToolError::mcap(&tmp))?;
         out.messages += 1;
     }
-    w.finish()?;
+    w.finish().map_err(ToolError::mcap(&tmp))?;
     drop(w);
-    std::fs::rename(&tmp, output).with_context(|| format!("renaming to {}", output.display()))?;
+    std::fs::rename(&tmp, output).map_err(ToolError::io("renaming to", output))?;
     out.truncated = !saw_footer;
     Ok(out)
 }

@@ -7,6 +7,7 @@ use serde::Serialize;
 
 use crate::constants::STANDARD_GRAVITY as G;
 
+use crate::physics::PhysicsError;
 use crate::physics::clump::MemberSphere;
 use crate::physics::coupling::CoupledWorld;
 use crate::physics::coupling::drag::DragLaw;
@@ -71,7 +72,7 @@ fn open_box(l: f64, g: f64) -> DemParams {
 /// step of 2e-7 s (the contact resolved by about 600 steps). At the automatic step (0.15 of the
 /// stability limit, about 30 steps per contact) the same collision rebounds at 0.486: the
 /// discrete damped oscillator loses 2.7 % more; that is the integrator, not the law.
-fn restitution() -> anyhow::Result<Case> {
+fn restitution() -> Result<Case, PhysicsError> {
     let r = 2.5e-3;
     let c = ContactProps::linear(1e5, 1e5, 0.0, Damping::Restitution(0.5));
     let mut p = open_box(0.05, 0.0);
@@ -99,7 +100,7 @@ fn restitution() -> anyhow::Result<Case> {
 }
 
 /// A torque-free asymmetric clump: relative change of its angular momentum.
-fn clump_momentum(steps: u64) -> anyhow::Result<Case> {
+fn clump_momentum(steps: u64) -> Result<Case, PhysicsError> {
     let spheres = vec![
         MemberSphere {
             pos: nalgebra::Vector3::new(0.0, 0.0, 0.0),
@@ -181,7 +182,7 @@ fn coupled(
     dims: [usize; 3],
     fluid: FluidParams,
     patches: Vec<Patch>,
-) -> anyhow::Result<CoupledWorld> {
+) -> Result<CoupledWorld, PhysicsError> {
     let params = DemParams {
         dt: None,
         gravity: [0.0, 0.0, -G],
@@ -207,12 +208,12 @@ fn coupled(
     }
     let dem = b.build()?;
     let f = Fluid::new(FluidGrid::over([0.0; 3], hi, dims), fluid, G, patches)?;
-    Ok(CoupledWorld::new(dem, f, 5)?)
+    CoupledWorld::new(dem, f, 5)
 }
 
 /// Upward flow through a frozen simple-cubic bed of 2 mm spheres: superficial velocity against
 /// the Ergun equation at the measured porosity.
-fn ergun(layers: usize, mu: f64, head: f64) -> anyhow::Result<Case> {
+fn ergun(layers: usize, mu: f64, head: f64) -> Result<Case, PhysicsError> {
     let d = 2e-3;
     let hi = [4.0 * d, 4.0 * d, layers as f64 * d];
     let fluid = FluidParams {
@@ -257,7 +258,7 @@ fn ergun(layers: usize, mu: f64, head: f64) -> anyhow::Result<Case> {
 
 /// A frozen bed under equal water levels: total fluid force on the grains against their
 /// buoyancy.
-fn hydrostatic() -> anyhow::Result<Case> {
+fn hydrostatic() -> Result<Case, PhysicsError> {
     let d = 2e-3;
     let hi = [6.0 * d, 4.0 * d, 12.0 * d];
     let mut w = coupled(
@@ -288,7 +289,7 @@ fn hydrostatic() -> anyhow::Result<Case> {
 
 /// One 4 mm sphere settling in a closed box (Di Felice drag): slip velocity against the
 /// terminal velocity of the law.
-fn settling(t_end: f64) -> anyhow::Result<Case> {
+fn settling(t_end: f64) -> Result<Case, PhysicsError> {
     let d = 4e-3;
     let h = 0.04;
     let hi = [3.0 * h, 3.0 * h, 6.0 * h];
@@ -381,7 +382,7 @@ fn laplace_2d(nx: usize, nz: usize, top: impl Fn(usize) -> Option<f64>) -> Vec<f
 /// Seepage under an impervious base (cells 5..15 of 24) on a frozen layer 8 cells deep: the
 /// seepage uplift (base integral of the head above the tailwater) against a 3× finer
 /// finite-difference Laplace solve.
-fn seepage_uplift() -> anyhow::Result<Case> {
+fn seepage_uplift() -> Result<Case, PhysicsError> {
     let d = 2e-3;
     let h = 2.0 * d;
     let (nx, nz, b0, b1) = (24usize, 8usize, 5usize, 15usize);
@@ -438,7 +439,7 @@ fn seepage_uplift() -> anyhow::Result<Case> {
 
 /// Heave of a settled periodic column of 144 grains under a slowly rising upward head: the
 /// gradient at which its contacts open against Terzaghi's i_c = (G_s − 1)(1 − n).
-fn heave() -> anyhow::Result<Case> {
+fn heave() -> Result<Case, PhysicsError> {
     use crate::physics::dem::particles::MaterialId;
     use crate::physics::dem::walls::Wall;
     let d = 4e-3;
@@ -532,7 +533,7 @@ fn heave() -> anyhow::Result<Case> {
 }
 
 /// Every case; `quick` uses the small versions.
-pub fn run_all(quick: bool) -> anyhow::Result<Vec<Case>> {
+pub fn run_all(quick: bool) -> Result<Vec<Case>, PhysicsError> {
     Ok(vec![
         restitution()?,
         clump_momentum(if quick { 20_000 } else { 200_000 })?,

@@ -65,6 +65,18 @@ impl ApiError {
     }
 }
 
+impl From<crate::tools::error::ToolError> for ApiError {
+    fn from(e: crate::tools::error::ToolError) -> Self {
+        anyhow::Error::from(e).into()
+    }
+}
+
+impl From<crate::service::store::StoreError> for ApiError {
+    fn from(e: crate::service::store::StoreError) -> Self {
+        anyhow::Error::from(e).into()
+    }
+}
+
 impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
         ApiError::internal(e)
