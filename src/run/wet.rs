@@ -42,20 +42,7 @@ impl Runner<'_> {
                 return Ok(Flow::Done);
             }
             let t_rise = st.rise_start.map_or(0.0, |t0| now - t0);
-            let mut all_max = true;
-            let levels: Vec<Level> = m
-                .levels
-                .iter()
-                .map(|w| {
-                    if w.varies() && stage == Stage::Rise {
-                        let l = w.during_rise(t_rise);
-                        all_max &= l.at_end;
-                        l
-                    } else {
-                        w.initial()
-                    }
-                })
-                .collect();
+            let (levels, all_max) = levels_at(s, stage, t_rise);
             for (k, h) in levels.iter().enumerate() {
                 if k < cw.fluid.levels().len() {
                     cw.fluid.set_level(k, h.model_m);
@@ -63,59 +50,7 @@ impl Runner<'_> {
             }
             if now >= st.next_probe - 1e-12 {
                 st.next_probe += m.probe_interval_s;
-                let up = m.upstream.map(|k| levels[k].prototype_m);
-                let t_sample = Instant::now();
-                let p = probe(
-                    cw,
-                    &Sampling {
-                        s,
-                        stage,
-                        time_s: s.scaling.time_to_prototype(now + st.time_offset),
-                        up,
-                        down: m.downstream.map(|k| levels[k].prototype_m),
-                        ground: st.ground,
-                        pose0: st.pose0,
-                    },
-                );
-                st.summary.sampling_s += t_sample.elapsed().as_secs_f64();
-                // what the outputs need of the world, taken before the state changes
-                let t_out = Instant::now();
-                let n = s.scaling.n;
-                let pose = StructurePose::of(p.time_s, cw, n);
-                let frame = (now >= st.next_frame - 1e-12).then(|| {
-                    (
-                        Arc::new(Particles::of(p.time_s, &cw.dem, n)),
-                        Arc::new(FluidSection::of(p.time_s, cw, n)),
-                    )
-                });
-                let g = cw.fluid.grid();
-                let grid_top = (g.hi()[2], g.cell[2]);
-                self.output_time += t_out.elapsed();
-                if stage == Stage::Rise {
-                    watch_rise(s, st, &p);
-                }
-                self.watch_ground(st, grid_top, &p)?;
-                self.emit(|| Record::Probe(p.clone()))?;
-                self.emit(|| pose.map(Record::Structure))?;
-                if let Some((grains, fluid)) = frame {
-                    st.next_frame += m.particles_interval_s;
-                    self.emit(|| Record::Particles(grains))?;
-                    self.emit(|| Record::Fluid(fluid))?;
-                }
-                let rise_total = m.rise_duration_s;
-                progress(&Progress {
-                    stage,
-                    model_time_s: now + st.time_offset,
-                    upstream_level_m: up,
-                    rise_fraction: if rise_total > 0.0 && stage == Stage::Rise {
-                        (s.scaling.time_to_prototype(t_rise) / rise_total).min(1.0)
-                    } else {
-                        0.0
-                    },
-                    stage_fraction: 0.0,
-                    mean_speed_m_s: None,
-                });
-                st.samples.push(p);
+                self.sample(st, stage, &levels, t_rise, progress)?;
                 if st.failed || (stage == Stage::Rise && all_max) {
                     return Ok(Flow::Done);
                 }
@@ -136,6 +71,79 @@ impl Runner<'_> {
             };
             cw.step()?;
         }
+    }
+
+    /// One probe sample at the world's time: measured, watched for the rise's events and the
+    /// ground nearing the grid's top, handed to the outputs with the structure's pose (and, at
+    /// the particle interval, the grains and the fluid), reported as progress and kept.
+    fn sample(
+        &mut self,
+        st: &mut RunState,
+        stage: Stage,
+        levels: &[Level],
+        t_rise: f64,
+        progress: &mut dyn FnMut(&Progress),
+    ) -> Result<(), RunError> {
+        let s = self.s;
+        let m = &s.model;
+        let Phase::Wet(cw) = &st.phase else {
+            unreachable!("sampled in a wet stage")
+        };
+        let now = cw.time();
+        let up = m.upstream.map(|k| levels[k].prototype_m);
+        let t_sample = Instant::now();
+        let p = probe(
+            cw,
+            &Sampling {
+                s,
+                stage,
+                time_s: s.scaling.time_to_prototype(now + st.time_offset),
+                up,
+                down: m.downstream.map(|k| levels[k].prototype_m),
+                ground: st.ground,
+                pose0: st.pose0,
+            },
+        );
+        st.summary.sampling_s += t_sample.elapsed().as_secs_f64();
+        // what the outputs need of the world, taken before the state changes
+        let t_out = Instant::now();
+        let n = s.scaling.n;
+        let pose = StructurePose::of(p.time_s, cw, n);
+        let frame = (now >= st.next_frame - 1e-12).then(|| {
+            (
+                Arc::new(Particles::of(p.time_s, &cw.dem, n)),
+                Arc::new(FluidSection::of(p.time_s, cw, n)),
+            )
+        });
+        let g = cw.fluid.grid();
+        let grid_top = (g.hi()[2], g.cell[2]);
+        self.output_time += t_out.elapsed();
+        if stage == Stage::Rise {
+            watch_rise(s, st, &p);
+        }
+        self.watch_ground(st, grid_top, &p)?;
+        self.emit(|| Record::Probe(p.clone()))?;
+        self.emit(|| pose.map(Record::Structure))?;
+        if let Some((grains, fluid)) = frame {
+            st.next_frame += m.particles_interval_s;
+            self.emit(|| Record::Particles(grains))?;
+            self.emit(|| Record::Fluid(fluid))?;
+        }
+        let rise_total = m.rise_duration_s;
+        progress(&Progress {
+            stage,
+            model_time_s: now + st.time_offset,
+            upstream_level_m: up,
+            rise_fraction: if rise_total > 0.0 && stage == Stage::Rise {
+                (s.scaling.time_to_prototype(t_rise) / rise_total).min(1.0)
+            } else {
+                0.0
+            },
+            stage_fraction: 0.0,
+            mean_speed_m_s: None,
+        });
+        st.samples.push(p);
+        Ok(())
     }
 
     /// The ground within a cell of the grid's top: grains heaved further leave the grid (and
@@ -176,6 +184,27 @@ impl Runner<'_> {
         }
         Ok(())
     }
+}
+
+/// The water levels `t_rise` model seconds into the rise (their initial heights before it,
+/// and for the levels that do not vary), and whether every varying level is at its end.
+fn levels_at(s: &crate::scenario::Scenario, stage: Stage, t_rise: f64) -> (Vec<Level>, bool) {
+    let mut all_max = true;
+    let levels = s
+        .model
+        .levels
+        .iter()
+        .map(|w| {
+            if w.varies() && stage == Stage::Rise {
+                let l = w.during_rise(t_rise);
+                all_max &= l.at_end;
+                l
+            } else {
+                w.initial()
+            }
+        })
+        .collect();
+    (levels, all_max)
 }
 
 /// The rise's figures from one sample: the smallest safety factor, the first significant

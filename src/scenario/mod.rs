@@ -216,18 +216,61 @@ impl Scenario {
     /// The rules beyond the schema, all reported together.
     pub fn check(mut spec: Spec, limits: &Limits) -> Result<Scenario, Invalid> {
         resolve_median(&mut spec);
-        let mut p = Vec::new();
-        let mut bad = |pointer: &str, reason: String| {
-            p.push(Problem {
-                pointer: pointer.into(),
-                reason,
-            })
-        };
+        let mut p = Problems::default();
         let scaling = Scaling::new(spec.centrifuge.g_level);
-        let d = &spec.domain;
+        let (d_min, d_max) = rules::grading(&spec, &mut p);
+        rules::periodic_width(&spec, scaling, d_max, &mut p);
+        let (particles, deposit_top) = rules::particles(&spec, scaling, limits, &mut p);
+        rules::structures(&spec, deposit_top, &mut p);
+        rules::water_levels(&spec, &mut p);
+        rules::fluid_grid(&spec, deposit_top, &mut p);
+        rules::bed_and_boundaries(&spec, &mut p);
+        let (dt, limit) = rules::dem_step(&spec, limits, particles, (d_min, d_max), &mut p);
+        rules::server_limits(&spec, scaling, limits, particles, &mut p);
+        if p.0.is_empty() {
+            Ok(Scenario {
+                model: ModelSchedule::new(&spec, dt),
+                spec,
+                scaling,
+                particles,
+                dem_dt_limit_s: limit,
+                dem_dt_s: dt,
+            })
+        } else {
+            Err(Invalid(p.0))
+        }
+    }
 
-        // grading
-        let (d_min, d_max) = match &spec.soil.grading {
+    /// The drag law named by the document.
+    pub fn drag(&self) -> DragLaw {
+        DragLaw::ALL
+            .into_iter()
+            .find(|l| l.name() == self.spec.pore_fluid.drag)
+            .unwrap_or_default()
+    }
+}
+
+/// The problems found so far.
+#[derive(Default)]
+struct Problems(Vec<Problem>);
+
+impl Problems {
+    fn bad(&mut self, pointer: &str, reason: String) {
+        self.0.push(Problem {
+            pointer: pointer.into(),
+            reason,
+        });
+    }
+}
+
+/// The rules a schema cannot state, in the order [`Scenario::check`] applies them; each adds
+/// its problems.
+mod rules {
+    use super::*;
+
+    /// The grading's consistency; the smallest and largest diameters (model m).
+    pub(super) fn grading(spec: &Spec, p: &mut Problems) -> (f64, f64) {
+        match &spec.soil.grading {
             Grading::Uniformity {
                 d_min_m,
                 d_max_m,
@@ -235,16 +278,16 @@ impl Scenario {
                 ..
             } => {
                 if d_min_m >= d_max_m {
-                    bad(
+                    p.bad(
                         "/soil/grading/d_max_m",
                         format!("d_max_m {d_max_m} must exceed d_min_m {d_min_m}"),
                     );
                 } else if *uniformity_coefficient > d_max_m / d_min_m {
-                    bad(
+                    p.bad(
                         "/soil/grading/uniformity_coefficient",
                         format!(
                             "a uniformity coefficient of {uniformity_coefficient} needs d60/d10 \
-                             above the whole size range d_max/d_min = {:.3}",
+                         above the whole size range d_max/d_min = {:.3}",
                             d_max_m / d_min_m
                         ),
                     );
@@ -254,13 +297,13 @@ impl Scenario {
             Grading::Curve { points } => {
                 for k in 1..points.len() {
                     if points[k].diameter_m <= points[k - 1].diameter_m {
-                        bad(
+                        p.bad(
                             &format!("/soil/grading/points/{k}/diameter_m"),
                             "diameters must increase along the curve".into(),
                         );
                     }
                     if points[k].percent_finer < points[k - 1].percent_finer {
-                        bad(
+                        p.bad(
                             &format!("/soil/grading/points/{k}/percent_finer"),
                             "percent finer must not decrease along the curve".into(),
                         );
@@ -268,7 +311,7 @@ impl Scenario {
                 }
                 let last = points.len() - 1;
                 if points[last].percent_finer != 100.0 {
-                    bad(
+                    p.bad(
                         &format!("/soil/grading/points/{last}/percent_finer"),
                         "the curve must end at 100 % finer".into(),
                     );
@@ -281,23 +324,36 @@ impl Scenario {
                 (lo, hi)
             }
             Grading::Single { diameter_m } => (*diameter_m, *diameter_m),
-        };
+        }
+    }
 
-        // a periodic width must hold more than two neighbour cut-offs (largest diameter plus
-        // the skin, which is at most 10 % of the largest diameter)
+    /// A periodic width must hold more than two neighbour cut-offs (largest diameter plus the
+    /// skin, which is at most 10 % of the largest diameter).
+    pub(super) fn periodic_width(spec: &Spec, scaling: Scaling, d_max: f64, p: &mut Problems) {
+        let d = &spec.domain;
         if d.periodic_width && scaling.length_to_model(d.width_m) <= 2.2 * d_max {
-            bad(
+            p.bad(
                 "/domain/width_m",
                 format!(
-                    "a periodic width of {} m ({:.4e} m in the model) must exceed 2.2 largest                      diameters ({:.4e} m); widen the strip or set periodic_width to false",
+                    "a periodic width of {} m ({:.4e} m in the model) must exceed 2.2 largest \
+                 diameters ({:.4e} m); widen the strip or set periodic_width to false",
                     d.width_m,
                     scaling.length_to_model(d.width_m),
                     2.2 * d_max
                 ),
             );
         }
+    }
 
-        // particles and the deposit
+    /// The grains the run will hold (estimated for a generated deposit) against the server's
+    /// limit, and the deposit's top (prototype m; 0 for a lattice or a list).
+    pub(super) fn particles(
+        spec: &Spec,
+        scaling: Scaling,
+        limits: &Limits,
+        p: &mut Problems,
+    ) -> (u64, f64) {
+        let d = &spec.domain;
         let model = |x: f64| scaling.length_to_model(x);
         let box_volume = model(d.length_m) * model(d.width_m) * model(d.height_m);
         let mean_volume = build::mean_grain_volume(&spec.soil.grading);
@@ -309,7 +365,7 @@ impl Scenario {
             } => {
                 deposit_top = *depth_m;
                 if *depth_m > d.height_m {
-                    bad(
+                    p.bad(
                         "/soil/source/depth_m",
                         format!(
                             "the deposit ({depth_m} m) is deeper than the domain ({} m)",
@@ -334,7 +390,7 @@ impl Scenario {
                 Source::Lattice { .. } => "/soil/source/counts",
                 Source::List { .. } => "/soil/source/spheres",
             };
-            bad(
+            p.bad(
                 ptr,
                 format!(
                     "{particles} grains exceed this server's limit of {}",
@@ -343,14 +399,19 @@ impl Scenario {
             );
         }
 
-        // structures
+        (particles, deposit_top)
+    }
+
+    /// Each structure inside the domain, on the deposit.
+    pub(super) fn structures(spec: &Spec, deposit_top: f64, p: &mut Problems) {
+        let d = &spec.domain;
         for (i, s) in spec.structures.iter().enumerate() {
             let (a, b) = (
                 s.centre_x_m - 0.5 * s.length_m,
                 s.centre_x_m + 0.5 * s.length_m,
             );
             if a < 0.0 || b > d.length_m {
-                bad(
+                p.bad(
                     &format!("/structures/{i}/centre_x_m"),
                     format!(
                         "the structure spans x = {a} to {b} m, outside the domain (0 to {} m)",
@@ -359,65 +420,67 @@ impl Scenario {
                 );
             }
             if deposit_top + s.height_m > d.height_m {
-                bad(
+                p.bad(
                     &format!("/structures/{i}/height_m"),
                     format!(
                         "on the deposit ({deposit_top} m) the structure's top ({} m) is above \
-                         the domain ({} m)",
+                     the domain ({} m)",
                         deposit_top + s.height_m,
                         d.height_m
                     ),
                 );
             }
         }
+    }
 
-        // water levels and boundaries
+    /// Each water level's rise: a hydrograph or a rate with a maximum.
+    pub(super) fn water_levels(spec: &Spec, p: &mut Problems) {
         for (name, w) in &spec.water_levels {
             let ptr = format!("/water_levels/{}", pointer_escape(name));
             if let Some(h) = &w.hydrograph {
                 if w.rise_rate_pa_s != 0.0 || w.max_m.is_some() {
-                    bad(
+                    p.bad(
                         &format!("{ptr}/hydrograph"),
                         "a hydrograph sets the level over time: leave out rise_rate_pa_s and max_m"
                             .into(),
                     );
                 }
                 if h.len() < 2 {
-                    bad(
+                    p.bad(
                         &format!("{ptr}/hydrograph"),
                         format!("a hydrograph needs at least two points, not {}", h.len()),
                     );
                 }
-                for (k, p) in h.iter().enumerate() {
-                    if !p.time_s.is_finite() || p.time_s < 0.0 {
-                        bad(
+                for (k, pt) in h.iter().enumerate() {
+                    if !pt.time_s.is_finite() || pt.time_s < 0.0 {
+                        p.bad(
                             &format!("{ptr}/hydrograph/{k}/time_s"),
                             format!(
                                 "{} s: times count from the start of the rise, at 0 or later",
-                                p.time_s
+                                pt.time_s
                             ),
                         );
                     }
-                    if k > 0 && p.time_s <= h[k - 1].time_s {
-                        bad(
+                    if k > 0 && pt.time_s <= h[k - 1].time_s {
+                        p.bad(
                             &format!("{ptr}/hydrograph/{k}/time_s"),
                             format!(
                                 "{} s does not follow {} s: times must increase",
-                                p.time_s,
+                                pt.time_s,
                                 h[k - 1].time_s
                             ),
                         );
                     }
-                    if !p.level_m.is_finite() || p.level_m < 0.0 {
-                        bad(
+                    if !pt.level_m.is_finite() || pt.level_m < 0.0 {
+                        p.bad(
                             &format!("{ptr}/hydrograph/{k}/level_m"),
-                            format!("{} m: a level is a height above the floor", p.level_m),
+                            format!("{} m: a level is a height above the floor", pt.level_m),
                         );
                     }
                 }
             }
             if w.rise_rate_pa_s != 0.0 && w.max_m.is_none() {
-                bad(
+                p.bad(
                     &format!("{ptr}/max_m"),
                     "a rising level needs a maximum".into(),
                 );
@@ -426,17 +489,23 @@ impl Scenario {
                 && w.rise_rate_pa_s > 0.0
                 && m < w.initial_m
             {
-                bad(
+                p.bad(
                     &format!("{ptr}/max_m"),
                     format!("max_m {m} is below initial_m {}", w.initial_m),
                 );
             }
         }
+    }
+
+    /// The fluid grid's top between the deposit and the domain's top, and its cells against
+    /// the grains.
+    pub(super) fn fluid_grid(spec: &Spec, deposit_top: f64, p: &mut Problems) {
+        let d = &spec.domain;
         if let Some(g) = &spec.fluid_grid
             && let Some(h) = g.height_m
         {
             if h > d.height_m {
-                bad(
+                p.bad(
                     "/fluid_grid/height_m",
                     format!(
                         "the grid's top ({h} m) is above the domain ({} m)",
@@ -444,46 +513,51 @@ impl Scenario {
                     ),
                 );
             } else if h <= deposit_top {
-                bad(
+                p.bad(
                     "/fluid_grid/height_m",
                     format!(
                         "the grid must reach above the deposit ({deposit_top} m) by at least \
-                         one layer of free water"
+                     one layer of free water"
                     ),
                 );
             }
         }
         if let Some(g) = &spec.fluid_grid {
-            let (edge, axis) = cell_edge(&spec, g);
+            let (edge, axis) = cell_edge(spec, g);
             let d50 = build::median_diameter(&spec.soil.grading);
             if edge < MIN_CELL_D50 * d50 {
-                bad(
+                p.bad(
                     "/fluid_grid/cells",
                     format!(
                         "the cells are {:.2} median grain diameters along {axis} ({:.4e} m \
-                         against d50 {d50:.4e} m, model): a cell smaller than a grain has no \
-                         porosity to speak of; use fewer cells (the coupling is meant for \
-                         cells of at least {RECOMMENDED_CELL_D50} d50)",
+                     against d50 {d50:.4e} m, model): a cell smaller than a grain has no \
+                     porosity to speak of; use fewer cells (the coupling is meant for \
+                     cells of at least {RECOMMENDED_CELL_D50} d50)",
                         edge / d50,
                         edge,
                     ),
                 );
             }
         }
-        // a fixed bed must be settled before it is frozen
+    }
+
+    /// A fixed bed must be settled before it is frozen; boundaries name existing levels, lie
+    /// under the water and span a positive area; the drag law exists.
+    pub(super) fn bed_and_boundaries(spec: &Spec, p: &mut Problems) {
+        let d = &spec.domain;
         if spec.soil.frozen && matches!(spec.soil.source, Source::Deposit { .. }) {
-            bad(
+            p.bad(
                 "/soil/frozen",
                 "a deposit is generated as a loose lattice and settles in the settle_1g and \
-                 settle_ng stages, which a frozen bed skips: frozen, it would stay where it was \
-                 generated (porosity about 0.7). For a fixed bed list the settled grains \
-                 (source kind list, model coordinates: a settled run's grains) or use a \
-                 lattice; or leave frozen false"
+             settle_ng stages, which a frozen bed skips: frozen, it would stay where it was \
+             generated (porosity about 0.7). For a fixed bed list the settled grains \
+             (source kind list, model coordinates: a settled run's grains) or use a \
+             lattice; or leave frozen false"
                     .into(),
             );
         }
         if !spec.boundaries.is_empty() && spec.fluid_grid.is_none() {
-            bad(
+            p.bad(
                 "/boundaries",
                 "water-level boundaries need a fluid_grid".into(),
             );
@@ -491,7 +565,7 @@ impl Scenario {
         for (i, b) in spec.boundaries.iter().enumerate() {
             if !spec.water_levels.contains_key(&b.level) {
                 let names: Vec<&str> = spec.water_levels.keys().map(|s| s.as_str()).collect();
-                bad(
+                p.bad(
                     &format!("/boundaries/{i}/level"),
                     format!("no water level named {:?} (defined: {names:?})", b.level),
                 );
@@ -507,13 +581,13 @@ impl Scenario {
                     h.iter().map(|p| p.level_m).fold(f64::INFINITY, f64::min)
                 });
                 if lowest < top {
-                    bad(
+                    p.bad(
                         &format!("/boundaries/{i}/level"),
                         format!(
                             "water level {:?} goes down to {lowest} m, below the top of the fluid \
-                             grid ({top} m) that this boundary holds at it: the grid must lie \
-                             under the water (a top face above its level acts as a seepage face \
-                             at the grid's top); lower /fluid_grid/height_m to at most {lowest} m",
+                         grid ({top} m) that this boundary holds at it: the grid must lie \
+                         under the water (a top face above its level acts as a seepage face \
+                         at the grid's top); lower /fluid_grid/height_m to at most {lowest} m",
                             b.level
                         ),
                     );
@@ -522,7 +596,7 @@ impl Scenario {
             if let (Some(f), Some(t)) = (b.from_m, b.to_m) {
                 for k in 0..2 {
                     if f[k] >= t[k] {
-                        bad(
+                        p.bad(
                             &format!("/boundaries/{i}/to_m/{k}"),
                             format!("to_m[{k}] = {} must exceed from_m[{k}] = {}", t[k], f[k]),
                         );
@@ -534,9 +608,18 @@ impl Scenario {
             .iter()
             .all(|l| l.name() != spec.pore_fluid.drag)
         {
-            bad("/pore_fluid/drag", "unknown drag law".into());
+            p.bad("/pore_fluid/drag", "unknown drag law".into());
         }
+    }
 
+    /// The DEM step against the stability limit; the step and the limit (model s).
+    pub(super) fn dem_step(
+        spec: &Spec,
+        limits: &Limits,
+        particles: u64,
+        (d_min, d_max): (f64, f64),
+        p: &mut Problems,
+    ) -> (f64, f64) {
         // the DEM step: the damped single-contact limit of two of the smallest grains that
         // the scenario makes (a deposit's are drawn as the build draws them, from the same
         // seed), 2/ω₀ (√(1 + ζ²) − ζ) with ω₀ = √(k/m*) and ζ the damping ratio of the
@@ -568,16 +651,26 @@ impl Scenario {
         let limit = crate::physics::world::stability_limit(&pair, false, m, 0.5 * smallest, true).0;
         let dt = spec.dem.dt_s.unwrap_or(AUTO_DT_SAFETY * limit);
         if dt > limit {
-            bad(
+            p.bad(
                 "/dem/dt_s",
                 format!(
                     "{dt:.3e} s is above the stability limit {limit:.3e} s of the smallest grain \
-                     ({d_min} m, k_n {k} N/m); use at most {limit:.3e} s or leave it automatic"
+                 ({d_min} m, k_n {k} N/m); use at most {limit:.3e} s or leave it automatic"
                 ),
             );
         }
 
-        // server limits: loading time and output size
+        (dt, limit)
+    }
+
+    /// The server's limits: loading time and output size.
+    pub(super) fn server_limits(
+        spec: &Spec,
+        scaling: Scaling,
+        limits: &Limits,
+        particles: u64,
+        p: &mut Problems,
+    ) {
         let mut rise_time: f64 = 0.0;
         let rho_g = spec.pore_fluid.density_kg_m3 * crate::constants::STANDARD_GRAVITY;
         for w in spec.water_levels.values() {
@@ -587,11 +680,11 @@ impl Scenario {
             rise_time + spec.stages.seepage_time_s + 3.0 * spec.stages.settle_max_time_s,
         );
         if model_time > limits.max_model_time_s {
-            bad(
+            p.bad(
                 "/stages/settle_max_time_s",
                 format!(
                     "the stages and the rise add up to {model_time:.1} s of model time, above \
-                     this server's limit of {} s",
+                 this server's limit of {} s",
                     limits.max_model_time_s
                 ),
             );
@@ -599,37 +692,16 @@ impl Scenario {
         let frames = (rise_time + spec.stages.seepage_time_s) / spec.output.particles_interval_s;
         let bytes = frames * particles as f64 * 20.0;
         if bytes > limits.max_output_bytes {
-            bad(
+            p.bad(
                 "/output/particles_interval_s",
                 format!(
                     "about {:.1} GB of particle frames (above the limit of {:.1} GB): use a \
-                     longer interval",
+                 longer interval",
                     bytes / 1e9,
                     limits.max_output_bytes / 1e9
                 ),
             );
         }
-
-        if p.is_empty() {
-            Ok(Scenario {
-                model: ModelSchedule::new(&spec, dt),
-                spec,
-                scaling,
-                particles,
-                dem_dt_limit_s: limit,
-                dem_dt_s: dt,
-            })
-        } else {
-            Err(Invalid(p))
-        }
-    }
-
-    /// The drag law named by the document.
-    pub fn drag(&self) -> DragLaw {
-        DragLaw::ALL
-            .into_iter()
-            .find(|l| l.name() == self.spec.pore_fluid.drag)
-            .unwrap_or_default()
     }
 }
 

@@ -206,7 +206,10 @@ impl Relay {
                     continue;
                 }
                 if let Err(e) = store.relay(&payload).await {
-                    eprintln!("levee: relaying a live frame of job {job}: {e:#}");
+                    eprintln!(
+                        "levee: relaying a live frame of job {job}: {}",
+                        crate::tools::error::report(&e)
+                    );
                 }
             }
         });

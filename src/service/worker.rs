@@ -18,6 +18,7 @@ use super::{RunningJob, Service, StopReason};
 use crate::run::frame::{Frame, StatusFrame};
 use crate::run::{self, LiveTap, Progress, RunError, RunOptions, Stop};
 use crate::scenario::{Limits, Scenario};
+use crate::tools::error::report;
 
 /// How often a worker with nothing to do looks at the queue (besides wake-ups).
 const POLL: Duration = Duration::from_secs(2);
@@ -42,7 +43,10 @@ async fn worker_loop(svc: &Arc<Service>, k: usize) {
     let name = format!("{}/{k}", svc.node);
     while !svc.shutting_down.load(Ordering::SeqCst) {
         if let Err(e) = svc.store.reap().await {
-            eprintln!("levee: worker {name}: reaping expired leases: {e:#}");
+            eprintln!(
+                "levee: worker {name}: reaping expired leases: {}",
+                report(&e)
+            );
         }
         match svc.store.claim(&name, svc.cfg.lease).await {
             Ok(Some(job)) => {
@@ -54,7 +58,7 @@ async fn worker_loop(svc: &Arc<Service>, k: usize) {
             }
             Ok(None) => svc.store.wait_for_work(POLL).await,
             Err(e) => {
-                eprintln!("levee: worker {name}: claiming a job: {e:#}");
+                eprintln!("levee: worker {name}: claiming a job: {}", report(&e));
                 tokio::time::sleep(POLL).await;
             }
         }
@@ -121,24 +125,71 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         "starting",
     ));
     let slot: Slot = Arc::new(Mutex::new((job.progress, "starting".into())));
-    let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary, Failure>>();
-    let dir = svc.job_dir(id);
-    let threads = svc.cfg.threads_per_job.max(1);
-    let interval = svc.cfg.checkpoint_interval_s;
-    let inputs = job.inputs.clone();
-    let ckpt = dir.join("checkpoints").join("latest.ckpt");
+    let ckpt = svc.job_dir(id).join("checkpoints").join("latest.ckpt");
     if ckpt.exists() {
         let c = ckpt.clone();
         match tokio::task::spawn_blocking(move || run::checkpoint_model_time(&c)).await {
             Ok(Ok(t)) => {
                 if let Err(e) = svc.store.note_resume(id, job.attempt, t).await {
-                    eprintln!("levee: job {id}: recording the resume: {e:#}");
+                    eprintln!("levee: job {id}: recording the resume: {}", report(&e));
                 }
             }
-            Ok(Err(e)) => eprintln!("levee: job {id}: reading {}: {e:#}", ckpt.display()),
+            Ok(Err(e)) => eprintln!("levee: job {id}: {}", report(&e)),
             Err(_) => {}
         }
     }
+    let result = supervise(svc, &job, &rj, &out, &slot).await;
+    svc.metrics
+        .run_time
+        .observe(started.elapsed().as_secs_f64());
+    let (outcome, status, msg) = outcome(svc, &job, &rj, result).await;
+    let lost = rj.reason() == StopReason::LostLease;
+    if !lost {
+        match svc.store.finish(id, job.attempt, outcome).await {
+            Ok(true) => {}
+            Ok(false) => eprintln!(
+                "levee: job {id}: attempt {} no longer owned the job; its outcome was dropped",
+                job.attempt
+            ),
+            Err(e) => eprintln!("levee: job {id}: recording the outcome: {}", report(&e)),
+        }
+    }
+    svc.running
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .remove(&id);
+    let progress = if status == Status::Successful {
+        100
+    } else {
+        slot.lock().unwrap_or_else(|e| e.into_inner()).0
+    };
+    let last = status_frame(&job, status, progress, &msg);
+    if status.is_final() {
+        out.relay(&last);
+        feed.close(&last);
+        svc.hub.retire(id);
+    } else {
+        out.send(&last);
+    }
+}
+
+/// Runs the job's simulation on its own thread and supervises it until it ends: renews the
+/// lease every [`HEARTBEAT`], records progress, sends status frames, and asks the simulation to
+/// stop when the job was dismissed or the lease is lost (self-fencing: a worker that cannot
+/// renew its lease for half of it stops before another worker may claim the job).
+async fn supervise(
+    svc: &Arc<Service>,
+    job: &Job,
+    rj: &Arc<RunningJob>,
+    out: &Outlet,
+    slot: &Slot,
+) -> Result<run::Summary, Failure> {
+    let id = job.id;
+    let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary, Failure>>();
+    let dir = svc.job_dir(id);
+    let threads = svc.cfg.threads_per_job.max(1);
+    let interval = svc.cfg.checkpoint_interval_s;
+    let inputs = job.inputs.clone();
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
     let out2 = out.clone();
     let tap = LiveTap(Arc::new(move |f: &Frame| out2.send(f)));
@@ -161,7 +212,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
             });
             let _ = tx.send(r);
         });
-    let result = match spawned {
+    match spawned {
         Err(e) => Err(Failure::Other(anyhow::anyhow!(
             "could not start the simulation thread: {e}"
         ))),
@@ -184,27 +235,35 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
                                 rj.request_stop(if dismissed { StopReason::Dismissed } else { StopReason::LostLease });
                             }
                             Ok(_) => renewed = Instant::now(),
-                            Err(e) => eprintln!("levee: job {id}: heartbeat: {e:#}"),
+                            Err(e) => eprintln!("levee: job {id}: heartbeat: {}", report(&e)),
                         }
                         if renewed.elapsed() > svc.cfg.lease / 2 {
                             eprintln!("levee: job {id}: the lease could not be renewed for {:.1} s; stopping and leaving the job to another worker", renewed.elapsed().as_secs_f64());
                             rj.request_stop(StopReason::LostLease);
                         }
                         if (p, &m) != (last.0, &last.1) {
-                            out.send(&status_frame(&job, Status::Running, p, &m));
+                            out.send(&status_frame(job, Status::Running, p, &m));
                             last = (p, m);
                         }
                     }
                 }
             }
         }
-    };
-    svc.metrics
-        .run_time
-        .observe(started.elapsed().as_secs_f64());
+    }
+}
+
+/// The outcome of a job's run for the store, its final status and its message (after the
+/// upload to object storage, where there is one).
+async fn outcome(
+    svc: &Arc<Service>,
+    job: &Job,
+    rj: &RunningJob,
+    result: Result<run::Summary, Failure>,
+) -> (Outcome, Status, String) {
+    let id = job.id;
     let (outcome, status, msg) = match result {
         Ok(summary) => {
-            let doc = results_document(&job, &summary, &svc.job_dir(id));
+            let doc = results_document(job, &summary, &svc.job_dir(id));
             (
                 Outcome::Successful(doc),
                 Status::Successful,
@@ -234,7 +293,7 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
         }
     };
     // with object storage, the files are there before the outcome is visible
-    let (outcome, status, msg) = match (&svc.artifacts, outcome) {
+    match (&svc.artifacts, outcome) {
         (Some(a), o @ (Outcome::Successful(_) | Outcome::Failed(_))) => {
             match a.upload_job(id, &svc.job_dir(id)).await {
                 Ok(_) => (o, status, msg),
@@ -251,34 +310,6 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
             }
         }
         (_, o) => (o, status, msg),
-    };
-    let lost = rj.reason() == StopReason::LostLease;
-    if !lost {
-        match svc.store.finish(id, job.attempt, outcome).await {
-            Ok(true) => {}
-            Ok(false) => eprintln!(
-                "levee: job {id}: attempt {} no longer owned the job; its outcome was dropped",
-                job.attempt
-            ),
-            Err(e) => eprintln!("levee: job {id}: recording the outcome: {e:#}"),
-        }
-    }
-    svc.running
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .remove(&id);
-    let progress = if status == Status::Successful {
-        100
-    } else {
-        slot.lock().unwrap_or_else(|e| e.into_inner()).0
-    };
-    let last = status_frame(&job, status, progress, &msg);
-    if status.is_final() {
-        out.relay(&last);
-        feed.close(&last);
-        svc.hub.retire(id);
-    } else {
-        out.send(&last);
     }
 }
 
@@ -367,7 +398,7 @@ fn simulate(
         .map_err(Failure::Run)?;
     // the figures are a convenience: a run without probes (a dry scenario) has none
     if let Err(e) = crate::tools::plot::plot(dir) {
-        eprintln!("levee: {}: no plots: {e:#}", dir.display());
+        eprintln!("levee: {}: no plots: {}", dir.display(), report(&e));
     }
     Ok(summary)
 }
