@@ -13,7 +13,7 @@ pub(crate) struct Server {
     pub(crate) base: String,
     svc: Arc<Service>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    handle: tokio::task::JoinHandle<levee::service::Result<()>>,
 }
 
 impl Server {

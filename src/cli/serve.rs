@@ -88,7 +88,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
     cfg.database = Some(a.database);
     cfg.workers = a.max_jobs.max(1);
     a.jobs.apply(&mut cfg);
-    runtime()?.block_on(service::work(cfg))
+    Ok(runtime()?.block_on(service::work(cfg))?)
 }
 
 /// `levee apikey` commands.
@@ -129,7 +129,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }
-    runtime()?.block_on(service::serve(cfg))
+    Ok(runtime()?.block_on(service::serve(cfg))?)
 }
 
 /// `levee apikey …`.

@@ -19,12 +19,60 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
 use futures_util::StreamExt;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt};
 use tokio::io::AsyncWriteExt;
 use uuid::Uuid;
+
+/// Why the artifact store could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum ArtifactsError {
+    /// The URL does not parse.
+    #[error("artifacts URL {url:?}")]
+    Url {
+        /// The URL.
+        url: String,
+        /// Why.
+        #[source]
+        source: url::ParseError,
+    },
+    /// An S3 URL in a build without S3 support.
+    #[error(
+        "artifacts URL {0}: this levee was built without S3 support; build it with \
+         `cargo build --release --features s3` (the deploy/Dockerfile does)"
+    )]
+    NoS3(String),
+    /// The object store refused.
+    #[error("{context}")]
+    Store {
+        /// What was being done.
+        context: String,
+        /// Why.
+        #[source]
+        source: object_store::Error,
+    },
+    /// A local file, or a transfer, failed.
+    #[error("{context}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// An artifact operation's result.
+pub type Result<T, E = ArtifactsError> = std::result::Result<T, E>;
+
+fn io(context: String) -> impl FnOnce(std::io::Error) -> ArtifactsError {
+    move |source| ArtifactsError::Io { context, source }
+}
+
+fn store(context: String) -> impl FnOnce(object_store::Error) -> ArtifactsError {
+    move |source| ArtifactsError::Store { context, source }
+}
 
 /// The object store of a server's artifacts.
 pub struct Artifacts {
@@ -40,19 +88,19 @@ impl Artifacts {
     /// Opens the store at `url` (`s3://…`, `file:///…`, `memory://`), with `AWS_*` settings
     /// from the environment.
     pub fn open(url: &str) -> Result<Artifacts> {
-        let u = url::Url::parse(url).with_context(|| format!("artifacts URL {url:?}"))?;
+        let u = url::Url::parse(url).map_err(|source| ArtifactsError::Url {
+            url: url.to_string(),
+            source,
+        })?;
         if matches!(u.scheme(), "s3" | "s3a") && !cfg!(feature = "s3") {
-            anyhow::bail!(
-                "artifacts URL {url}: this levee was built without S3 support; build it with \
-                 `cargo build --release --features s3` (the deploy/Dockerfile does)"
-            );
+            return Err(ArtifactsError::NoS3(url.to_string()));
         }
         let opts: Vec<(String, String)> = std::env::vars()
             .filter(|(k, _)| k.starts_with("AWS_"))
             .map(|(k, v)| (k.to_ascii_lowercase(), v))
             .collect();
         let (store, prefix) = object_store::parse_url_opts(&u, opts)
-            .with_context(|| format!("opening the artifact store {url}"))?;
+            .map_err(self::store(format!("opening the artifact store {url}")))?;
         Ok(Artifacts {
             store: Arc::from(store),
             prefix,
@@ -76,16 +124,13 @@ impl Artifacts {
         for (rel, path) in &files {
             let f = tokio::fs::File::open(path)
                 .await
-                .with_context(|| format!("reading {}", path.display()))?;
+                .map_err(io(format!("reading {}", path.display())))?;
             let mut w =
                 object_store::buffered::BufWriter::new(self.store.clone(), self.object(job, rel));
             let mut r = tokio::io::BufReader::new(f);
-            tokio::io::copy(&mut r, &mut w)
-                .await
-                .with_context(|| format!("uploading {rel} of job {job} to {}", self.url))?;
-            w.shutdown()
-                .await
-                .with_context(|| format!("uploading {rel} of job {job} to {}", self.url))?;
+            let what = || format!("uploading {rel} of job {job} to {}", self.url);
+            tokio::io::copy(&mut r, &mut w).await.map_err(io(what()))?;
+            w.shutdown().await.map_err(io(what()))?;
         }
         Ok(files.len())
     }
@@ -96,39 +141,41 @@ impl Artifacts {
         let got = match self.store.get(&self.object(job, rel)).await {
             Ok(g) => g,
             Err(object_store::Error::NotFound { .. }) => return Ok(false),
-            Err(e) => {
-                return Err(e).with_context(|| format!("fetching {rel} of job {job}"));
-            }
+            Err(e) => return Err(store(format!("fetching {rel} of job {job}"))(e)),
         };
         if let Some(parent) = dest.parent() {
-            tokio::fs::create_dir_all(parent).await?;
+            tokio::fs::create_dir_all(parent)
+                .await
+                .map_err(io(format!("creating {}", parent.display())))?;
         }
         let tmp = dest.with_extension(format!("fetch-{}", Uuid::new_v4().simple()));
-        let mut out = tokio::fs::File::create(&tmp)
-            .await
-            .with_context(|| format!("writing {}", tmp.display()))?;
+        let writing = || format!("writing {}", tmp.display());
+        let mut out = tokio::fs::File::create(&tmp).await.map_err(io(writing()))?;
         let mut stream = got.into_stream();
         while let Some(chunk) = stream.next().await {
-            let chunk = chunk.with_context(|| format!("fetching {rel} of job {job}"))?;
-            out.write_all(&chunk).await?;
+            let chunk = chunk.map_err(store(format!("fetching {rel} of job {job}")))?;
+            out.write_all(&chunk).await.map_err(io(writing()))?;
         }
-        out.flush().await?;
+        out.flush().await.map_err(io(writing()))?;
         drop(out);
-        tokio::fs::rename(&tmp, dest).await?;
+        tokio::fs::rename(&tmp, dest)
+            .await
+            .map_err(io(format!("renaming to {}", dest.display())))?;
         Ok(true)
     }
 }
 
 fn collect(root: &Path, dir: &Path, out: &mut Vec<(String, PathBuf)>) -> Result<()> {
-    for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
-        let e = e?;
+    let listing = || format!("listing {}", dir.display());
+    for e in std::fs::read_dir(dir).map_err(io(listing()))? {
+        let e = e.map_err(io(listing()))?;
         let p = e.path();
         let rel = p
             .strip_prefix(root)
             .unwrap_or(&p)
             .to_string_lossy()
             .replace('\\', "/");
-        if e.file_type()?.is_dir() {
+        if e.file_type().map_err(io(listing()))?.is_dir() {
             if !KEPT_LOCAL.contains(&rel.as_str()) {
                 collect(root, &p, out)?;
             }

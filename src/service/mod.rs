@@ -20,7 +20,32 @@ use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+/// Why the service could not start or serve.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The job store.
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    /// The artifact store.
+    #[error(transparent)]
+    Artifacts(#[from] artifacts::ArtifactsError),
+    /// A file, a socket or the server itself.
+    #[error("{context}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// A service operation's result.
+pub type Result<T, E = ServiceError> = std::result::Result<T, E>;
+
+fn io(context: String) -> impl FnOnce(std::io::Error) -> ServiceError {
+    move |source| ServiceError::Io { context, source }
+}
 use sha2::{Digest, Sha256};
 use uuid::Uuid;
 
@@ -180,7 +205,7 @@ impl Service {
     /// Opens the store (creating the data directory) and makes the state.
     pub async fn open(cfg: Config) -> Result<Arc<Service>> {
         std::fs::create_dir_all(cfg.data_dir.join("jobs"))
-            .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
+            .map_err(io(format!("creating {}", cfg.data_dir.display())))?;
         let store = SqlStore::open(&cfg.database_url()).await?;
         let node = format!(
             "{}-{}",
@@ -256,8 +281,10 @@ pub async fn serve(cfg: Config) -> Result<()> {
     let svc = Service::open(cfg).await?;
     let listener = tokio::net::TcpListener::bind(svc.cfg.bind)
         .await
-        .with_context(|| format!("binding {}", svc.cfg.bind))?;
-    let addr = listener.local_addr()?;
+        .map_err(io(format!("binding {}", svc.cfg.bind)))?;
+    let addr = listener
+        .local_addr()
+        .map_err(io("the listener's address".into()))?;
     eprintln!(
         "levee {} serving on http://{addr}/ (dashboard: http://{addr}/dashboard); database {}, {} worker(s) × {} thread(s); data in {}",
         env!("CARGO_PKG_VERSION"),
@@ -288,7 +315,8 @@ pub async fn run_until(
     };
     axum::serve(listener, app)
         .with_graceful_shutdown(graceful)
-        .await?;
+        .await
+        .map_err(io("serving".into()))?;
     // the workers end when their jobs have checkpointed
     let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
     for w in workers {
@@ -355,7 +383,7 @@ pub async fn create_api_key(
         data_dir.to_path_buf(),
     );
     cfg.database = database;
-    std::fs::create_dir_all(data_dir)?;
+    std::fs::create_dir_all(data_dir).map_err(io(format!("creating {}", data_dir.display())))?;
     let store = SqlStore::open(&cfg.database_url()).await?;
     let key = new_key();
     store

@@ -9,7 +9,6 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
 use serde_json::json;
 use tokio::task::JoinHandle;
 
@@ -206,14 +205,12 @@ async fn supervise(
                     .cloned()
                     .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "unknown".into());
-                Err(Failure::Other(anyhow::anyhow!(
-                    "the simulation panicked: {what}"
-                )))
+                Err(Failure::Other(format!("the simulation panicked: {what}")))
             });
             let _ = tx.send(r);
         });
     match spawned {
-        Err(e) => Err(Failure::Other(anyhow::anyhow!(
+        Err(e) => Err(Failure::Other(format!(
             "could not start the simulation thread: {e}"
         ))),
         Ok(_) => {
@@ -224,7 +221,7 @@ async fn supervise(
             let mut renewed = Instant::now();
             loop {
                 tokio::select! {
-                    r = &mut rx => break r.unwrap_or_else(|_| Err(Failure::Other(anyhow::anyhow!("the simulation thread ended without a result")))),
+                    r = &mut rx => break r.unwrap_or_else(|_| Err(Failure::Other("the simulation thread ended without a result".into()))),
                     _ = beat.tick() => {
                         let (p, m) = slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
                         match svc.store.heartbeat(id, job.attempt, svc.cfg.lease, p, &m).await {
@@ -299,12 +296,16 @@ async fn outcome(
                 Ok(_) => (o, status, msg),
                 Err(e) if matches!(o, Outcome::Successful(_)) => {
                     let m = format!(
-                        "the simulation finished but its results could not be stored: {e:#}"
+                        "the simulation finished but its results could not be stored: {}",
+                        report(&e)
                     );
                     (Outcome::Failed(m.clone()), Status::Failed, m)
                 }
                 Err(e) => {
-                    eprintln!("levee: job {id}: uploading what the failed job wrote: {e:#}");
+                    eprintln!(
+                        "levee: job {id}: uploading what the failed job wrote: {}",
+                        report(&e)
+                    );
                     (o, status, msg)
                 }
             }
@@ -346,14 +347,14 @@ impl Outlet {
 #[derive(Debug)]
 enum Failure {
     Run(RunError),
-    Other(anyhow::Error),
+    Other(String),
 }
 
 impl std::fmt::Display for Failure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Failure::Run(e) => f.write_str(&crate::tools::error::report(e)),
-            Failure::Other(e) => write!(f, "{e:#}"),
+            Failure::Other(e) => f.write_str(e),
         }
     }
 }
@@ -368,18 +369,16 @@ fn simulate(
     live: LiveTap,
     slot: &Slot,
 ) -> Result<run::Summary, Failure> {
-    let other = Failure::Other;
     let doc: serde_json::Value = serde_json::from_str(inputs)
-        .context("the stored inputs")
-        .map_err(other)?;
-    let bytes = serde_json::to_vec_pretty(&doc["scenario"]).map_err(|e| other(e.into()))?;
+        .map_err(|e| Failure::Other(format!("the stored inputs: {e}")))?;
+    let bytes = serde_json::to_vec_pretty(&doc["scenario"]).expect("a JSON value serialises");
     let s =
-        Scenario::parse(&bytes, &Limits::default()).map_err(|e| other(anyhow::anyhow!("{e}")))?;
+        Scenario::parse(&bytes, &Limits::default()).map_err(|e| Failure::Other(e.to_string()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|k| format!("levee-sim-{k}"))
         .build()
-        .map_err(|e| other(e.into()))?;
+        .map_err(|e| Failure::Other(format!("starting the thread pool: {e}")))?;
     let ckpt = dir.join("checkpoints").join("latest.ckpt");
     let opts = RunOptions {
         from: ckpt.exists().then_some(ckpt),

@@ -52,10 +52,15 @@ impl ApiError {
         )
     }
 
-    /// A server error: the cause goes to the log, not to the client.
-    pub(super) fn internal(e: anyhow::Error) -> Self {
+    /// A server error: the cause (with its causes) goes to the log, not to the client.
+    pub(super) fn internal(e: &dyn std::error::Error) -> Self {
+        Self::internal_msg(crate::tools::error::report(e))
+    }
+
+    /// A server error described by `what`, which goes to the log only.
+    pub(super) fn internal_msg(what: impl std::fmt::Display) -> Self {
         let token = Uuid::now_v7();
-        eprintln!("levee: error {token}: {e:#}");
+        eprintln!("levee: error {token}: {what}");
         Self::new(
             StatusCode::INTERNAL_SERVER_ERROR,
             "urn:levee:error:internal",
@@ -65,23 +70,25 @@ impl ApiError {
     }
 }
 
-impl From<crate::tools::error::ToolError> for ApiError {
-    fn from(e: crate::tools::error::ToolError) -> Self {
-        anyhow::Error::from(e).into()
-    }
+/// Errors that reach a route are server errors ([`ApiError::internal`]).
+macro_rules! internal_from {
+    ($($t:ty),* $(,)?) => {$(
+        impl From<$t> for ApiError {
+            fn from(e: $t) -> Self {
+                ApiError::internal(&e)
+            }
+        }
+    )*};
 }
 
-impl From<crate::service::store::StoreError> for ApiError {
-    fn from(e: crate::service::store::StoreError) -> Self {
-        anyhow::Error::from(e).into()
-    }
-}
-
-impl From<anyhow::Error> for ApiError {
-    fn from(e: anyhow::Error) -> Self {
-        ApiError::internal(e)
-    }
-}
+internal_from!(
+    crate::tools::error::ToolError,
+    crate::service::store::StoreError,
+    crate::service::artifacts::ArtifactsError,
+    crate::run::probes::ProbeTableError,
+    std::io::Error,
+    serde_json::Error,
+);
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {

@@ -460,8 +460,7 @@ pub(super) async fn results(
     let j = load(&svc, &id).await?;
     match j.status {
         Status::Successful => {
-            let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))
-                .map_err(anyhow::Error::from)?;
+            let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))?;
             let b = base(&headers);
             if let Value::Object(m) = &mut doc {
                 for v in m.values_mut() {
@@ -526,11 +525,12 @@ pub(super) async fn serve_file(
     use tower::ServiceExt;
     let r = tower_http::services::ServeFile::new_with_mime(
         path,
-        &ty.parse().map_err(|_| anyhow::anyhow!("media type"))?,
+        &ty.parse()
+            .map_err(|_| ApiError::internal_msg("media type"))?,
     )
     .oneshot(req)
     .await
-    .map_err(|e| anyhow::anyhow!("serving a file: {e}"))?;
+    .map_err(|e| ApiError::internal_msg(format!("serving a file: {e}")))?;
     Ok(r.map(Body::new))
 }
 

@@ -38,7 +38,7 @@ pub(super) async fn conformance() -> Json<Value> {
 
 pub(super) async fn openapi() -> ApiResult<Response> {
     let doc: Value = serde_yaml_ng::from_str(OPENAPI_YAML)
-        .map_err(|e| anyhow::anyhow!("api/openapi.yaml: {e}"))?;
+        .map_err(|e| ApiError::internal_msg(format!("api/openapi.yaml: {e}")))?;
     let mut r = Json(doc).into_response();
     r.headers_mut().insert(
         header::CONTENT_TYPE,
@@ -142,8 +142,7 @@ pub(super) async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiRe
 
 /// The `scenario` input of a process description, with the scenario schema.
 pub(super) fn scenario_input(description: &str) -> ApiResult<Value> {
-    let schema: Value =
-        serde_json::from_str(crate::scenario::SCHEMA).map_err(anyhow::Error::from)?;
+    let schema: Value = serde_json::from_str(crate::scenario::SCHEMA)?;
     Ok(json!({
         "title": "Scenario document",
         "description": description,

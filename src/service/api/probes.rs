@@ -18,9 +18,7 @@ pub(super) async fn probes(
     Query(fq): Query<FormatQuery>,
 ) -> ApiResult<Response> {
     let p = job_file(&svc, &id, "probes.csv").await?;
-    let text = tokio::fs::read_to_string(&p)
-        .await
-        .map_err(anyhow::Error::from)?;
+    let text = tokio::fs::read_to_string(&p).await?;
     if let (Some(_), Some(_)) = (&fq.f, &fq.format) {
         return Err(invalid(vec![
             json!({ "pointer": "format", "reason": "give f or format, not both" }),
@@ -43,7 +41,7 @@ pub(super) async fn probes(
             Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], text).into_response())
         }
         None | Some("json") => {
-            let samples = crate::run::probes::read_csv(&text).map_err(anyhow::Error::from)?;
+            let samples = crate::run::probes::read_csv(&text)?;
             let series = crate::run::probes::column_series(&samples);
             Ok(Json(json!({ "jobID": id, "units": "prototype (see the column names)", "series": series })).into_response())
         }
