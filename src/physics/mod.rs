@@ -9,6 +9,10 @@
 //! * [`fluid::Fluid`] is the pore water on a coarse grid; [`coupling::CoupledWorld`] couples it
 //!   with a world both ways (porosity, drag, pressure forces, loads on the structure).
 //! * [`counters::Counters`] times each stage for benchmarks.
+//!
+//! The physics imports nothing of levee's other layers, no I/O (`std::fs`, `serde_json`) and
+//! no async crate, and its modules import each other without a cycle (`domain`, `drag` and
+//! `dem::kernel` sit below those that share them); `tests/layers.rs` checks all three.
 
 pub mod clump;
 pub mod counters;

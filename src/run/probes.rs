@@ -41,7 +41,7 @@ fn nullable_all<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::E
 
 /// One probe sample, prototype units. It reads back from its JSON, where a value that is not
 /// finite (no downstream level, no structure) is null.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ProbeSample {
     /// The stage it was taken in.
     pub stage: Stage,
@@ -113,24 +113,7 @@ impl ProbeSample {
         ProbeSample {
             stage,
             time_s,
-            upstream_level_m: 0.0,
-            downstream_level_m: 0.0,
-            head_m: 0.0,
-            head_difference_m: 0.0,
-            uplift_kn_per_m: 0.0,
-            uplift_profile_kpa: Vec::new(),
-            toe_porosity: 0.0,
-            critical_gradient_toe: 0.0,
-            exit_gradient_toe: 0.0,
-            safety_factor: None,
-            settlement_m: 0.0,
-            horizontal_displacement_m: 0.0,
-            tilt_deg: 0.0,
-            discharge_m3_s_per_m: 0.0,
-            kinetic_energy_j: 0.0,
-            coordination: 0.0,
-            grains_outside_grid: 0,
-            highest_ground_m: 0.0,
+            ..ProbeSample::default()
         }
     }
 }

@@ -6,10 +6,14 @@
 use serde::{Deserialize, Serialize};
 
 /// A stage of a run, in the order they run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     /// The generated grains fall from their loose lattice at 1 g and settle (dry, damped).
+    /// The first stage, and the default.
+    #[default]
     #[serde(rename = "settle_1g")]
     Settle1g,
     /// The same at N g.

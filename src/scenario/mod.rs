@@ -11,7 +11,12 @@
 //!    limits that protect a shared server ([`Limits`]).
 //!
 //! Units: geometry, water levels, rates and times are prototype values; grains, contacts and
-//! the pore fluid are the model's (grains are not scaled, DESIGN §2.4). [`scaling`] converts.
+//! the pore fluid are the model's (grains are not scaled, DESIGN §2.4). [`scaling`] converts,
+//! and a checked scenario's [`Scenario::model`] holds the runner's times, levels and gravity
+//! in model units ([`schedule`]).
+//!
+//! The scenario layer owns the document and the building of worlds from it ([`build`]); it
+//! uses the physics and must never import the runner, the tools or the service.
 
 pub mod build;
 pub mod presets;

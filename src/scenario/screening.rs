@@ -174,6 +174,56 @@ pub fn screen(s: &Scenario, prism_depth_m: Option<f64>) -> Result<Screening, Str
         .structures
         .first()
         .ok_or("the screening checks are for a structure, and the scenario has none")?;
+    let a = assumptions(s, st, prism_depth_m)?;
+    let checks = checks(&a, st);
+    let (b, c, dh, h_t, gamma_w) = (
+        a.base_length_m,
+        0.5 * a.base_length_m,
+        a.design_head_difference_m,
+        a.tailwater_depth_m,
+        a.unit_weight_water_kn_m3,
+    );
+    let uplift_profile_kpa = (0..=10)
+        .map(|k| {
+            let x = b * k as f64 / 10.0;
+            let h = excess_head(x - c, 0.0, c, dh);
+            (x, gamma_w * (h_t + h))
+        })
+        .collect();
+    let mut notes = vec![format!(
+        "porosity {} (the deposit's packing assumed by levee), G_s {:.3}, d50 {:.2} mm ({})",
+        a.porosity,
+        a.specific_gravity,
+        a.d50_m * 1e3,
+        a.soil_class
+    )];
+    let depth_below = a.ground_m;
+    if depth_below < b {
+        notes.push(format!(
+            "the deposit ({depth_below} m) is shallower than the base is long ({b} m): the \
+             deep-layer solution underestimates the exit gradient and the uplift near the toe"
+        ));
+    }
+    if sp.structures.len() > 1 {
+        notes.push("only the first structure is screened".into());
+    }
+    Ok(Screening {
+        scenario: sp.name.clone(),
+        assumptions: a,
+        checks,
+        uplift_profile_kpa,
+        notes,
+    })
+}
+
+/// What the checks assume for the scenario's first structure `st`: the design flood, the
+/// tailwater, the soil's porosity, specific gravity and class, and Terzaghi's prism.
+fn assumptions(
+    s: &Scenario,
+    st: &super::spec::Structure,
+    prism_depth_m: Option<f64>,
+) -> Result<Assumptions, String> {
+    let sp = &s.spec;
     let Source::Deposit { depth_m, .. } = &sp.soil.source else {
         return Err("the screening checks need a deposit (soil.source.kind = deposit)".into());
     };
@@ -218,9 +268,40 @@ pub fn screen(s: &Scenario, prism_depth_m: Option<f64>) -> Result<Screening, Str
         Grading::Single { diameter_m } => *diameter_m,
         g => build::median_diameter(g),
     };
-    let (class, bligh_c, lane_c) = soil_class(d50);
-    let head = |dhc: f64| dhc + h_t;
+    Ok(Assumptions {
+        base_length_m: b,
+        ground_m: ground,
+        deposit_depth_m: ground,
+        design_upstream_level_m: design_up,
+        downstream_level_m: down,
+        design_head_difference_m: dh,
+        tailwater_depth_m: h_t,
+        porosity: n,
+        specific_gravity: gs,
+        critical_gradient: i_c,
+        d50_m: d50,
+        soil_class: soil_class(d50).0,
+        prism_depth_m: d,
+        unit_weight_water_kn_m3: gamma_w,
+    })
+}
 
+/// The checks of structure `st` under the assumptions `a`, each with its value at the design
+/// flood, its limit, the head at which it reaches it, the formula and the reference.
+fn checks(a: &Assumptions, st: &super::spec::Structure) -> Vec<Check> {
+    let (b, c, dh, h_t) = (
+        a.base_length_m,
+        0.5 * a.base_length_m,
+        a.design_head_difference_m,
+        a.tailwater_depth_m,
+    );
+    let (gamma_w, i_c, d) = (
+        a.unit_weight_water_kn_m3,
+        a.critical_gradient,
+        a.prism_depth_m,
+    );
+    let (_, bligh_c, lane_c) = soil_class(a.d50_m);
+    let head = |dhc: f64| dhc + h_t;
     let mut checks = Vec::new();
     // Bligh: creep length = base length (no cut-offs)
     let c_b = b / dh;
@@ -303,47 +384,5 @@ pub fn screen(s: &Scenario, prism_depth_m: Option<f64>) -> Result<Screening, Str
         critical_head_m: Some(head(dh * fs_t)),
     });
 
-    let uplift_profile_kpa = (0..=10)
-        .map(|k| {
-            let x = b * k as f64 / 10.0;
-            let h = excess_head(x - c, 0.0, c, dh);
-            (x, gamma_w * (h_t + h))
-        })
-        .collect();
-    let mut notes = vec![format!(
-        "porosity {n} (the deposit's packing assumed by levee), G_s {gs:.3}, d50 {:.2} mm ({class})",
-        d50 * 1e3
-    )];
-    let depth_below = ground;
-    if depth_below < b {
-        notes.push(format!(
-            "the deposit ({depth_below} m) is shallower than the base is long ({b} m): the \
-             deep-layer solution underestimates the exit gradient and the uplift near the toe"
-        ));
-    }
-    if sp.structures.len() > 1 {
-        notes.push("only the first structure is screened".into());
-    }
-    Ok(Screening {
-        scenario: sp.name.clone(),
-        assumptions: Assumptions {
-            base_length_m: b,
-            ground_m: ground,
-            deposit_depth_m: ground,
-            design_upstream_level_m: design_up,
-            downstream_level_m: down,
-            design_head_difference_m: dh,
-            tailwater_depth_m: h_t,
-            porosity: n,
-            specific_gravity: gs,
-            critical_gradient: i_c,
-            d50_m: d50,
-            soil_class: class,
-            prism_depth_m: d,
-            unit_weight_water_kn_m3: gamma_w,
-        },
-        checks,
-        uplift_profile_kpa,
-        notes,
-    })
+    checks
 }

@@ -4,6 +4,10 @@
 //! Simulations never run on tokio's threads: each claimed job gets its own OS thread with its
 //! own rayon pool ([`worker`]), and talks back through a stop flag, a progress slot read by the
 //! job's heartbeat, and its live feed ([`live`]).
+//!
+//! The service owns the job store ([`store`]), the workers, the live feeds and their relay
+//! between nodes, object storage ([`artifacts`]) and the routes ([`api`]). It is the last
+//! layer: it uses the runner and the tools, and nothing in the library imports it.
 
 pub mod api;
 pub mod artifacts;

@@ -254,6 +254,67 @@ fn adapter_inner(
         info.property("scenario")
             .ok_or_else(|| ToolError::invalid("the run file's properties have no \"scenario\" (the scenario document, relative to the work directory)"))?,
     );
+    let points = upstream_hydrograph(info, time0, diag)?;
+    let (s, bytes) = scenario_with_hydrograph(&scenario_path, &points)?;
+    let out_dir = info.work_dir.join("levee-run");
+    std::fs::create_dir_all(&out_dir).map_err(ToolError::io("creating", &out_dir))?;
+    let written = out_dir.join("scenario.json");
+    std::fs::write(&written, &bytes).map_err(ToolError::io("writing", &written))?;
+    let opts = RunOptions {
+        submitted: Some(bytes),
+        threads,
+        ..RunOptions::default()
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| ToolError::invalid(format!("starting the thread pool: {e}")))?;
+    let summary = pool.install(|| crate::run::run(&s, &out_dir, &opts, &mut |_: &Progress| {}))?;
+    let rise_start = summary
+        .events
+        .iter()
+        .find(|e| e.kind == crate::run::summary::stage_end(crate::run::Stage::Seepage))
+        .map_or(0.0, |e| e.time_s);
+    // the probe times are prototype seconds from the start of the run; the rise starts at
+    // FEWS's time zero
+    let t0 = time0
+        .checked_sub(jiff::SignedDuration::from_secs_f64(rise_start))
+        .map_err(|e| ToolError::invalid(e.to_string()))?;
+    let xml = export::export_dir(&out_dir, Format::PiXml, t0)?;
+    std::fs::write(&output, xml).map_err(ToolError::io("writing", &output))?;
+    diag.push((
+        3,
+        format!(
+            "{}: {} grains, {} DEM steps in {:.1} s; failure {}; first settlement {}",
+            summary.scenario,
+            summary.particles,
+            summary.dem_steps,
+            summary.wall_time_s,
+            summary
+                .failure_head_m
+                .map_or("not reached".to_string(), |h| format!(
+                    "at a head of {h:.3} m"
+                )),
+            summary
+                .first_settlement_head_m
+                .map_or("not reached".to_string(), |h| format!(
+                    "at a head of {h:.3} m"
+                )),
+        ),
+    ));
+    diag.push((3, format!("probe series written to {}", output.display())));
+    Ok((out_dir, output, points.len()))
+}
+
+/// The upstream level's hydrograph from the run's input series (the one at the run file's
+/// `upstream_location` and `upstream_parameter`, any when they are not given): its values
+/// from `time0` on, as heights above the floor (less `floor_elevation_m`), in seconds from
+/// `time0`. At least two points.
+fn upstream_hydrograph(
+    info: &RunInfo,
+    time0: jiff::Timestamp,
+    diag: &mut Vec<(u8, String)>,
+) -> Result<Vec<serde_json::Value>> {
     let floor: f64 = match info.property("floor_elevation_m") {
         Some(v) => v.parse().map_err(|e| {
             ToolError::invalid(format!("floor_elevation_m {v:?} is not a number: {e}"))
@@ -315,8 +376,17 @@ fn adapter_inner(
                 .unwrap_or(0.0)
         ),
     ));
-    let text = std::fs::read_to_string(&scenario_path)
-        .map_err(ToolError::io("reading", &scenario_path))?;
+    Ok(points)
+}
+
+/// The scenario document at `path` with its upstream level driven by the hydrograph
+/// `points` (from the first point's level), checked; and its bytes.
+fn scenario_with_hydrograph(
+    scenario_path: &Path,
+    points: &[serde_json::Value],
+) -> Result<(Scenario, Vec<u8>)> {
+    let text =
+        std::fs::read_to_string(scenario_path).map_err(ToolError::io("reading", scenario_path))?;
     let mut doc: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| ToolError::invalid(format!("{} is not JSON: {e}", scenario_path.display())))?;
     let up = doc
@@ -333,7 +403,7 @@ fn adapter_inner(
     up.insert("initial_m".into(), points[0]["level_m"].clone());
     up.insert(
         "hydrograph".into(),
-        serde_json::Value::Array(points.clone()),
+        serde_json::Value::Array(points.to_vec()),
     );
     let bytes = serde_json::to_vec_pretty(&doc).expect("a JSON value always serialises");
     let s = Scenario::parse(&bytes, &Limits::default()).map_err(|e| {
@@ -341,52 +411,5 @@ fn adapter_inner(
             "the scenario with the FEWS hydrograph is not valid:\n{e}"
         ))
     })?;
-    let out_dir = info.work_dir.join("levee-run");
-    std::fs::create_dir_all(&out_dir).map_err(ToolError::io("creating", &out_dir))?;
-    let written = out_dir.join("scenario.json");
-    std::fs::write(&written, &bytes).map_err(ToolError::io("writing", &written))?;
-    let opts = RunOptions {
-        submitted: Some(bytes),
-        threads,
-        ..RunOptions::default()
-    };
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.max(1))
-        .build()
-        .map_err(|e| ToolError::invalid(format!("starting the thread pool: {e}")))?;
-    let summary = pool.install(|| crate::run::run(&s, &out_dir, &opts, &mut |_: &Progress| {}))?;
-    let rise_start = summary
-        .events
-        .iter()
-        .find(|e| e.kind == crate::run::summary::stage_end(crate::run::Stage::Seepage))
-        .map_or(0.0, |e| e.time_s);
-    // the probe times are prototype seconds from the start of the run; the rise starts at
-    // FEWS's time zero
-    let t0 = time0
-        .checked_sub(jiff::SignedDuration::from_secs_f64(rise_start))
-        .map_err(|e| ToolError::invalid(e.to_string()))?;
-    let xml = export::export_dir(&out_dir, Format::PiXml, t0)?;
-    std::fs::write(&output, xml).map_err(ToolError::io("writing", &output))?;
-    diag.push((
-        3,
-        format!(
-            "{}: {} grains, {} DEM steps in {:.1} s; failure {}; first settlement {}",
-            summary.scenario,
-            summary.particles,
-            summary.dem_steps,
-            summary.wall_time_s,
-            summary
-                .failure_head_m
-                .map_or("not reached".to_string(), |h| format!(
-                    "at a head of {h:.3} m"
-                )),
-            summary
-                .first_settlement_head_m
-                .map_or("not reached".to_string(), |h| format!(
-                    "at a head of {h:.3} m"
-                )),
-        ),
-    ));
-    diag.push((3, format!("probe series written to {}", output.display())));
-    Ok((out_dir, output, points.len()))
+    Ok((s, bytes))
 }

@@ -233,6 +233,18 @@ fn side_view<DB: DrawingBackend>(
 }
 
 /// Writes every figure that the run's outputs allow; returns the files written.
+/// Draws a figure as `OUT/STEM.png` and `OUT/STEM.svg` and notes both files.
+macro_rules! figure {
+    ($out:expr, $files:expr, $stem:expr, $size:expr, $draw:expr) => {{
+        let png = $out.join(format!("{}.png", $stem));
+        let svg = $out.join(format!("{}.svg", $stem));
+        $draw(BitMapBackend::new(&png, $size).into_drawing_area())?;
+        $draw(SVGBackend::new(&svg, $size).into_drawing_area())?;
+        $files.push(png);
+        $files.push(svg);
+    }};
+}
+
 pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     ensure_font()?;
     let path = dir.join("probes.csv");
@@ -258,18 +270,8 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     let pick = |f: fn(&ProbeSample) -> f64| -> Vec<f64> { rows.iter().map(|p| f(p)).collect() };
     let level = pick(|p| p.upstream_level_m);
     let x_label = "upstream level (m above the floor)";
-    macro_rules! figure {
-        ($stem:expr, $size:expr, $draw:expr) => {{
-            let png = out.join(format!("{}.png", $stem));
-            let svg = out.join(format!("{}.svg", $stem));
-            $draw(BitMapBackend::new(&png, $size).into_drawing_area())?;
-            $draw(SVGBackend::new(&svg, $size).into_drawing_area())?;
-            files.push(png);
-            files.push(svg);
-        }};
-    }
     let (set, tilt) = (pick(|p| p.settlement_m), pick(|p| p.tilt_deg));
-    figure!("settlement_tilt", (900, 700), |a| panels(
+    figure!(out, files, "settlement_tilt", (900, 700), |a| panels(
         a,
         "Structure settlement and tilt",
         x_label,
@@ -277,7 +279,7 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         &[("settlement (m)", &set), ("tilt (deg)", &tilt)]
     ));
     let (por, ic) = (pick(|p| p.toe_porosity), pick(|p| p.critical_gradient_toe));
-    figure!("toe_porosity_gradient", (900, 700), |a| panels(
+    figure!(out, files, "toe_porosity_gradient", (900, 700), |a| panels(
         a,
         "Downstream toe: porosity and critical gradient",
         x_label,
@@ -288,7 +290,7 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
         pick(|p| p.exit_gradient_toe),
         pick(|p| p.safety_factor.unwrap_or(f64::NAN)),
     );
-    figure!("exit_gradient_safety", (900, 700), |a| panels(
+    figure!(out, files, "exit_gradient_safety", (900, 700), |a| panels(
         a,
         "Exit gradient and safety factor against piping",
         x_label,
@@ -316,8 +318,16 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
             (heads[i], prof.iter().map(|c| c[i]).collect())
         })
         .collect();
-    figure!("uplift_profile", (900, 600), |a| profiles(a, &curves));
+    figure!(out, files, "uplift_profile", (900, 600), |a| profiles(
+        a, &curves
+    ));
+    side_view_figure(dir, &out, &mut files)?;
+    Ok(files)
+}
 
+/// The side view of the grains, coloured by displacement since the structure was placed, when
+/// the run kept its checkpoints (`place_structure.ckpt` and `latest.ckpt`).
+fn side_view_figure(dir: &Path, out: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
     // the grains, when the run kept its checkpoints
     let ck = dir.join("checkpoints");
     let (placed, last) = (ck.join("place_structure.ckpt"), ck.join("latest.ckpt"));
@@ -396,10 +406,10 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
             let extent = (extent.0, extent.1 * 1.05);
             let aspect = (extent.1 / extent.0).clamp(0.2, 2.0);
             let size = (1200, (1200.0 * aspect) as u32 + 120);
-            figure!("particles_side", size, |a| side_view(
+            figure!(out, files, "particles_side", size, |a| side_view(
                 a, &grains, &outline, max_d, extent
             ));
         }
     }
-    Ok(files)
+    Ok(())
 }
