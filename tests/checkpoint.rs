@@ -147,3 +147,50 @@ fn bad_checkpoints_are_refused() {
         "{err}"
     );
 }
+
+/// A checkpoint with a bit flipped anywhere in its state, bytes appended or its length
+/// changed is refused by its checksum or its length before it is decoded (a flipped bit in a
+/// position or a velocity would otherwise decode and resume another run without a word), and
+/// a file that only looks like one, such as `/dev/zero`, is refused after its first bytes.
+#[test]
+fn damaged_checkpoints_are_refused_by_length_and_checksum() {
+    let good = checkpoint::to_bytes(&scene()).unwrap();
+    assert!(checkpoint::from_bytes::<CoupledWorld>(&good).is_ok());
+    let n = good.len();
+    // one bit in each of 64 places spread over the state, and its last byte
+    let places: Vec<usize> = (0..64).map(|k| 28 + k * (n - 29) / 63).collect();
+    for &at in &places {
+        let mut bad = good.clone();
+        bad[at] ^= 1 << (at % 8);
+        let err = checkpoint::from_bytes::<CoupledWorld>(&bad)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("checksum") && err.contains("re-run the stage"),
+            "byte {at}: {err}"
+        );
+    }
+    let mut longer = good.clone();
+    longer.extend_from_slice(b"junk");
+    let err = checkpoint::from_bytes::<CoupledWorld>(&longer)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&format!("holds {}", n - 28 + 4)), "{err}");
+    let mut relabelled = good.clone();
+    relabelled[12] ^= 2;
+    let err = checkpoint::from_bytes::<CoupledWorld>(&relabelled)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("damaged or cut short"), "{err}");
+    // a bounded read: /dev/zero is not read beyond its first bytes
+    let t = std::time::Instant::now();
+    let err = checkpoint::load::<CoupledWorld>(std::path::Path::new("/dev/zero")).unwrap_err();
+    let text = format!(
+        "{err}: {}",
+        std::error::Error::source(&err)
+            .map(|e| e.to_string())
+            .unwrap_or_default()
+    );
+    assert!(text.contains("not a levee checkpoint"), "{text}");
+    assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
+}

@@ -87,7 +87,7 @@ fn probe_table_becomes_one_series_per_probe_and_location() {
 #[test]
 fn pi_xml_has_the_structure_pi_timeseries_xsd_requires() {
     let s = export::series_of_csv(&table()).unwrap();
-    let xml = export::write(&s, Format::PiXml, t0(), "El-Shamy & Aydin <2008>");
+    let xml = export::write(&s, Format::PiXml, t0(), "El-Shamy & Aydin <2008>").unwrap();
     let doc = roxmltree::Document::parse(&xml).expect("well-formed XML");
     let root = doc.root_element();
     assert_eq!(root.tag_name().name(), "TimeSeries");
@@ -166,7 +166,7 @@ fn pi_xml_has_the_structure_pi_timeseries_xsd_requires() {
 fn pi_json_and_long_csv_carry_the_same_values() {
     let s = export::series_of_csv(&table()).unwrap();
     let j: serde_json::Value =
-        serde_json::from_str(&export::write(&s, Format::PiJson, t0(), "x")).unwrap();
+        serde_json::from_str(&export::write(&s, Format::PiJson, t0(), "x").unwrap()).unwrap();
     assert_eq!(j["timeZone"], "0.0");
     let ts = j["timeSeries"].as_array().unwrap();
     assert_eq!(ts.len(), s.len());
@@ -187,7 +187,7 @@ fn pi_json_and_long_csv_carry_the_same_values() {
     assert_eq!(fs["events"][2]["date"], "2026-12-13");
     assert_eq!(fs["events"][2]["time"], "07:00:00");
 
-    let csv = export::write(&s, Format::CsvLong, t0(), "x");
+    let csv = export::write(&s, Format::CsvLong, t0(), "x").unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(
         lines[0],
@@ -230,4 +230,35 @@ fn export_command_writes_the_file() {
         "a bad T0 is named"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A probe table whose time is not a number, or so large that no date holds it, gives a clear
+/// error from the library and from `levee export` (exit 1, no panic).
+#[test]
+fn a_damaged_time_is_an_error_not_a_panic() {
+    let good = table();
+    for bad_time in ["NaN", "1e19", "-1e300"] {
+        let text = good.replacen("seepage,8,", &format!("seepage,{bad_time},"), 1);
+        let s = export::series_of_csv(&text).unwrap();
+        for f in [Format::PiXml, Format::PiJson, Format::CsvLong] {
+            let err = export::write(&s, f, t0(), "x").unwrap_err().to_string();
+            assert!(err.contains("is not a date and time"), "{bad_time}: {err}");
+        }
+        let dir = std::env::temp_dir().join(format!(
+            "levee-export-bad-{}-{}",
+            std::process::id(),
+            bad_time.replace(['.', '-'], "_")
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("probes.csv"), &text).unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+            .arg("export")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{bad_time}: {stderr}");
+        assert!(stderr.contains("is not a date and time"), "{stderr}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -2,7 +2,9 @@
 //! that a run resumed from one continues bitwise as if it had never stopped.
 //!
 //! The encoding is `postcard` (compact binary serde; every `f64` is stored as its exact bits)
-//! behind an 8-byte magic and a format version. Everything that influences later steps is in
+//! behind a header: an 8-byte magic, the format version, the state's length and its XXH3-64
+//! checksum, so that a file cut short, with bytes appended or with a bit flipped is refused
+//! before it is decoded. Everything that influences later steps is in
 //! it: particle records in their current storage order, the neighbour list with its contact
 //! history and touching sets, wall contacts, clumps, the fluid fields (including the previous
 //! grain share for the storage term, the open shares and the last pressure, the solver's warm
@@ -16,7 +18,10 @@ use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever the fields of a saved type (physics or run state) change.
-pub const VERSION: u32 = 8;
+pub const VERSION: u32 = 9;
+
+/// Bytes of the header: magic, version, state length, checksum.
+const HEADER: usize = 8 + 4 + 8 + 8;
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -38,6 +43,28 @@ pub enum CheckpointError {
     /// The bytes are not a levee checkpoint.
     #[error("not a levee checkpoint")]
     NotACheckpoint,
+    /// The file holds more or less state than its header announces.
+    #[error(
+        "the checkpoint is damaged or cut short: its header announces {announced} bytes of \
+         state and the file holds {found}; re-run the stage that wrote it"
+    )]
+    Length {
+        /// Bytes the header announces.
+        announced: u64,
+        /// Bytes the file holds after its header.
+        found: u64,
+    },
+    /// The state's checksum is not the header's.
+    #[error(
+        "the checkpoint is damaged: its state's checksum is {found:016x}, its header says \
+         {expected:016x}; re-run the stage that wrote it"
+    )]
+    Checksum {
+        /// The header's checksum.
+        expected: u64,
+        /// The state's.
+        found: u64,
+    },
     /// A checkpoint of another format version.
     #[error("checkpoint format {0}, this levee reads format {VERSION}")]
     Version(u32),
@@ -63,9 +90,13 @@ pub enum CheckpointError {
 
 /// Encodes a state.
 pub fn to_bytes<T: Serialize>(state: &T) -> Result<Vec<u8>, CheckpointError> {
-    let mut out = MAGIC.to_vec();
+    let payload = postcard::to_allocvec(state).map_err(CheckpointError::Encode)?;
+    let mut out = Vec::with_capacity(HEADER + payload.len());
+    out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
-    out.extend(postcard::to_allocvec(state).map_err(CheckpointError::Encode)?);
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(&payload).to_le_bytes());
+    out.extend(payload);
     Ok(out)
 }
 
@@ -78,7 +109,42 @@ pub fn from_bytes<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CheckpointErro
     if v != VERSION {
         return Err(CheckpointError::Version(v));
     }
-    postcard::from_bytes(&bytes[12..]).map_err(CheckpointError::Decode)
+    let word = |k: usize| u64::from_le_bytes(bytes[k..k + 8].try_into().expect("8 bytes"));
+    if bytes.len() < HEADER {
+        return Err(CheckpointError::Length {
+            announced: 0,
+            found: bytes.len().saturating_sub(12) as u64,
+        });
+    }
+    let (announced, expected) = (word(12), word(20));
+    let payload = &bytes[HEADER..];
+    if payload.len() as u64 != announced {
+        return Err(CheckpointError::Length {
+            announced,
+            found: payload.len() as u64,
+        });
+    }
+    let found = xxhash_rust::xxh3::xxh3_64(payload);
+    if found != expected {
+        return Err(CheckpointError::Checksum { expected, found });
+    }
+    postcard::from_bytes(payload).map_err(CheckpointError::Decode)
+}
+
+/// The bytes of the checkpoint file at `path`, read no further than its header's magic and
+/// the state's length it announces, plus one byte (so that appended bytes show).
+fn read_bounded(path: &Path) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)?;
+    let mut bytes = Vec::new();
+    (&mut f).take(HEADER as u64).read_to_end(&mut bytes)?;
+    if bytes.len() < HEADER || &bytes[..8] != MAGIC {
+        return Ok(bytes);
+    }
+    let announced = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
+    f.take(announced.saturating_add(1))
+        .read_to_end(&mut bytes)?;
+    Ok(bytes)
 }
 
 /// Writes a state to `path` atomically (temporary file, then rename).
@@ -96,9 +162,10 @@ pub fn save<T: Serialize>(path: &Path, state: &T) -> Result<(), CheckpointError>
     })
 }
 
-/// Reads a state from `path`.
+/// Reads a state from `path`: the header first, then no more than the state it announces (a
+/// file that is not a checkpoint, such as `/dev/zero`, is refused after its first bytes).
 pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+    let bytes = read_bounded(path).map_err(|source| CheckpointError::Io {
         what: "reading",
         path: path.to_path_buf(),
         source,

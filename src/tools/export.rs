@@ -78,7 +78,7 @@ pub fn export_dir(dir: &Path, format: Format, t0: jiff::Timestamp) -> Result<Str
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|v| v["scenario"].as_str().map(String::from))
         .unwrap_or_else(|| "levee".to_string());
-    Ok(write(&series, format, t0, &station))
+    write(&series, format, t0, &station)
 }
 
 /// Parses a T0 (RFC 3339, for example `2026-12-13T06:00:00Z`).
@@ -122,10 +122,16 @@ pub fn series(samples: &[probes::ProbeSample]) -> Vec<Series> {
 
 /// Date and time (UTC) of `t0` plus `t_s` seconds: `("YYYY-MM-DD", "HH:MM:SS[.mmm]")`, the
 /// fraction only when the time is not whole seconds.
-fn date_time(t0: jiff::Timestamp, t_s: f64) -> (String, String) {
-    let at = t0
-        .checked_add(jiff::SignedDuration::from_secs_f64(t_s))
-        .unwrap_or(t0);
+fn date_time(t0: jiff::Timestamp, t_s: f64) -> Result<(String, String)> {
+    let at = jiff::SignedDuration::try_from_secs_f64(t_s)
+        .ok()
+        .and_then(|d| t0.checked_add(d).ok())
+        .ok_or_else(|| {
+            ToolError::invalid(format!(
+                "{t0} plus {t_s} s is not a date and time (a T0 far from today, or a probe table \
+                 with a damaged time)"
+            ))
+        })?;
     let at = at.round(jiff::Unit::Millisecond).unwrap_or(at);
     let date = at.strftime("%Y-%m-%d").to_string();
     let mut time = at.strftime("%H:%M:%S").to_string();
@@ -133,7 +139,7 @@ fn date_time(t0: jiff::Timestamp, t_s: f64) -> (String, String) {
     if frac != 0 {
         let _ = write!(time, ".{frac:03}");
     }
-    (date, time)
+    Ok((date, time))
 }
 
 fn value_text(v: f64) -> String {
@@ -153,7 +159,12 @@ pub(crate) fn xml_escape(s: &str) -> String {
 }
 
 /// Writes the series in `format`; `station` names the run (the scenario's name).
-pub fn write(series: &[Series], format: Format, t0: jiff::Timestamp, station: &str) -> String {
+pub fn write(
+    series: &[Series],
+    format: Format,
+    t0: jiff::Timestamp,
+    station: &str,
+) -> Result<String> {
     match format {
         Format::PiXml => pi_xml(series, t0, station),
         Format::PiJson => pi_json(series, t0, station),
@@ -167,7 +178,7 @@ fn span(s: &Series) -> (f64, f64) {
     (first, last)
 }
 
-fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
+fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> Result<String> {
     let mut x = String::new();
     x.push_str("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
     x.push_str(
@@ -180,8 +191,8 @@ fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
     x.push_str("  <timeZone>0.0</timeZone>\n");
     for s in series {
         let (a, b) = span(s);
-        let (sd, st) = date_time(t0, a);
-        let (ed, et) = date_time(t0, b);
+        let (sd, st) = date_time(t0, a)?;
+        let (ed, et) = date_time(t0, b)?;
         let _ = write!(
             x,
             "  <series>\n    <header>\n      <type>instantaneous</type>\n      \
@@ -197,7 +208,7 @@ fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
             xml_escape(&s.units),
         );
         for &(t, v) in &s.events {
-            let (d, tm) = date_time(t0, t);
+            let (d, tm) = date_time(t0, t)?;
             let _ = writeln!(
                 x,
                 "    <event date=\"{d}\" time=\"{tm}\" value=\"{}\" flag=\"0\"/>",
@@ -207,26 +218,26 @@ fn pi_xml(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
         x.push_str("  </series>\n");
     }
     x.push_str("</TimeSeries>\n");
-    x
+    Ok(x)
 }
 
-fn pi_json(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
+fn pi_json(series: &[Series], t0: jiff::Timestamp, station: &str) -> Result<String> {
     use serde_json::json;
     let ts: Vec<serde_json::Value> = series
         .iter()
         .map(|s| {
             let (a, b) = span(s);
-            let (sd, st) = date_time(t0, a);
-            let (ed, et) = date_time(t0, b);
+            let (sd, st) = date_time(t0, a)?;
+            let (ed, et) = date_time(t0, b)?;
             let events: Vec<serde_json::Value> = s
                 .events
                 .iter()
                 .map(|&(t, v)| {
-                    let (d, tm) = date_time(t0, t);
-                    json!({ "date": d, "time": tm, "value": value_text(v), "flag": "0" })
+                    let (d, tm) = date_time(t0, t)?;
+                    Ok(json!({ "date": d, "time": tm, "value": value_text(v), "flag": "0" }))
                 })
-                .collect();
-            json!({
+                .collect::<Result<_>>()?;
+            Ok(json!({
                 "header": {
                     "type": "instantaneous",
                     "moduleInstanceId": "levee",
@@ -240,17 +251,17 @@ fn pi_json(series: &[Series], t0: jiff::Timestamp, station: &str) -> String {
                     "units": s.units,
                 },
                 "events": events,
-            })
+            }))
         })
-        .collect();
-    json!({ "version": "1.2", "timeZone": "0.0", "timeSeries": ts }).to_string()
+        .collect::<Result<_>>()?;
+    Ok(json!({ "version": "1.2", "timeZone": "0.0", "timeSeries": ts }).to_string())
 }
 
-fn csv_long(series: &[Series], t0: jiff::Timestamp) -> String {
+fn csv_long(series: &[Series], t0: jiff::Timestamp) -> Result<String> {
     let mut x = String::from("datetime,time_s,location_id,parameter_id,value,unit\n");
     for s in series {
         for &(t, v) in &s.events {
-            let (d, tm) = date_time(t0, t);
+            let (d, tm) = date_time(t0, t)?;
             let value = if v.is_finite() {
                 format!("{v}")
             } else {
@@ -263,5 +274,5 @@ fn csv_long(series: &[Series], t0: jiff::Timestamp) -> String {
             );
         }
     }
-    x
+    Ok(x)
 }

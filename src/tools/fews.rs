@@ -73,7 +73,8 @@ fn pi_time(n: roxmltree::Node<'_, '_>, tz_hours: f64) -> Result<jiff::Timestamp>
     let t: jiff::Timestamp = format!("{date}T{time}Z")
         .parse()
         .map_err(|e| ToolError::invalid(format!("{date} {time} is not a PI date and time: {e}")))?;
-    let offset = jiff::SignedDuration::from_secs_f64(tz_hours * 3600.0);
+    let offset = jiff::SignedDuration::try_from_secs_f64(tz_hours * 3600.0)
+        .map_err(|e| ToolError::invalid(format!("a time zone of {tz_hours} hours: {e}")))?;
     t.checked_sub(offset)
         .map_err(|e| ToolError::invalid(format!("{date} {time}: {e}")))
 }
@@ -278,7 +279,10 @@ fn adapter_inner(
     // the probe times are prototype seconds from the start of the run; the rise starts at
     // FEWS's time zero
     let t0 = time0
-        .checked_sub(jiff::SignedDuration::from_secs_f64(rise_start))
+        .checked_sub(
+            jiff::SignedDuration::try_from_secs_f64(rise_start)
+                .map_err(|e| ToolError::invalid(format!("the rise's start {rise_start} s: {e}")))?,
+        )
         .map_err(|e| ToolError::invalid(e.to_string()))?;
     let xml = export::export_dir(&out_dir, Format::PiXml, t0)?;
     std::fs::write(&output, xml).map_err(ToolError::io("writing", &output))?;

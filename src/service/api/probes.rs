@@ -33,7 +33,8 @@ pub(super) async fn probes(
             None => jiff::Timestamp::UNIX_EPOCH,
         };
         let series = crate::tools::export::series_of_csv(&text)?;
-        let body = crate::tools::export::write(&series, fmt, t0, &format!("levee job {id}"));
+        let body = crate::tools::export::write(&series, fmt, t0, &format!("levee job {id}"))
+            .map_err(|e| invalid(vec![json!({ "pointer": "t0", "reason": format!("{e}") })]))?;
         return Ok(([(header::CONTENT_TYPE, fmt.media_type())], body).into_response());
     }
     match name {
