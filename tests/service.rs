@@ -498,6 +498,14 @@ async fn service_rejects_bad_input_and_queues_nothing() {
     assert_eq!(code, 400);
     let (code, _) = get(&c, &format!("{b}/jobs?status=finished")).await;
     assert_eq!(code, 400);
+    // an offset at the largest integer: an empty page whose links do not wrap around
+    let (code, page) = get(&c, &format!("{b}/jobs?offset=9223372036854775807")).await;
+    assert_eq!(code, 200, "{page}");
+    assert_eq!(page["jobs"].as_array().map(|j| j.len()), Some(0));
+    for l in page["links"].as_array().unwrap() {
+        let href = l["href"].as_str().unwrap();
+        assert!(!href.contains("offset=-"), "{href}");
+    }
 
     let (code, list) = get(&c, &format!("{b}/jobs")).await;
     assert_eq!(code, 200, "still serving");

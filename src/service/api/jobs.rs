@@ -382,9 +382,10 @@ pub(super) async fn jobs(
         "application/json",
         "this page",
     )];
-    if offset + limit < total {
+    // an offset near the largest integer has no next page (and no sum that wraps)
+    if let Some(next) = offset.checked_add(limit).filter(|&n| n < total) {
         links.push(link(
-            format!("{b}/jobs?limit={limit}&offset={}{qs}", offset + limit),
+            format!("{b}/jobs?limit={limit}&offset={next}{qs}"),
             "next",
             "application/json",
             "next page",
