@@ -53,16 +53,6 @@ impl Stage {
         Stage::ALL.get(self as usize + 1).copied()
     }
 
-    /// Whether the pore water is on (the stages that sample probes).
-    pub fn is_wet(self) -> bool {
-        matches!(self, Stage::Seepage | Stage::Rise)
-    }
-
-    /// Whether it is a dry settling stage of the generated grains.
-    pub fn is_settling(self) -> bool {
-        matches!(self, Stage::Settle1g | Stage::SettleNg)
-    }
-
     /// The names of every stage, joined by `", "` (for messages).
     pub fn names() -> String {
         Stage::ALL.map(Stage::name).join(", ")

@@ -5,7 +5,7 @@
 
 use std::sync::mpsc::{SyncSender, sync_channel};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::run::error::OutputError;
 use crate::run::sink::{FanOut, FrameSink, Record};
@@ -23,8 +23,6 @@ enum Msg {
 pub struct Writer {
     tx: Option<SyncSender<Msg>>,
     thread: Option<JoinHandle<Result<(), OutputError>>>,
-    /// Simulation-thread time spent handing records over.
-    busy: Duration,
 }
 
 impl Writer {
@@ -64,13 +62,7 @@ impl Writer {
         Ok(Writer {
             tx: Some(tx),
             thread: Some(thread),
-            busy: Duration::ZERO,
         })
-    }
-
-    /// Simulation-thread time spent handing records to the writer so far.
-    pub fn busy(&self) -> Duration {
-        self.busy
     }
 
     fn join(&mut self) -> Result<(), OutputError> {
@@ -83,15 +75,11 @@ impl Writer {
 
 impl FrameSink for Writer {
     fn write(&mut self, r: &Record) -> Result<(), OutputError> {
-        let t = Instant::now();
-        let sent = self
-            .tx
+        self.tx
             .as_ref()
             .ok_or(OutputError::WriterStopped)?
             .send(Msg::Record(r.clone()))
-            .map_err(|_| OutputError::WriterStopped);
-        self.busy += t.elapsed();
-        sent
+            .map_err(|_| OutputError::WriterStopped)
     }
 
     /// Closes the channel and waits for the writer to finish the files.
