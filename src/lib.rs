@@ -5,7 +5,8 @@
 //!
 //! Each layer uses only those above it in this list:
 //!
-//! * [`constants`]: the physical constants shared by all.
+//! * [`constants`]: the physical constants shared by all; [`files`]: bounded reads of input
+//!   files.
 //! * [`physics`]: the synchronous, deterministic core in model SI units, free of I/O. A DEM
 //!   [`physics::world::World`] (spheres, contacts, walls, clumps), the pore water
 //!   [`physics::fluid::Fluid`] on a coarse grid, and [`physics::coupling::CoupledWorld`], which
@@ -40,6 +41,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod constants;
+pub mod files;
 pub mod physics;
 pub mod run;
 pub mod scenario;

@@ -377,3 +377,146 @@ fn a_frozen_deposit_is_refused() {
     lat["soil"]["frozen"] = serde_json::json!(true);
     Scenario::parse(&serde_json::to_vec(&lat).unwrap(), &Limits::default()).unwrap();
 }
+
+/// quick-levee with one change.
+fn quick_with(change: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let mut v: serde_json::Value = serde_json::from_slice(&example("quick-levee")).unwrap();
+    change(&mut v);
+    serde_json::to_vec(&v).unwrap()
+}
+
+/// Documents that passed validation and then ran away or ended "successful" with nothing
+/// simulated are refused, each at its field: a grain of 1e-300 m (step 0), 16 structures in
+/// one place, a grid of 10⁹ or 10⁶ cells, a 10 km domain (a structure of millions of member
+/// spheres across it; 1,600 grains a centimetre deep along it), a rise of 10³⁰⁸ Pa/s (a jump
+/// within one probe interval) or a falling rate, and a deposit 1e-12 m deep.
+#[test]
+fn runaway_documents_are_refused_with_their_pointers() {
+    let cases: Vec<(Vec<u8>, &str)> = vec![
+        (
+            quick_with(|v| v["soil"]["grading"]["d_min_m"] = 1e-300.into()),
+            "/soil/grading/d_min_m",
+        ),
+        (
+            quick_with(|v| {
+                let s = v["structures"][0].clone();
+                v["structures"] = serde_json::Value::Array(vec![s; 16]);
+            }),
+            "/structures/15/centre_x_m",
+        ),
+        (
+            quick_with(|v| v["fluid_grid"]["cells"] = serde_json::json!([1000, 1000, 1000])),
+            "/fluid_grid/cells",
+        ),
+        (
+            quick_with(|v| v["fluid_grid"]["cells"] = serde_json::json!([1000, 1, 1000])),
+            "/fluid_grid/cells",
+        ),
+        (
+            quick_with(|v| {
+                v["domain"]["length_m"] = 10_000.0.into();
+                v["domain"]["width_m"] = 10_000.0.into();
+            }),
+            "/structures",
+        ),
+        (
+            quick_with(|v| v["domain"]["length_m"] = 10_000.0.into()),
+            "/soil/source/particle_count",
+        ),
+        (
+            quick_with(|v| v["water_levels"]["upstream"]["rise_rate_pa_s"] = 1e308.into()),
+            "/water_levels/upstream/rise_rate_pa_s",
+        ),
+        (
+            quick_with(|v| v["water_levels"]["upstream"]["rise_rate_pa_s"] = (-1e-9).into()),
+            "/water_levels/upstream/rise_rate_pa_s",
+        ),
+        (
+            quick_with(|v| v["soil"]["source"]["depth_m"] = 1e-12.into()),
+            "/soil/source/depth_m",
+        ),
+    ];
+    for (doc, pointer) in cases {
+        let found = pointers(&doc);
+        assert!(
+            found.iter().any(|p| p == pointer),
+            "expected a problem at {pointer}, found {found:?}"
+        );
+    }
+    // and the document they were made from is valid
+    Scenario::parse(&example("quick-levee"), &Limits::default()).unwrap();
+}
+
+/// A large bad document gets a small answer: 250,000 empty hydrograph points (500,000
+/// problems) are reported as the first 100 and a count of the rest, each reason at most about
+/// 400 characters.
+#[test]
+fn problem_reports_are_capped() {
+    let doc = quick_with(|v| {
+        upstream_hydrograph(
+            v,
+            serde_json::Value::Array(vec![serde_json::json!({}); 250_000]),
+        )
+    });
+    let err = Scenario::parse(&doc, &Limits::default()).expect_err("invalid");
+    assert_eq!(err.0.len(), levee::scenario::MAX_PROBLEMS + 1);
+    let last = &err.0.last().unwrap().reason;
+    assert!(last.contains("more problem(s) not listed"), "{last}");
+    let more: usize = last
+        .split_whitespace()
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert!(more >= 499_000, "{more} left out");
+    assert!(err.0.iter().all(|p| p.reason.chars().count() <= 420));
+    assert!(err.to_string().len() < 60_000);
+}
+
+/// The memory limit refuses a scenario whose estimate exceeds it, naming the estimate's
+/// parts; the examples' estimates lie between their arrays' sizes and a few hundred MB.
+#[test]
+fn memory_estimate_gates_admission() {
+    let s = Scenario::parse(&example("el-shamy"), &Limits::default()).unwrap();
+    let m = s.memory();
+    // 22,303 grains and the structure's members at 1,400 bytes, twice (state and
+    // checkpoint); 48 bytes a sphere for each frame the writer may hold (at most 65: the
+    // wet stages' frames, fewer here)
+    let members = levee::scenario::budget::structure_members(&s.spec);
+    assert!(members > 100.0 && members < 5_000.0, "{members}");
+    let spheres = 22_303.0 + members;
+    assert!(
+        (m.grains / (2.0 * spheres * 1_400.0) - 1.0).abs() < 1e-9,
+        "{m:?}"
+    );
+    let frames = m.frames / (spheres * 48.0);
+    assert!(
+        (frames - frames.round()).abs() < 1e-9 && (1.0..=65.0).contains(&frames),
+        "{m:?}"
+    );
+    assert!(m.total() < 400e6 && m.total() > 64e6, "{m:?}");
+    let tight = Limits {
+        max_memory_bytes: 100e6,
+        ..Limits::default()
+    };
+    let err = Scenario::parse(&example("el-shamy"), &tight).expect_err("over the limit");
+    let p = err
+        .0
+        .iter()
+        .find(|p| p.reason.contains("would need about"))
+        .expect("a memory problem");
+    assert_eq!(p.pointer, "/soil/source");
+    assert!(
+        p.reason.contains("grains") && p.reason.contains("fluid"),
+        "{}",
+        p.reason
+    );
+    // a grid that is the bulk of the estimate is named instead
+    let doc = quick_with(|v| v["fluid_grid"]["cells"] = serde_json::json!([400, 1, 400]));
+    let err = Scenario::parse(&doc, &tight).expect_err("over the limit");
+    assert!(
+        err.0
+            .iter()
+            .any(|p| p.pointer == "/fluid_grid/cells" && p.reason.contains("would need about")),
+        "{err}"
+    );
+}

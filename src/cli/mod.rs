@@ -36,6 +36,10 @@ enum Command {
     Validate {
         /// The scenario (JSON).
         scenario: std::path::PathBuf,
+        /// Largest estimated peak memory of the run (MiB); the memory this machine has
+        /// available by default.
+        #[arg(long)]
+        max_memory_mb: Option<f64>,
     },
     /// Runs a scenario locally: writes summary.json, probes.csv and trajectory.mcap.
     Run {
@@ -59,6 +63,10 @@ enum Command {
         /// Wall seconds between checkpoints within a stage.
         #[arg(long, default_value_t = 300.0)]
         checkpoint_interval_s: f64,
+        /// Largest estimated peak memory of the run (MiB): a scenario that needs more is
+        /// refused with the estimate; the memory this machine has available by default.
+        #[arg(long)]
+        max_memory_mb: Option<f64>,
     },
     /// Runs the verification cases and prints case, reference, expected, measured, error,
     /// tolerance and pass; exit 0 only if all pass.
@@ -114,6 +122,25 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         threads: usize,
     },
+    /// Runs one job of a worker in a process of its own (the worker starts it; hidden).
+    #[command(name = "job-exec", hide = true)]
+    JobExec {
+        /// The job's folder.
+        #[arg(long)]
+        dir: std::path::PathBuf,
+        /// Simulation threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Wall seconds between checkpoints.
+        #[arg(long, default_value_t = 60.0)]
+        checkpoint_interval_s: f64,
+        /// The scenario's memory limit (MiB), as the server's admission.
+        #[arg(long)]
+        max_memory_mb: Option<f64>,
+        /// This process's data-segment limit (bytes).
+        #[arg(long)]
+        memory_limit_bytes: Option<u64>,
+    },
     /// Prints a preset scenario, or lists them.
     Preset {
         /// Preset name (see --list).
@@ -138,7 +165,10 @@ pub fn main() -> ExitCode {
                 ExitCode::FAILURE
             });
         }
-        Command::Validate { scenario } => return run::validate(&scenario),
+        Command::Validate {
+            scenario,
+            max_memory_mb,
+        } => return run::validate(&scenario, &run::local_limits(max_memory_mb)),
         Command::Run {
             scenario,
             out,
@@ -147,6 +177,7 @@ pub fn main() -> ExitCode {
             resume,
             from,
             checkpoint_interval_s,
+            max_memory_mb,
         } => {
             let from = if resume {
                 Some(out.join("checkpoints").join("latest.ckpt"))
@@ -157,13 +188,43 @@ pub fn main() -> ExitCode {
                 stop_after,
                 from,
                 checkpoint_interval_s,
-                submitted: std::fs::read(&scenario).ok(),
+                submitted: levee::files::read_limited(
+                    &scenario,
+                    levee::files::MAX_SCENARIO_BYTES,
+                    "scenario",
+                )
+                .ok(),
                 threads,
                 ..Default::default()
             };
-            return run::run(&scenario, &out, threads, opts);
+            return run::run(
+                &scenario,
+                &out,
+                threads,
+                &run::local_limits(max_memory_mb),
+                opts,
+            );
         }
         Command::Preset { name, list } => return run::preset(name.as_deref(), list),
+        Command::JobExec {
+            dir,
+            threads,
+            checkpoint_interval_s,
+            max_memory_mb,
+            memory_limit_bytes,
+        } => {
+            let mut limits = levee::scenario::Limits::default();
+            if let Some(mb) = max_memory_mb {
+                limits.max_memory_bytes = mb * 1024.0 * 1024.0;
+            }
+            return levee::service::isolate::child_main(levee::service::isolate::ChildOptions {
+                dir,
+                threads,
+                checkpoint_interval_s,
+                limits,
+                memory_limit_bytes,
+            });
+        }
         Command::Verify { quick, json } => {
             return match levee::tools::verify::run_all(quick) {
                 Ok(cases) => {

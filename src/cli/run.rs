@@ -37,21 +37,40 @@ pub fn preset(name: Option<&str>, list: bool) -> ExitCode {
     }
 }
 
-fn load(path: &Path) -> Result<Scenario, ExitCode> {
-    let bytes = std::fs::read(path).map_err(|e| {
-        eprintln!("error: reading {}: {e}", path.display());
-        ExitCode::FAILURE
-    })?;
-    Scenario::parse(&bytes, &Limits::default()).map_err(|invalid| {
+fn load(path: &Path, limits: &Limits) -> Result<Scenario, ExitCode> {
+    let bytes = levee::files::read_limited(path, levee::files::MAX_SCENARIO_BYTES, "scenario")
+        .map_err(|e| {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        })?;
+    Scenario::parse(&bytes, limits).map_err(|invalid| {
         eprint!("{}: {invalid}", path.display());
         ExitCode::from(2)
     })
 }
 
+/// The limits of a local run: the server's, with the memory this machine has available
+/// (`MemAvailable` of /proc/meminfo, where there is one) or the given one.
+pub fn local_limits(max_memory_mb: Option<f64>) -> Limits {
+    let available = || {
+        let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+        let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+        let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib * 1024.0)
+    };
+    Limits {
+        max_memory_bytes: match max_memory_mb {
+            Some(mb) => mb * 1024.0 * 1024.0,
+            None => available().unwrap_or(f64::INFINITY),
+        },
+        ..Limits::default()
+    }
+}
+
 /// `levee validate`: exit 0 with the scaling report, 2 with every problem, 1 when the file
 /// cannot be read.
-pub fn validate(path: &Path) -> ExitCode {
-    match load(path) {
+pub fn validate(path: &Path, limits: &Limits) -> ExitCode {
+    match load(path, limits) {
         Ok(s) => {
             print!("{}", levee::scenario::scaling::report(&s));
             for w in s.warnings() {
@@ -69,8 +88,14 @@ pub fn validate(path: &Path) -> ExitCode {
 /// save `latest.ckpt` where they are (a settling stage keeps its last one), the trajectory and
 /// `probes.csv` keep what ran, and the command says how to resume and exits with 128 + the
 /// signal's number. A second signal ends the process at once.
-pub fn run(path: &Path, out: &Path, threads: usize, mut opts: levee::run::RunOptions) -> ExitCode {
-    let s = match load(path) {
+pub fn run(
+    path: &Path,
+    out: &Path,
+    threads: usize,
+    limits: &Limits,
+    mut opts: levee::run::RunOptions,
+) -> ExitCode {
+    let s = match load(path, limits) {
         Ok(s) => s,
         Err(code) => return code,
     };

@@ -26,14 +26,31 @@ pub struct JobArgs {
     /// directory.
     #[arg(long)]
     artifacts: Option<String>,
+    /// Largest estimated peak memory of one job (MiB): a submission that needs more is
+    /// refused with the estimate. Each simulation's process is limited to twice this.
+    #[arg(long, default_value_t = 4096.0)]
+    max_job_memory_mb: f64,
+    /// Where simulations run: `process` (a child process each, so that one that fails
+    /// cannot take the server with it) or `thread` (in this process).
+    #[arg(long, default_value = "process", value_parser = ["process", "thread"])]
+    isolation: String,
 }
 
 impl JobArgs {
-    fn apply(self, cfg: &mut Config) {
+    fn apply(self, cfg: &mut Config) -> Result<()> {
         cfg.threads_per_job = self.threads_per_job.max(1);
         cfg.lease = std::time::Duration::from_secs_f64(self.lease_s.max(1.0));
         cfg.checkpoint_interval_s = self.checkpoint_interval_s.max(0.1);
         cfg.artifacts = self.artifacts;
+        cfg.limits.max_memory_bytes = self.max_job_memory_mb.max(1.0) * 1024.0 * 1024.0;
+        cfg.isolation = match self.isolation.as_str() {
+            "thread" => service::isolate::Isolation::Thread,
+            _ => service::isolate::Isolation::current_exe(Some(
+                (2.0 * cfg.limits.max_memory_bytes) as u64,
+            ))
+            .map_err(|e| anyhow::anyhow!("finding this program to run simulations with: {e}"))?,
+        };
+        Ok(())
     }
 }
 
@@ -87,7 +104,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
     let mut cfg = Config::new(SocketAddr::from(([127, 0, 0, 1], 0)), a.data_dir);
     cfg.database = Some(a.database);
     cfg.workers = a.max_jobs.max(1);
-    a.jobs.apply(&mut cfg);
+    a.jobs.apply(&mut cfg)?;
     Ok(runtime()?.block_on(service::work(cfg))?)
 }
 
@@ -125,7 +142,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.workers = a.workers;
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
-    a.jobs.apply(&mut cfg);
+    a.jobs.apply(&mut cfg)?;
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }

@@ -14,7 +14,8 @@
 use rand_core::{Rng, SeedableRng};
 
 use super::Scenario;
-use super::spec::{Grading, Source};
+use super::scaling::Scaling;
+use super::spec::{Grading, Source, Spec};
 use crate::physics::PhysicsError;
 use crate::physics::clump::MemberSphere;
 use crate::physics::dem::contact::{ContactProps, Damping};
@@ -123,6 +124,15 @@ pub fn median_diameter(g: &Grading) -> f64 {
         }
     }
     cdf[cdf.len() - 1].0
+}
+
+/// The largest diameter (m) a grading draws.
+pub fn max_diameter(g: &Grading) -> f64 {
+    match g {
+        Grading::Uniformity { d_max_m, .. } => *d_max_m,
+        Grading::Single { diameter_m } => *diameter_m,
+        Grading::Curve { points } => points.iter().map(|q| q.diameter_m).fold(0.0, f64::max),
+    }
 }
 
 /// Mean grain volume by number (m³) of a grading: the mass over the number of grains.
@@ -332,6 +342,24 @@ pub fn builder(
     Ok(b)
 }
 
+/// The member spheres per axis of structure `i`'s clump: members about a tenth of the smaller
+/// of its length and height, but not smaller than the finest grains (the neighbour skin
+/// follows the smallest sphere), at least two per axis (the box spans the domain's width).
+pub fn member_lattice(spec: &Spec, i: usize) -> [usize; 3] {
+    let st = &spec.structures[i];
+    let scaling = Scaling::new(spec.centrifuge.g_level);
+    let l = |x: f64| scaling.length_to_model(x);
+    let (len, h, w) = (l(st.length_m), l(st.height_m), l(spec.domain.width_m));
+    let d_fine = match &spec.soil.grading {
+        Grading::Uniformity { d_min_m, .. } => *d_min_m,
+        Grading::Single { diameter_m } => *diameter_m,
+        Grading::Curve { points } => points[0].diameter_m,
+    };
+    let target = (0.1 * len.min(h)).max(d_fine).max(1e-6);
+    let per = |x: f64| ((x / target).round().min(1e9) as usize).max(2);
+    [per(len), per(w), per(h)]
+}
+
 /// The clump of structure `i` with its base at height `base` (model m): member spheres on a
 /// lattice filling the box (spanning the width), their density chosen so that the clump has
 /// the structure's mass (a denser clump, as in the paper).
@@ -340,19 +368,7 @@ pub fn structure_clump(s: &Scenario, i: usize, base: f64) -> ClumpSpec {
     let b = model_box(s);
     let l = |x: f64| s.scaling.length_to_model(x);
     let (len, h, w) = (l(st.length_m), l(st.height_m), b[1]);
-    // members about a tenth of the smaller of length and height, but not smaller than the
-    // finest grains (the neighbour skin follows the smallest sphere), at least two per axis
-    let d_fine = match &s.spec.soil.grading {
-        Grading::Uniformity { d_min_m, .. } => *d_min_m,
-        Grading::Single { diameter_m } => *diameter_m,
-        Grading::Curve { points } => points[0].diameter_m,
-    };
-    let target = (0.1 * len.min(h)).max(d_fine).max(1e-6);
-    let n: [usize; 3] = [
-        ((len / target).round() as usize).max(2),
-        ((w / target).round() as usize).max(2),
-        ((h / target).round() as usize).max(2),
-    ];
+    let n = member_lattice(&s.spec, i);
     let cell = [len / n[0] as f64, w / n[1] as f64, h / n[2] as f64];
     let r = 0.5 * cell.iter().cloned().fold(f64::INFINITY, f64::min);
     let x0 = l(st.centre_x_m) - 0.5 * len;

@@ -18,6 +18,7 @@
 //! The scenario layer owns the document and the building of worlds from it ([`build`]); it
 //! uses the physics and must never import the runner, the tools or the service.
 
+pub mod budget;
 pub mod build;
 pub mod presets;
 pub mod scaling;
@@ -28,6 +29,7 @@ pub mod spec;
 use std::fmt;
 
 use crate::physics::coupling::drag::DragLaw;
+pub use budget::MemoryEstimate;
 use scaling::Scaling;
 pub use schedule::{LevelSchedule, ModelSchedule};
 use spec::{Grading, Source, Spec};
@@ -71,6 +73,21 @@ impl fmt::Display for Invalid {
 
 impl std::error::Error for Invalid {}
 
+impl Invalid {
+    /// The problems listed and, when `more` were left out, a last entry that counts them.
+    fn capped(mut problems: Vec<Problem>, more: usize) -> Invalid {
+        if more > 0 {
+            problems.push(Problem {
+                pointer: String::new(),
+                reason: format!(
+                    "and {more} more problem(s) not listed (the first {MAX_PROBLEMS} are)"
+                ),
+            });
+        }
+        Invalid(problems)
+    }
+}
+
 /// Limits that protect a shared server; a local run may raise them.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Limits {
@@ -80,15 +97,37 @@ pub struct Limits {
     pub max_model_time_s: f64,
     /// Largest estimated trajectory file (bytes).
     pub max_output_bytes: f64,
+    /// Most fluid cells.
+    pub max_fluid_cells: u64,
+    /// Most particle-steps (grains × DEM steps, estimated from the stages' longest times).
+    pub max_particle_steps: f64,
+    /// Largest estimated peak memory of a run (bytes; [`MemoryEstimate`]).
+    pub max_memory_bytes: f64,
 }
 
 impl Default for Limits {
-    /// 2 million grains, 600 s of model time, 20 GB of trajectory.
+    /// 2 million grains, 600 s of model time, 20 GB of trajectory, 200,000 fluid cells,
+    /// 10¹² particle-steps (about a day on two cores at 1.2 × 10⁷ particle-steps/s) and 4 GiB
+    /// of memory.
     fn default() -> Self {
         Limits {
             max_particles: 2_000_000,
             max_model_time_s: 600.0,
             max_output_bytes: 20e9,
+            max_fluid_cells: 200_000,
+            max_particle_steps: 1e12,
+            max_memory_bytes: 4.0 * 1024.0 * 1024.0 * 1024.0,
+        }
+    }
+}
+
+impl Limits {
+    /// These limits with no memory limit (for reading a stored scenario, whose admission was
+    /// judged when it was submitted).
+    pub fn without_memory(self) -> Limits {
+        Limits {
+            max_memory_bytes: f64::INFINITY,
+            ..self
         }
     }
 }
@@ -142,6 +181,19 @@ fn cell_edge(spec: &Spec, g: &spec::FluidGridSpec) -> (f64, &'static str) {
         .map(|e| (scaling.length_to_model(e.0), e.1))
         .fold((f64::INFINITY, "x"), |a, b| if b.0 < a.0 { b } else { a })
 }
+
+/// Smallest grain diameter a scenario may have (model m): 10 µm, fine silt. Finer grains are
+/// held together by surface forces the contact laws do not model, and their stability limit
+/// needs steps no run could take.
+pub const MIN_DIAMETER_M: f64 = 1e-5;
+
+/// Fewest layers of the largest grains a deposit may be deep: a thinner layer is not a soil
+/// with a porosity or a gradient to speak of.
+pub const MIN_DEPOSIT_LAYERS: f64 = 3.0;
+
+/// Most problems a report lists; the rest are counted in a last entry, so that a large bad
+/// document gets a small answer.
+pub const MAX_PROBLEMS: usize = 100;
 
 /// Porosity assumed to estimate a generated deposit's grain count.
 pub const DEPOSIT_POROSITY: f64 = 0.4;
@@ -198,16 +250,19 @@ impl Scenario {
         let schema: serde_json::Value =
             serde_json::from_str(SCHEMA).expect("the bundled schema is JSON");
         let validator = jsonschema::validator_for(&schema).expect("the bundled schema compiles");
-        let mut problems: Vec<Problem> = validator
-            .iter_errors(&value)
+        let mut errors = validator.iter_errors(&value);
+        let mut problems: Vec<Problem> = errors
+            .by_ref()
+            .take(MAX_PROBLEMS)
             .map(|e| Problem {
                 pointer: e.instance_path().to_string(),
-                reason: e.to_string(),
+                reason: shorten(e.to_string()),
             })
             .collect();
+        let more = errors.count();
         if !problems.is_empty() {
             problems.sort_by(|a, b| a.pointer.cmp(&b.pointer));
-            return Err(Invalid(problems));
+            return Err(Invalid::capped(problems, more));
         }
         let spec: Spec = serde_json::from_value(value).map_err(|e| {
             Invalid(vec![Problem {
@@ -228,10 +283,11 @@ impl Scenario {
         let (particles, deposit_top) = rules::particles(&spec, scaling, limits, &mut p);
         rules::structures(&spec, deposit_top, &mut p);
         rules::water_levels(&spec, &mut p);
-        rules::fluid_grid(&spec, deposit_top, &mut p);
+        rules::fluid_grid(&spec, deposit_top, limits, &mut p);
         rules::bed_and_boundaries(&spec, &mut p);
         let (dt, limit) = rules::dem_step(&spec, limits, particles, (d_min, d_max), &mut p);
         rules::server_limits(&spec, scaling, limits, particles, &mut p);
+        rules::work_and_memory(&spec, limits, particles, dt, &mut p);
         if p.0.is_empty() {
             Ok(Scenario {
                 model: ModelSchedule::new(&spec, dt),
@@ -242,7 +298,8 @@ impl Scenario {
                 dem_dt_s: dt,
             })
         } else {
-            Err(Invalid(p.0))
+            let more = p.1;
+            Err(Invalid::capped(p.0, more))
         }
     }
 
@@ -255,16 +312,20 @@ impl Scenario {
     }
 }
 
-/// The problems found so far.
+/// The problems found so far (the first [`MAX_PROBLEMS`]) and a count of the rest.
 #[derive(Default)]
-struct Problems(Vec<Problem>);
+struct Problems(Vec<Problem>, usize);
 
 impl Problems {
     fn bad(&mut self, pointer: &str, reason: String) {
-        self.0.push(Problem {
-            pointer: pointer.into(),
-            reason,
-        });
+        if self.0.len() < MAX_PROBLEMS {
+            self.0.push(Problem {
+                pointer: pointer.into(),
+                reason,
+            });
+        } else {
+            self.1 += 1;
+        }
     }
 }
 
@@ -275,6 +336,44 @@ mod rules {
 
     /// The grading's consistency; the smallest and largest diameters (model m).
     pub(super) fn grading(spec: &Spec, p: &mut Problems) -> (f64, f64) {
+        let (lo, hi) = grading_range(spec, p);
+        let listed = match &spec.soil.source {
+            Source::List { spheres } => spheres
+                .iter()
+                .enumerate()
+                .find(|(_, q)| !(q.diameter_m >= MIN_DIAMETER_M))
+                .map(|(k, q)| (k, q.diameter_m)),
+            _ => None,
+        };
+        if !(lo >= MIN_DIAMETER_M) {
+            let ptr = match &spec.soil.grading {
+                Grading::Uniformity { .. } => "/soil/grading/d_min_m",
+                Grading::Curve { .. } => "/soil/grading/points/0/diameter_m",
+                Grading::Single { .. } => "/soil/grading/diameter_m",
+            };
+            p.bad(
+                ptr,
+                format!(
+                    "{lo:e} m is finer than the finest grains a scenario may have \
+                     ({MIN_DIAMETER_M:e} m, fine silt): finer grains are bound by surface \
+                     forces the contact laws do not model, and their time step is too short \
+                     to run"
+                ),
+            );
+        }
+        if let Some((k, d)) = listed {
+            p.bad(
+                &format!("/soil/source/spheres/{k}/diameter_m"),
+                format!(
+                    "{d:e} m is finer than the finest grains a scenario may have \
+                     ({MIN_DIAMETER_M:e} m)"
+                ),
+            );
+        }
+        (lo, hi)
+    }
+
+    fn grading_range(spec: &Spec, p: &mut Problems) -> (f64, f64) {
         match &spec.soil.grading {
             Grading::Uniformity {
                 d_min_m,
@@ -378,8 +477,35 @@ mod rules {
                         ),
                     );
                 }
+                let d_max = build::max_diameter(&spec.soil.grading);
+                if model(*depth_m) < MIN_DEPOSIT_LAYERS * d_max {
+                    p.bad(
+                        "/soil/source/depth_m",
+                        format!(
+                            "a deposit {depth_m} m deep ({:.3e} m in the model) is less than \
+                             {MIN_DEPOSIT_LAYERS} of its largest grains ({d_max:.3e} m): too \
+                             thin to be a soil layer",
+                            model(*depth_m)
+                        ),
+                    );
+                }
                 let fill =
                     (1.0 - DEPOSIT_POROSITY) * box_volume * (depth_m / d.height_m) / mean_volume;
+                if let Some(n) = particle_count {
+                    // the depth the given grains fill at the assumed porosity
+                    let filled = *n as f64 / fill * depth_m;
+                    if filled < 0.1 * depth_m {
+                        p.bad(
+                            "/soil/source/particle_count",
+                            format!(
+                                "{n} grains of this grading fill about {filled:.3e} m of the \
+                                 {depth_m} m asked (porosity {DEPOSIT_POROSITY}), less than a \
+                                 tenth: give about {:.0} grains or leave particle_count out",
+                                fill.round()
+                            ),
+                        );
+                    }
+                }
                 particle_count.unwrap_or(fill.round().max(1.0) as u64)
             }
             Source::Lattice { counts } => counts.iter().product(),
@@ -407,9 +533,32 @@ mod rules {
         (particles, deposit_top)
     }
 
-    /// Each structure inside the domain, on the deposit.
+    /// Each structure inside the domain, on the deposit, apart from the others (a structure
+    /// spans the domain's width, so two overlap where their lengths do).
     pub(super) fn structures(spec: &Spec, deposit_top: f64, p: &mut Problems) {
         let d = &spec.domain;
+        let span = |s: &spec::Structure| {
+            (
+                s.centre_x_m - 0.5 * s.length_m,
+                s.centre_x_m + 0.5 * s.length_m,
+            )
+        };
+        for (j, b) in spec.structures.iter().enumerate() {
+            let (b0, b1) = span(b);
+            if let Some(i) = spec.structures[..j].iter().position(|a| {
+                let (a0, a1) = span(a);
+                a0 < b1 && b0 < a1
+            }) {
+                let (a0, a1) = span(&spec.structures[i]);
+                p.bad(
+                    &format!("/structures/{j}/centre_x_m"),
+                    format!(
+                        "structure {j} (x = {b0} to {b1} m) overlaps structure {i} (x = {a0} \
+                         to {a1} m): structures span the domain's width and must stand apart"
+                    ),
+                );
+            }
+        }
         for (i, s) in spec.structures.iter().enumerate() {
             let (a, b) = (
                 s.centre_x_m - 0.5 * s.length_m,
@@ -490,6 +639,25 @@ mod rules {
                     "a rising level needs a maximum".into(),
                 );
             }
+            let rho_g = spec.pore_fluid.density_kg_m3 * crate::constants::STANDARD_GRAVITY;
+            let rise = w.rise_duration_s(rho_g);
+            if w.hydrograph.is_none()
+                && w.rise_rate_pa_s > 0.0
+                && w.max_m.is_some_and(|m| m > w.initial_m)
+                && !(rise >= spec.probes.interval_s)
+            {
+                p.bad(
+                    &format!("{ptr}/rise_rate_pa_s"),
+                    format!(
+                        "at {:e} Pa/s the level reaches its maximum in {rise:.3e} s, within one \
+                         probe interval ({} s): the rise would be a jump no probe sees; use a \
+                         rate of at most {:.4e} Pa/s or a shorter probe interval",
+                        w.rise_rate_pa_s,
+                        spec.probes.interval_s,
+                        w.rise_rate_pa_s * rise / spec.probes.interval_s
+                    ),
+                );
+            }
             if let Some(m) = w.max_m
                 && w.rise_rate_pa_s > 0.0
                 && m < w.initial_m
@@ -504,7 +672,7 @@ mod rules {
 
     /// The fluid grid's top between the deposit and the domain's top, and its cells against
     /// the grains.
-    pub(super) fn fluid_grid(spec: &Spec, deposit_top: f64, p: &mut Problems) {
+    pub(super) fn fluid_grid(spec: &Spec, deposit_top: f64, limits: &Limits, p: &mut Problems) {
         let d = &spec.domain;
         if let Some(g) = &spec.fluid_grid
             && let Some(h) = g.height_m
@@ -528,6 +696,16 @@ mod rules {
             }
         }
         if let Some(g) = &spec.fluid_grid {
+            let cells: u64 = g.cells.iter().map(|&c| c as u64).product();
+            if cells > limits.max_fluid_cells {
+                p.bad(
+                    "/fluid_grid/cells",
+                    format!(
+                        "{} × {} × {} = {cells} fluid cells exceed this server's limit of {}",
+                        g.cells[0], g.cells[1], g.cells[2], limits.max_fluid_cells
+                    ),
+                );
+            }
             let (edge, axis) = cell_edge(spec, g);
             let d50 = build::median_diameter(&spec.soil.grading);
             if edge < MIN_CELL_D50 * d50 {
@@ -655,7 +833,15 @@ mod rules {
         let pair = crate::physics::params::ContactTable::single(contact).compile();
         let limit = crate::physics::world::stability_limit(&pair, false, m, 0.5 * smallest, true).0;
         let dt = spec.dem.dt_s.unwrap_or(AUTO_DT_SAFETY * limit);
-        if dt > limit {
+        if !(limit.is_finite() && limit > 0.0) {
+            p.bad(
+                "/soil/contact/normal_stiffness_n_m",
+                format!(
+                    "the stability limit of the smallest grain ({smallest:.3e} m, k_n {k} N/m) is \
+                     {limit:e} s: no step can integrate these contacts"
+                ),
+            );
+        } else if dt > limit {
             p.bad(
                 "/dem/dt_s",
                 format!(
@@ -666,6 +852,64 @@ mod rules {
         }
 
         (dt, limit)
+    }
+
+    /// The server's limits on the work (particle-steps) and on the estimated peak memory.
+    pub(super) fn work_and_memory(
+        spec: &Spec,
+        limits: &Limits,
+        particles: u64,
+        dt: f64,
+        p: &mut Problems,
+    ) {
+        let members = budget::structure_members(spec);
+        if particles as f64 + members > limits.max_particles as f64 && members > 0.0 {
+            p.bad(
+                "/structures",
+                format!(
+                    "the structures' clumps would have {members:.0} member spheres (a structure \
+                     spans the domain's width with members a tenth of its smaller side): with \
+                     the {particles} grains that exceeds this server's limit of {} spheres; \
+                     narrow the domain",
+                    limits.max_particles
+                ),
+            );
+        }
+        let steps = budget::model_time_s(spec) / dt;
+        let work = steps * (particles as f64 + members);
+        if dt > 0.0 && !(work <= limits.max_particle_steps) {
+            p.bad(
+                "/dem/dt_s",
+                format!(
+                    "about {steps:.3e} DEM steps of {dt:.3e} s for the stages' longest model \
+                     time, {work:.3e} particle-steps with {particles} grains: above this \
+                     server's limit of {:.1e} (coarser grains, fewer grains or shorter stages)",
+                    limits.max_particle_steps
+                ),
+            );
+        }
+        let m = budget::memory(spec, particles);
+        if !(m.total() <= limits.max_memory_bytes) {
+            let parts = [
+                (m.grains + m.frames, "/soil/source"),
+                (m.fluid, "/fluid_grid/cells"),
+                (m.history, "/probes/interval_s"),
+            ];
+            let ptr = parts
+                .iter()
+                .fold((f64::NEG_INFINITY, "/soil/source"), |a, b| {
+                    if b.0 > a.0 { *b } else { a }
+                })
+                .1;
+            p.bad(
+                ptr,
+                format!(
+                    "the run would need about {}, above this server's limit of {:.0} MB per job",
+                    m.describe(),
+                    limits.max_memory_bytes / (1024.0 * 1024.0)
+                ),
+            );
+        }
     }
 
     /// The server's limits: loading time and output size.
@@ -744,6 +988,18 @@ fn resolve_median(spec: &mut Spec) {
             v,
         ));
     }
+}
+
+/// Most characters of one problem's reason (a schema error quotes the value it is about, which
+/// may be the whole document).
+const MAX_REASON_CHARS: usize = 400;
+
+fn shorten(mut reason: String) -> String {
+    if let Some((cut, _)) = reason.char_indices().nth(MAX_REASON_CHARS) {
+        reason.truncate(cut);
+        reason.push_str(" … (shortened)");
+    }
+    reason
 }
 
 /// Escapes a JSON pointer token (RFC 6901).

@@ -182,5 +182,13 @@ pub fn report(s: &Scenario) -> String {
         s.dem_dt_s * sp.dem.fluid_substeps as f64,
         sp.dem.fluid_substeps
     );
+    let _ = writeln!(
+        o,
+        "cost: at most {:.3e} DEM steps ({:.3e} particle-steps) for the stages' longest times; \
+         peak memory about {}",
+        s.dem_steps(),
+        s.dem_steps() * (s.particles as f64 + super::budget::structure_members(sp)),
+        s.memory().describe()
+    );
     o
 }

@@ -12,6 +12,7 @@
 pub mod api;
 pub mod artifacts;
 pub mod foxglove_ws;
+pub mod isolate;
 pub mod live;
 pub mod metrics;
 pub mod store;
@@ -86,6 +87,12 @@ pub struct Config {
     /// Object storage for the job artifacts (`s3://…`, `file:///…`), for nodes without a
     /// shared data directory.
     pub artifacts: Option<String>,
+    /// What a job may ask for (grains, model time, memory…): a submission beyond them gets
+    /// 400 with the estimate, and a worker refuses a stored job beyond its own.
+    pub limits: crate::scenario::Limits,
+    /// Where the simulations run: threads of this process, or child processes
+    /// (`levee serve` and `levee worker` use children).
+    pub isolation: isolate::Isolation,
 }
 
 impl Config {
@@ -105,6 +112,8 @@ impl Config {
             checkpoint_interval_s: 60.0,
             ws_ping: Duration::from_secs(15),
             artifacts: None,
+            limits: crate::scenario::Limits::default(),
+            isolation: isolate::Isolation::Thread,
         }
     }
 

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use serde_json::json;
 use tokio::task::JoinHandle;
 
+use super::isolate::{self, Isolation};
 use super::store::{Job, Outcome, Status};
 use super::{RunningJob, Service, StopReason};
 use crate::run::frame::{Frame, StatusFrame};
@@ -172,10 +173,11 @@ async fn run_job(svc: &Arc<Service>, job: Job) {
     }
 }
 
-/// Runs the job's simulation on its own thread and supervises it until it ends: renews the
-/// lease every [`HEARTBEAT`], records progress, sends status frames, and asks the simulation to
-/// stop when the job was dismissed or the lease is lost (self-fencing: a worker that cannot
-/// renew its lease for half of it stops before another worker may claim the job).
+/// Runs the job's simulation (on its own thread, or in its own process: [`Isolation`]) and
+/// supervises it until it ends: renews the lease every [`HEARTBEAT`], records progress, sends
+/// status frames, and asks the simulation to stop when the job was dismissed or the lease is
+/// lost (self-fencing: a worker that cannot renew its lease for half of it stops before
+/// another worker may claim the job).
 async fn supervise(
     svc: &Arc<Service>,
     job: &Job,
@@ -183,10 +185,85 @@ async fn supervise(
     out: &Outlet,
     slot: &Slot,
 ) -> Result<run::Summary, Failure> {
+    let beat = Beat {
+        svc,
+        job,
+        rj,
+        out,
+        slot,
+        last: (-1, String::new()),
+        renewed: Instant::now(),
+    };
+    match &svc.cfg.isolation {
+        Isolation::Thread => on_thread(beat).await,
+        Isolation::Process {
+            exe,
+            memory_limit_bytes,
+        } => in_child(beat, exe, *memory_limit_bytes).await,
+    }
+}
+
+/// The heartbeat of a running job.
+struct Beat<'a> {
+    svc: &'a Arc<Service>,
+    job: &'a Job,
+    rj: &'a Arc<RunningJob>,
+    out: &'a Outlet,
+    slot: &'a Slot,
+    /// The progress last sent.
+    last: (i64, String),
+    /// When the lease was last renewed.
+    renewed: Instant,
+}
+
+impl Beat<'_> {
+    /// Renews the lease, records progress, and requests a stop when the job is no longer
+    /// this attempt's.
+    async fn tick(&mut self) {
+        let (svc, job, rj, id) = (self.svc, self.job, self.rj, self.job.id);
+        let (p, m) = self.slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        match svc
+            .store
+            .heartbeat(id, job.attempt, svc.cfg.lease, p, &m)
+            .await
+        {
+            Ok(hb) if !hb.owned => {
+                // the job is no longer running under this attempt: dismissed (by a client on
+                // any node) or taken over by another worker
+                let dismissed =
+                    matches!(svc.store.get(id).await, Ok(Some(j)) if j.status == Status::Dismissed);
+                rj.request_stop(if dismissed {
+                    StopReason::Dismissed
+                } else {
+                    StopReason::LostLease
+                });
+            }
+            Ok(_) => self.renewed = Instant::now(),
+            Err(e) => eprintln!("levee: job {id}: heartbeat: {}", report(&e)),
+        }
+        if self.renewed.elapsed() > svc.cfg.lease / 2 {
+            eprintln!(
+                "levee: job {id}: the lease could not be renewed for {:.1} s; stopping and \
+                 leaving the job to another worker",
+                self.renewed.elapsed().as_secs_f64()
+            );
+            rj.request_stop(StopReason::LostLease);
+        }
+        if (p, &m) != (self.last.0, &self.last.1) {
+            self.out.send(&status_frame(job, Status::Running, p, &m));
+            self.last = (p, m);
+        }
+    }
+}
+
+/// The simulation on a thread of this process.
+async fn on_thread(mut b: Beat<'_>) -> Result<run::Summary, Failure> {
+    let (svc, job, rj, out, slot) = (b.svc, b.job, b.rj, b.out, b.slot);
     let id = job.id;
     let (tx, mut rx) = tokio::sync::oneshot::channel::<Result<run::Summary, Failure>>();
     let dir = svc.job_dir(id);
     let threads = svc.cfg.threads_per_job.max(1);
+    let limits = svc.cfg.limits;
     let interval = svc.cfg.checkpoint_interval_s;
     let inputs = job.inputs.clone();
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
@@ -197,7 +274,19 @@ async fn supervise(
         .name(format!("levee-job-{}", &id.to_string()[..8]))
         .spawn(move || {
             let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                simulate(&dir, &inputs, threads, interval, stop, tap, &slot2)
+                let mut progress = |p: i64, m: String| {
+                    *slot2.lock().unwrap_or_else(|e| e.into_inner()) = (p, m);
+                };
+                simulate(
+                    &dir,
+                    &inputs,
+                    &limits,
+                    threads,
+                    interval,
+                    stop,
+                    tap,
+                    &mut progress,
+                )
             }))
             .unwrap_or_else(|p| {
                 let what = p
@@ -209,43 +298,194 @@ async fn supervise(
             });
             let _ = tx.send(r);
         });
-    match spawned {
-        Err(e) => Err(Failure::Other(format!(
+    if let Err(e) = spawned {
+        return Err(Failure::Other(format!(
             "could not start the simulation thread: {e}"
-        ))),
-        Ok(_) => {
-            let mut beat = tokio::time::interval(HEARTBEAT);
-            let mut last = (-1i64, String::new());
-            // self-fencing: a worker that could not renew its lease for half of it stops and
-            // abandons the job's outputs before the lease can expire and another worker claim it
-            let mut renewed = Instant::now();
-            loop {
-                tokio::select! {
-                    r = &mut rx => break r.unwrap_or_else(|_| Err(Failure::Other("the simulation thread ended without a result".into()))),
-                    _ = beat.tick() => {
-                        let (p, m) = slot.lock().unwrap_or_else(|e| e.into_inner()).clone();
-                        match svc.store.heartbeat(id, job.attempt, svc.cfg.lease, p, &m).await {
-                            Ok(hb) if !hb.owned => {
-                                // the job is no longer running under this attempt: dismissed
-                                // (by a client on any node) or taken over by another worker
-                                let dismissed = matches!(svc.store.get(id).await, Ok(Some(j)) if j.status == Status::Dismissed);
-                                rj.request_stop(if dismissed { StopReason::Dismissed } else { StopReason::LostLease });
-                            }
-                            Ok(_) => renewed = Instant::now(),
-                            Err(e) => eprintln!("levee: job {id}: heartbeat: {}", report(&e)),
-                        }
-                        if renewed.elapsed() > svc.cfg.lease / 2 {
-                            eprintln!("levee: job {id}: the lease could not be renewed for {:.1} s; stopping and leaving the job to another worker", renewed.elapsed().as_secs_f64());
-                            rj.request_stop(StopReason::LostLease);
-                        }
-                        if (p, &m) != (last.0, &last.1) {
-                            out.send(&status_frame(job, Status::Running, p, &m));
-                            last = (p, m);
-                        }
+        )));
+    }
+    let mut beat = tokio::time::interval(HEARTBEAT);
+    loop {
+        tokio::select! {
+            r = &mut rx => break r.unwrap_or_else(|_| Err(Failure::Other("the simulation thread ended without a result".into()))),
+            _ = beat.tick() => b.tick().await,
+        }
+    }
+}
+
+/// How often a child's supervisor looks for a stop request to pass on.
+const STOP_POLL: Duration = Duration::from_millis(100);
+
+/// Lines of a child's standard error kept for its failure message.
+const STDERR_TAIL: usize = 20;
+
+/// The simulation in a child process (`levee job-exec`, [`super::isolate`]).
+async fn in_child(
+    mut b: Beat<'_>,
+    exe: &std::path::Path,
+    memory_limit_bytes: Option<u64>,
+) -> Result<run::Summary, Failure> {
+    use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+    let (svc, job, rj) = (b.svc, b.job, b.rj);
+    let id = job.id;
+    let short = id.to_string()[..8].to_string();
+    let inputs: serde_json::Value = serde_json::from_str(&job.inputs)
+        .map_err(|e| Failure::Other(format!("the stored inputs: {e}")))?;
+    let mut cmd = tokio::process::Command::new(exe);
+    cmd.arg(isolate::SUBCOMMAND)
+        .arg("--dir")
+        .arg(svc.job_dir(id))
+        .arg("--threads")
+        .arg(svc.cfg.threads_per_job.max(1).to_string())
+        .arg("--checkpoint-interval-s")
+        .arg(svc.cfg.checkpoint_interval_s.to_string())
+        .arg("--max-memory-mb")
+        .arg((svc.cfg.limits.max_memory_bytes / (1024.0 * 1024.0)).to_string())
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .kill_on_drop(true);
+    if let Some(m) = memory_limit_bytes {
+        cmd.arg("--memory-limit-bytes").arg(m.to_string());
+    }
+    let mut child = cmd.spawn().map_err(|e| {
+        Failure::Other(format!(
+            "could not start the simulation process {}: {e}",
+            exe.display()
+        ))
+    })?;
+    let mut stdin = child.stdin.take();
+    if let Some(i) = stdin.as_mut() {
+        let first = format!("{inputs}\n");
+        if let Err(e) = i.write_all(first.as_bytes()).await {
+            eprintln!("levee: job {id}: handing the inputs to the simulation process: {e}");
+        }
+    }
+    let stdout = child.stdout.take();
+    let stderr = child.stderr.take();
+    let (out, slot) = (b.out.clone(), b.slot.clone());
+    let reader = tokio::spawn(async move {
+        let mut end = None;
+        let Some(stdout) = stdout else { return end };
+        let mut lines = BufReader::new(stdout).lines();
+        while let Ok(Some(l)) = lines.next_line().await {
+            match isolate::Line::parse(&l) {
+                Some(isolate::Line::Frame(f, text)) => out.send_text(&f, text),
+                Some(isolate::Line::Progress(p, m)) => {
+                    *slot.lock().unwrap_or_else(|e| e.into_inner()) = (p, m);
+                }
+                Some(l @ (isolate::Line::Done(_) | isolate::Line::Ended(_))) => end = Some(l),
+                None => eprintln!("levee: job {id}: {l}"),
+            }
+        }
+        end
+    });
+    let tail = Arc::new(Mutex::new(std::collections::VecDeque::<String>::new()));
+    let tail2 = tail.clone();
+    let errors = tokio::spawn(async move {
+        let Some(stderr) = stderr else { return };
+        let mut lines = BufReader::new(stderr).lines();
+        while let Ok(Some(l)) = lines.next_line().await {
+            eprintln!("levee: job {short}: {l}");
+            let mut t = tail2.lock().unwrap_or_else(|e| e.into_inner());
+            if t.len() == STDERR_TAIL {
+                t.pop_front();
+            }
+            t.push_back(l);
+        }
+    });
+    let mut beat = tokio::time::interval(HEARTBEAT);
+    let mut poll = tokio::time::interval(STOP_POLL);
+    let mut asked: Option<Instant> = None;
+    let mut killed = false;
+    let status = loop {
+        tokio::select! {
+            s = child.wait() => break s,
+            _ = beat.tick() => b.tick().await,
+            _ = poll.tick() => {
+                if rj.stop.load(Ordering::SeqCst) && asked.is_none() {
+                    let what: &[u8] = if rj.abandon.load(Ordering::SeqCst) { b"abandon\n" } else { b"stop\n" };
+                    if let Some(i) = stdin.as_mut() {
+                        let _ = i.write_all(what).await;
+                        let _ = i.flush().await;
                     }
+                    asked = Some(Instant::now());
+                }
+                if !killed && asked.is_some_and(|t| t.elapsed() > isolate::KILL_AFTER) {
+                    eprintln!("levee: job {id}: the simulation process did not stop {:.0} s after the request; killing it", isolate::KILL_AFTER.as_secs_f64());
+                    let _ = child.start_kill();
+                    killed = true;
                 }
             }
         }
+    };
+    drop(stdin);
+    let end = reader.await.ok().flatten();
+    let _ = errors.await;
+    let tail: Vec<String> = tail
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .iter()
+        .cloned()
+        .collect();
+    match end {
+        Some(isolate::Line::Done(d)) => {
+            if let Some(peak) = d.peak_rss_bytes {
+                eprintln!(
+                    "levee: job {id}: finished; the simulation process's peak memory was {:.0} MB",
+                    peak as f64 / (1024.0 * 1024.0)
+                );
+            }
+            Ok(d.summary)
+        }
+        Some(isolate::Line::Ended(e)) if e.stopped => Err(Failure::Stopped),
+        Some(isolate::Line::Ended(e)) => Err(Failure::Other(e.message)),
+        _ if killed => Err(Failure::Stopped),
+        _ => Err(Failure::Other(child_death(
+            status,
+            &tail,
+            memory_limit_bytes,
+        ))),
+    }
+}
+
+/// Why a child ended without reporting: its exit, the last lines it wrote, and what they mean.
+fn child_death(
+    status: std::io::Result<std::process::ExitStatus>,
+    tail: &[String],
+    memory_limit_bytes: Option<u64>,
+) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    let how = match status {
+        Err(e) => format!("could not be waited for ({e})"),
+        Ok(s) => match (s.code(), s.signal()) {
+            (Some(c), _) => format!("exited with code {c}"),
+            (None, Some(6)) => "aborted (SIGABRT)".to_string(),
+            (None, Some(9)) => {
+                "was killed (SIGKILL: the system's out-of-memory killer or an operator)".to_string()
+            }
+            (None, Some(11)) => "crashed (SIGSEGV)".to_string(),
+            (None, Some(n)) => format!("ended by signal {n}"),
+            (None, None) => "ended".to_string(),
+        },
+    };
+    let oom = tail.iter().find(|l| l.contains("memory allocation of"));
+    let last = tail
+        .iter()
+        .rev()
+        .take(3)
+        .rev()
+        .cloned()
+        .collect::<Vec<_>>()
+        .join(" | ");
+    match (oom, memory_limit_bytes) {
+        (Some(l), Some(m)) => format!(
+            "the simulation ran out of memory: its process is limited to {:.0} MB and {l}; the \
+             scenario needs more than its estimate (levee validate prints it)",
+            m as f64 / (1024.0 * 1024.0)
+        ),
+        (Some(l), None) => format!("the simulation ran out of memory: {l}"),
+        _ if last.is_empty() => format!("the simulation process {how}"),
+        _ => format!("the simulation process {how}; its last words: {last}"),
     }
 }
 
@@ -267,7 +507,7 @@ async fn outcome(
                 "done".to_string(),
             )
         }
-        Err(Failure::Run(RunError::Stopped(_))) => match rj.reason() {
+        Err(e) if e.is_stop() => match rj.reason() {
             StopReason::Shutdown => (
                 Outcome::Requeue,
                 Status::Accepted,
@@ -333,7 +573,11 @@ impl Outlet {
 
     /// Publishes a frame here and sends it to the other nodes, serialised once.
     fn send(&self, frame: &Frame) {
-        let text = frame.to_json();
+        self.send_text(frame, frame.to_json());
+    }
+
+    /// Publishes a frame with its JSON text here and sends it to the other nodes.
+    fn send_text(&self, frame: &Frame, text: String) {
         if self.relay.enabled() {
             let particles = matches!(frame, Frame::Particles(_));
             self.relay.send(self.id, text.clone(), particles);
@@ -345,35 +589,48 @@ impl Outlet {
 /// Why a job's simulation did not give a summary: the run's own error (a stop among them),
 /// or something around it (the stored inputs, the thread pool, a panic).
 #[derive(Debug)]
-enum Failure {
+pub(super) enum Failure {
     Run(RunError),
+    /// The run stopped on request (reported by a child process, or a child killed after a
+    /// stop request it did not answer in time).
+    Stopped,
     Other(String),
+}
+
+impl Failure {
+    /// Whether the run ended because it was asked to stop.
+    pub(super) fn is_stop(&self) -> bool {
+        matches!(self, Failure::Run(RunError::Stopped(_)) | Failure::Stopped)
+    }
 }
 
 impl std::fmt::Display for Failure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Failure::Run(e) => f.write_str(&crate::tools::error::report(e)),
+            Failure::Stopped => f.write_str("stopped on request"),
             Failure::Other(e) => f.write_str(e),
         }
     }
 }
 
-/// Runs a `levee-failure` job's scenario (blocking; on the job's own thread).
-fn simulate(
+/// Runs a `levee-failure` job's scenario (blocking; on the job's own thread or in its child
+/// process); `on_progress` takes the percent done and a message.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn simulate(
     dir: &std::path::Path,
     inputs: &str,
+    limits: &Limits,
     threads: usize,
     checkpoint_interval_s: f64,
     stop: Stop,
     live: LiveTap,
-    slot: &Slot,
+    on_progress: &mut (dyn FnMut(i64, String) + Send),
 ) -> Result<run::Summary, Failure> {
     let doc: serde_json::Value = serde_json::from_str(inputs)
         .map_err(|e| Failure::Other(format!("the stored inputs: {e}")))?;
     let bytes = serde_json::to_vec_pretty(&doc["scenario"]).expect("a JSON value serialises");
-    let s =
-        Scenario::parse(&bytes, &Limits::default()).map_err(|e| Failure::Other(e.to_string()))?;
+    let s = Scenario::parse(&bytes, limits).map_err(|e| Failure::Other(e.to_string()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|k| format!("levee-sim-{k}"))
@@ -389,11 +646,9 @@ fn simulate(
         live: Some(live),
         ..RunOptions::default()
     };
-    let mut on_progress = |p: &Progress| {
-        *slot.lock().unwrap_or_else(|e| e.into_inner()) = (percent(p), message(p));
-    };
+    let mut report_progress = |p: &Progress| on_progress(percent(p), message(p));
     let summary = pool
-        .install(|| run::run(&s, dir, &opts, &mut on_progress))
+        .install(|| run::run(&s, dir, &opts, &mut report_progress))
         .map_err(Failure::Run)?;
     // the figures are a convenience: a run without probes (a dry scenario) has none
     if let Err(e) = crate::tools::plot::plot(dir) {

@@ -45,6 +45,9 @@ pub enum ToolError {
     /// A checkpoint could not be read.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    /// An input file could not be read or is larger than its kind can be.
+    #[error(transparent)]
+    File(#[from] crate::files::ReadError),
     /// A probe table could not be read.
     #[error(transparent)]
     Table(#[from] ProbeTableError),

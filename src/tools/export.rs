@@ -73,11 +73,15 @@ pub struct Series {
 /// `summary.json`, when the run got that far) as the station name.
 pub fn export_dir(dir: &Path, format: Format, t0: jiff::Timestamp) -> Result<String> {
     let series = read_series(dir)?;
-    let station = std::fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["scenario"].as_str().map(String::from))
-        .unwrap_or_else(|| "levee".to_string());
+    let station = crate::files::read_text_limited(
+        &dir.join("summary.json"),
+        crate::files::MAX_TABLE_BYTES,
+        "summary",
+    )
+    .ok()
+    .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    .and_then(|v| v["scenario"].as_str().map(String::from))
+    .unwrap_or_else(|| "levee".to_string());
     write(&series, format, t0, &station)
 }
 
@@ -94,7 +98,8 @@ pub fn parse_t0(s: &str) -> Result<jiff::Timestamp> {
 /// skipped).
 pub fn read_series(dir: &Path) -> Result<Vec<Series>> {
     let path = dir.join("probes.csv");
-    let text = std::fs::read_to_string(&path).map_err(ToolError::io("reading", &path))?;
+    let text =
+        crate::files::read_text_limited(&path, crate::files::MAX_TABLE_BYTES, "probe table")?;
     series_of_csv(&text).map_err(|e| e.context(format!("reading {}", path.display())))
 }
 

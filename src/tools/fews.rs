@@ -91,7 +91,7 @@ fn time_zone(root: roxmltree::Node<'_, '_>) -> Result<f64> {
 /// Reads a PI run file; paths in it are taken relative to the work directory (and that one
 /// relative to the run file's folder).
 pub fn read_run_info(path: &Path) -> Result<RunInfo> {
-    let text = std::fs::read_to_string(path).map_err(ToolError::io("reading", path))?;
+    let text = crate::files::read_text_limited(path, crate::files::MAX_TABLE_BYTES, "PI run file")?;
     let doc = roxmltree::Document::parse(&text)
         .map_err(|e| ToolError::invalid(format!("{} is not XML: {e}", path.display())))?;
     let root = doc.root_element();
@@ -142,7 +142,11 @@ pub struct InputSeries {
 
 /// Reads the series of a PI-XML time series file.
 pub fn read_series(path: &Path) -> Result<Vec<InputSeries>> {
-    let text = std::fs::read_to_string(path).map_err(ToolError::io("reading", path))?;
+    let text = crate::files::read_text_limited(
+        path,
+        crate::files::MAX_TABLE_BYTES,
+        "PI time series file",
+    )?;
     let doc = roxmltree::Document::parse(&text)
         .map_err(|e| ToolError::invalid(format!("{} is not XML: {e}", path.display())))?;
     let root = doc.root_element();
@@ -389,8 +393,11 @@ fn scenario_with_hydrograph(
     scenario_path: &Path,
     points: &[serde_json::Value],
 ) -> Result<(Scenario, Vec<u8>)> {
-    let text =
-        std::fs::read_to_string(scenario_path).map_err(ToolError::io("reading", scenario_path))?;
+    let text = crate::files::read_text_limited(
+        scenario_path,
+        crate::files::MAX_SCENARIO_BYTES,
+        "scenario",
+    )?;
     let mut doc: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| ToolError::invalid(format!("{} is not JSON: {e}", scenario_path.display())))?;
     let up = doc

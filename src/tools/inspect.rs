@@ -9,7 +9,7 @@ use super::error::{Result, ToolError};
 
 /// The report on one file.
 pub fn inspect(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(ToolError::io("reading", path))?;
+    let bytes = crate::files::read_limited(path, crate::files::MAX_TRAJECTORY_BYTES, "trajectory")?;
     if bytes.len() < 8 || &bytes[..8] != b"\x89MCAP0\r\n" {
         return Err(ToolError::invalid(format!(
             "{} is not an MCAP file (it does not start with the MCAP magic)",

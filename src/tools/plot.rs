@@ -248,7 +248,8 @@ macro_rules! figure {
 pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     ensure_font()?;
     let path = dir.join("probes.csv");
-    let text = std::fs::read_to_string(&path).map_err(ToolError::io("reading", &path))?;
+    let text =
+        crate::files::read_text_limited(&path, crate::files::MAX_TABLE_BYTES, "probe table")?;
     let all = probes::read_csv(&text)
         .map_err(|e| ToolError::from(e).context(format!("reading {}", path.display())))?;
     let out = dir.join("plots");

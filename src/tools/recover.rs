@@ -28,7 +28,8 @@ pub struct Recovered {
 
 /// Recovers `input` into `output` (written as `output.partial`, then renamed).
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
-    let bytes = std::fs::read(input).map_err(ToolError::io("reading", input))?;
+    let bytes =
+        crate::files::read_limited(input, crate::files::MAX_TRAJECTORY_BYTES, "trajectory")?;
     if bytes.len() < 8 || &bytes[..8] != b"\x89MCAP0\r\n" {
         return Err(ToolError::invalid(format!(
             "{} is not an MCAP file (it does not start with the MCAP magic)",

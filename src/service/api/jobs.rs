@@ -28,7 +28,7 @@ pub(super) async fn execute(
     if id == ECHO {
         return execute_echo(&svc, req, key, &headers).await;
     }
-    let (scenario_doc, parsed, prism_depth) = scenario_inputs(&id, &mut req);
+    let (scenario_doc, parsed, prism_depth) = scenario_inputs(&id, &mut req, &svc.cfg.limits);
     if !req.problems.is_empty() {
         return Err(invalid(req.problems));
     }
@@ -176,6 +176,7 @@ async fn execute_echo(
 fn scenario_inputs(
     id: &str,
     req: &mut ExecuteRequest,
+    limits: &Limits,
 ) -> (Option<Value>, Option<Scenario>, Option<f64>) {
     let (inputs, problems) = (&req.inputs, &mut req.problems);
     for k in inputs.keys() {
@@ -218,7 +219,7 @@ fn scenario_inputs(
         return (None, None, prism_depth);
     };
     let bytes = serde_json::to_vec(&sv).expect("a JSON value always serialises");
-    match Scenario::parse(&bytes, &Limits::default()) {
+    match Scenario::parse(&bytes, limits) {
         Ok(s) => (Some(sv), Some(s), prism_depth),
         Err(inv) => {
             for p in inv.0 {
