@@ -25,7 +25,7 @@ impl Server {
         Server::with(cfg).await
     }
 
-    async fn with(cfg: Config) -> Server {
+    pub(crate) async fn with(cfg: Config) -> Server {
         let svc = Service::open(cfg).await.unwrap();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());

@@ -11,6 +11,7 @@ mod fews;
 mod fleet;
 mod fluid;
 mod frames;
+mod hardening;
 mod layers;
 mod placement;
 mod run;

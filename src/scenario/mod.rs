@@ -341,11 +341,11 @@ mod rules {
             Source::List { spheres } => spheres
                 .iter()
                 .enumerate()
-                .find(|(_, q)| !(q.diameter_m >= MIN_DIAMETER_M))
+                .find(|(_, q)| q.diameter_m.is_nan() || q.diameter_m < MIN_DIAMETER_M)
                 .map(|(k, q)| (k, q.diameter_m)),
             _ => None,
         };
-        if !(lo >= MIN_DIAMETER_M) {
+        if lo.is_nan() || lo < MIN_DIAMETER_M {
             let ptr = match &spec.soil.grading {
                 Grading::Uniformity { .. } => "/soil/grading/d_min_m",
                 Grading::Curve { .. } => "/soil/grading/points/0/diameter_m",
@@ -644,7 +644,7 @@ mod rules {
             if w.hydrograph.is_none()
                 && w.rise_rate_pa_s > 0.0
                 && w.max_m.is_some_and(|m| m > w.initial_m)
-                && !(rise >= spec.probes.interval_s)
+                && (rise.is_nan() || rise < spec.probes.interval_s)
             {
                 p.bad(
                     &format!("{ptr}/rise_rate_pa_s"),
@@ -877,7 +877,7 @@ mod rules {
         }
         let steps = budget::model_time_s(spec) / dt;
         let work = steps * (particles as f64 + members);
-        if dt > 0.0 && !(work <= limits.max_particle_steps) {
+        if dt > 0.0 && (work.is_nan() || work > limits.max_particle_steps) {
             p.bad(
                 "/dem/dt_s",
                 format!(
@@ -889,7 +889,7 @@ mod rules {
             );
         }
         let m = budget::memory(spec, particles);
-        if !(m.total() <= limits.max_memory_bytes) {
+        if m.total().is_nan() || m.total() > limits.max_memory_bytes {
             let parts = [
                 (m.grains + m.frames, "/soil/source"),
                 (m.fluid, "/fluid_grid/cells"),

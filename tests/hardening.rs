@@ -1,0 +1,154 @@
+//! Hardening: one bad job never takes the server down (each simulation in its own process,
+//! its memory limited), and a dismissed child that does not stop is killed.
+
+use std::time::{Duration, Instant};
+
+use levee::service::Config;
+use levee::service::isolate::Isolation;
+use serde_json::{Value, json};
+
+use crate::service::{Server, get, scratch, submit, tiny, wait_status};
+
+/// A service whose simulations run in child processes of the `levee` binary, each limited to
+/// `memory_mb` of data segment.
+async fn isolated(name: &str, workers: usize, memory_mb: u64) -> (Server, std::path::PathBuf) {
+    let dir = scratch(name);
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = workers;
+    cfg.body_limit_bytes = 1 << 20;
+    cfg.isolation = Isolation::Process {
+        exe: env!("CARGO_BIN_EXE_levee").into(),
+        memory_limit_bytes: Some(memory_mb << 20),
+    };
+    (Server::with(cfg).await, dir)
+}
+
+/// quick-levee 2 km long: 215,371 grains, about 820 MB by the estimate (under the server's
+/// 4 GiB admission limit), far over a 96 MB process.
+fn hog() -> Value {
+    let p = format!(
+        "{}/api/examples/quick-levee.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let mut s: Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+    s["domain"]["length_m"] = json!(2000.0);
+    s["soil"]["source"]
+        .as_object_mut()
+        .unwrap()
+        .remove("particle_count");
+    s
+}
+
+/// A job whose allocations exceed its process's limit ends `failed` with the cause (out of
+/// memory, the limit), while a job beside it on the same server runs to `successful` and the
+/// server keeps answering. In one process (the former design) the failed allocation aborted
+/// the server with every job in it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_out_of_memory_fails_alone() {
+    let (srv, _dir) = isolated("oom", 2, 96).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (code, hog) = submit(&c, b, &hog()).await;
+    assert_eq!(code, 201, "{hog}");
+    let (code, small) = submit(&c, b, &tiny()).await;
+    assert_eq!(code, 201, "{small}");
+    let hog_id = hog["jobID"].as_str().unwrap();
+    let small_id = small["jobID"].as_str().unwrap();
+    let failed = wait_status(&c, b, hog_id, "failed", Duration::from_secs(30)).await;
+    let msg = failed["message"].as_str().unwrap();
+    assert!(
+        msg.contains("ran out of memory") && msg.contains("96 MB"),
+        "{msg}"
+    );
+    wait_status(&c, b, small_id, "successful", Duration::from_secs(60)).await;
+    let (code, _) = get(&c, &format!("{b}/healthz")).await;
+    assert_eq!(code, 200);
+    // one attempt: a job that fails in its process is not retried into the same wall
+    let (_, j) = get(&c, &format!("{b}/jobs/{hog_id}")).await;
+    assert_eq!(j["status"], "failed", "{j}");
+    srv.shutdown().await;
+}
+
+/// The pids of the child processes running job `id` (children of this process running
+/// `job-exec` in the job's folder), from /proc.
+fn job_children(id: &str) -> Vec<u32> {
+    let me = std::process::id();
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // pid (comm) state ppid …
+        let Some(after) = stat.rsplit_once(')').map(|x| x.1) else {
+            continue;
+        };
+        let ppid: u32 = after
+            .split_whitespace()
+            .nth(1)
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let cmd = String::from_utf8_lossy(&cmd);
+        if ppid == me && cmd.contains("job-exec") && cmd.contains(id) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// A dismissed job's process ends within 2 s of the request (it stops at its next poll; the
+/// supervisor kills one that does not), and a child killed from outside fails its job with
+/// the signal named, nothing else touched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dismissal_and_a_killed_child() {
+    let (srv, _dir) = isolated("child", 1, 1024).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let mut endless = tiny();
+    endless["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(0.5);
+    let (_, job) = submit(&c, b, &endless).await;
+    let id = job["jobID"].as_str().unwrap().to_string();
+    wait_status(&c, b, &id, "running", Duration::from_secs(10)).await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let before = job_children(&id);
+    assert_eq!(before.len(), 1, "one child runs the job: {before:?}");
+    let t = Instant::now();
+    let r = c.delete(format!("{b}/jobs/{id}")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    while !job_children(&id).is_empty() {
+        assert!(
+            t.elapsed() < Duration::from_millis(2500),
+            "the child ends within 2 s of the dismissal"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+    assert_eq!(j["status"], "dismissed", "{j}");
+
+    // a child killed by a signal: its job fails with the cause
+    let (_, job) = submit(&c, b, &endless).await;
+    let id = job["jobID"].as_str().unwrap().to_string();
+    wait_status(&c, b, &id, "running", Duration::from_secs(10)).await;
+    let t = Instant::now();
+    let pid = loop {
+        if let Some(p) = job_children(&id).first() {
+            break *p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "a child starts");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let killed = std::process::Command::new("kill")
+        .args(["-KILL", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let failed = wait_status(&c, b, &id, "failed", Duration::from_secs(10)).await;
+    let msg = failed["message"].as_str().unwrap();
+    assert!(msg.contains("SIGKILL"), "{msg}");
+    let (code, _) = get(&c, &format!("{b}/healthz")).await;
+    assert_eq!(code, 200);
+    srv.shutdown().await;
+}
