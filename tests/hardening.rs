@@ -152,3 +152,86 @@ async fn dismissal_and_a_killed_child() {
     assert_eq!(code, 200);
     srv.shutdown().await;
 }
+
+/// Reads and drops what `s` sends until the server closes it; the time that took, or `None`
+/// when it was still open after `limit`.
+async fn closed_within(s: &mut tokio::net::TcpStream, limit: Duration) -> Option<Duration> {
+    use tokio::io::AsyncReadExt;
+    let t = Instant::now();
+    let mut buf = [0u8; 4096];
+    loop {
+        let left = limit.checked_sub(t.elapsed())?;
+        match tokio::time::timeout(left, s.read(&mut buf)).await {
+            Err(_) => return None,
+            Ok(Ok(0)) | Ok(Err(_)) => return Some(t.elapsed()),
+            Ok(Ok(_)) => {}
+        }
+    }
+}
+
+/// Idle, slow-header, half-sent-body and idle keep-alive connections are closed after the
+/// timeouts (1 s here), and a connection over the limit (8 here) is closed as it comes while
+/// /healthz answers again once the idle ones are gone. Without the timeouts all four stayed
+/// open past 70 s.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_and_idle_connections_are_closed() {
+    use tokio::io::AsyncWriteExt;
+    use tokio::net::TcpStream;
+    let dir = scratch("conns");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 0;
+    cfg.connections = levee::service::listen::ConnectionLimits {
+        max_connections: 8,
+        header_timeout: Duration::from_secs(1),
+        body_timeout: Duration::from_secs(1),
+    };
+    let srv = Server::with(cfg).await;
+    let addr = srv.base.trim_start_matches("http://").to_string();
+    let limit = Duration::from_secs(4);
+
+    let mut idle = TcpStream::connect(&addr).await.unwrap();
+    let mut slow = TcpStream::connect(&addr).await.unwrap();
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    let mut half = TcpStream::connect(&addr).await.unwrap();
+    half.write_all(
+        b"POST /processes/echo/execution HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{\"inputs\":",
+    )
+    .await
+    .unwrap();
+    let mut kept = TcpStream::connect(&addr).await.unwrap();
+    kept.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    for (name, s) in [
+        ("idle", &mut idle),
+        ("slow header", &mut slow),
+        ("half-sent body", &mut half),
+        ("idle keep-alive", &mut kept),
+    ] {
+        let t = closed_within(s, limit).await;
+        assert!(
+            t.is_some(),
+            "the {name} connection is still open after {limit:?}"
+        );
+        eprintln!("{name}: closed after {:.2} s", t.unwrap().as_secs_f64());
+    }
+
+    // the limit: 8 held open, the 9th closed at once
+    let mut held = Vec::new();
+    for _ in 0..8 {
+        held.push(TcpStream::connect(&addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let mut over = TcpStream::connect(&addr).await.unwrap();
+    let t = closed_within(&mut over, Duration::from_millis(500)).await;
+    assert!(t.is_some(), "a connection over the limit is closed at once");
+    // once the held ones time out, the server answers again
+    tokio::time::sleep(Duration::from_millis(1800)).await;
+    let c = reqwest::Client::new();
+    let (code, _) = get(&c, &format!("{}/healthz", srv.base)).await;
+    assert_eq!(code, 200);
+    drop(held);
+    srv.shutdown().await;
+}

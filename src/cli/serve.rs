@@ -78,6 +78,16 @@ pub struct ServeArgs {
     /// Require API keys for writes even on loopback.
     #[arg(long)]
     require_api_keys: bool,
+    /// Most HTTP connections open at once (one over it is closed as it is accepted).
+    #[arg(long, default_value_t = 1024)]
+    max_connections: usize,
+    /// Seconds a client has to send a request's headers; also the longest a keep-alive
+    /// connection stays open between requests.
+    #[arg(long, default_value_t = 60.0)]
+    header_timeout_s: f64,
+    /// Longest gap (s) between the parts of a request's body.
+    #[arg(long, default_value_t = 60.0)]
+    body_timeout_s: f64,
     #[command(flatten)]
     jobs: JobArgs,
 }
@@ -142,6 +152,11 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.workers = a.workers;
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
+    cfg.connections = service::listen::ConnectionLimits {
+        max_connections: a.max_connections.max(1),
+        header_timeout: std::time::Duration::from_secs_f64(a.header_timeout_s.max(0.1)),
+        body_timeout: std::time::Duration::from_secs_f64(a.body_timeout_s.max(0.1)),
+    };
     a.jobs.apply(&mut cfg)?;
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);

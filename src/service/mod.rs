@@ -13,6 +13,7 @@ pub mod api;
 pub mod artifacts;
 pub mod foxglove_ws;
 pub mod isolate;
+pub mod listen;
 pub mod live;
 pub mod metrics;
 pub mod store;
@@ -93,6 +94,8 @@ pub struct Config {
     /// Where the simulations run: threads of this process, or child processes
     /// (`levee serve` and `levee worker` use children).
     pub isolation: isolate::Isolation,
+    /// The listener's connection limit and timeouts.
+    pub connections: listen::ConnectionLimits,
 }
 
 impl Config {
@@ -114,6 +117,7 @@ impl Config {
             artifacts: None,
             limits: crate::scenario::Limits::default(),
             isolation: isolate::Isolation::Thread,
+            connections: listen::ConnectionLimits::default(),
         }
     }
 
@@ -326,10 +330,7 @@ pub async fn run_until(
         svc2.stop_all(StopReason::Shutdown);
         let _ = closing_tx.send(true);
     };
-    axum::serve(listener, app)
-        .with_graceful_shutdown(graceful)
-        .await
-        .map_err(io("serving".into()))?;
+    listen::serve(listener, app, svc.cfg.connections, graceful).await;
     // the workers end when their jobs have checkpointed
     let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
     for w in workers {
