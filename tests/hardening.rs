@@ -235,3 +235,54 @@ async fn slow_and_idle_connections_are_closed() {
     drop(held);
     srv.shutdown().await;
 }
+
+/// With `max_queued` jobs waiting, a submission gets 429 with `Retry-After` and nothing is
+/// queued; and a job whose worker stopped renewing its lease is requeued by the periodic
+/// reaper on a node with no free worker (before, only an idle worker reaped, so the job
+/// showed `running` with no worker).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queue_limit_and_periodic_reaper() {
+    let dir = scratch("queue");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 0;
+    cfg.max_queued = Some(2);
+    cfg.lease = Duration::from_secs(1);
+    let srv = Server::with(cfg).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (code, first) = submit(&c, b, &tiny()).await;
+    assert_eq!(code, 201, "{first}");
+    let (code, _) = submit(&c, b, &tiny()).await;
+    assert_eq!(code, 201);
+    let r = c
+        .post(format!("{b}/processes/levee-failure/execution"))
+        .json(&json!({ "inputs": { "scenario": tiny() } }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 429);
+    assert_eq!(r.headers()["retry-after"], "30");
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["type"], "urn:levee:error:queue-full", "{e}");
+    let (_, list) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(
+        list["jobs"].as_array().unwrap().len(),
+        2,
+        "nothing more was queued"
+    );
+
+    // a worker elsewhere claims a job and dies: its lease (1 s) expires, the reaper requeues it
+    let claimed = srv
+        .svc
+        .store
+        .claim("ghost/0", Duration::from_secs(1))
+        .await
+        .unwrap()
+        .expect("a queued job");
+    let id = claimed.id.to_string();
+    let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+    assert_eq!(j["status"], "running");
+    let j = wait_status(&c, b, &id, "accepted", Duration::from_secs(4)).await;
+    assert!(j["message"].as_str().unwrap().contains("requeued"), "{j}");
+    srv.shutdown().await;
+}

@@ -11,7 +11,7 @@ use serde_json::{Value, json};
 
 pub(crate) struct Server {
     pub(crate) base: String,
-    svc: Arc<Service>,
+    pub(crate) svc: Arc<Service>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     handle: tokio::task::JoinHandle<levee::service::Result<()>>,
 }

@@ -78,6 +78,10 @@ pub struct ServeArgs {
     /// Require API keys for writes even on loopback.
     #[arg(long)]
     require_api_keys: bool,
+    /// Most jobs waiting in the queue (0: no limit); a submission beyond it gets 429 with
+    /// Retry-After.
+    #[arg(long, default_value_t = 1000)]
+    max_queued: usize,
     /// Most HTTP connections open at once (one over it is closed as it is accepted).
     #[arg(long, default_value_t = 1024)]
     max_connections: usize,
@@ -152,6 +156,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.workers = a.workers;
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
+    cfg.max_queued = (a.max_queued > 0).then_some(a.max_queued);
     cfg.connections = service::listen::ConnectionLimits {
         max_connections: a.max_connections.max(1),
         header_timeout: std::time::Duration::from_secs_f64(a.header_timeout_s.max(0.1)),

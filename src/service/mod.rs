@@ -94,6 +94,8 @@ pub struct Config {
     /// Where the simulations run: threads of this process, or child processes
     /// (`levee serve` and `levee worker` use children).
     pub isolation: isolate::Isolation,
+    /// Most jobs waiting in the queue; a submission beyond it gets 429 with `Retry-After`.
+    pub max_queued: Option<usize>,
     /// The listener's connection limit and timeouts.
     pub connections: listen::ConnectionLimits,
 }
@@ -118,6 +120,7 @@ impl Config {
             limits: crate::scenario::Limits::default(),
             isolation: isolate::Isolation::Thread,
             connections: listen::ConnectionLimits::default(),
+            max_queued: Some(1000),
         }
     }
 
@@ -320,6 +323,7 @@ pub async fn run_until(
     signal: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let workers = worker::start(svc.clone());
+    let reaper = tokio::spawn(worker::reap_periodically(svc.clone()));
     let (closing_tx, closing_rx) = tokio::sync::watch::channel(false);
     let app = api::router(svc.clone(), closing_rx);
     let svc2 = svc.clone();
@@ -331,6 +335,7 @@ pub async fn run_until(
         let _ = closing_tx.send(true);
     };
     listen::serve(listener, app, svc.cfg.connections, graceful).await;
+    reaper.abort();
     // the workers end when their jobs have checkpointed
     let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
     for w in workers {
@@ -353,7 +358,9 @@ pub async fn work(cfg: Config) -> Result<()> {
         svc.cfg.data_dir.display(),
     );
     let workers = worker::start(svc.clone());
+    let reaper = tokio::spawn(worker::reap_periodically(svc.clone()));
     shutdown_signal().await;
+    reaper.abort();
     eprintln!("levee: worker shutting down: running jobs checkpoint and requeue");
     svc.shutting_down.store(true, Ordering::SeqCst);
     svc.stop_all(StopReason::Shutdown);

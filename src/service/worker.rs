@@ -65,6 +65,19 @@ async fn worker_loop(svc: &Arc<Service>, k: usize) {
     }
 }
 
+/// Requeues (or fails, after their last attempt) the jobs whose lease expired, every half
+/// lease, whether or not a worker here is free: an API node without workers, or one whose
+/// workers are all busy, still notices a dead worker elsewhere.
+pub async fn reap_periodically(svc: Arc<Service>) {
+    let mut tick = tokio::time::interval((svc.cfg.lease / 2).max(Duration::from_millis(200)));
+    loop {
+        tick.tick().await;
+        if let Err(e) = svc.store.reap().await {
+            eprintln!("levee: reaping expired leases: {}", report(&e));
+        }
+    }
+}
+
 /// The progress slot a simulation writes and the heartbeat reads: percent and message.
 type Slot = Arc<Mutex<(i64, String)>>;
 

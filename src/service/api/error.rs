@@ -12,6 +12,8 @@ pub struct ApiError {
     pub(super) title: String,
     pub(super) detail: String,
     pub(super) problems: Vec<Value>,
+    /// Seconds after which a client may try again (`Retry-After`).
+    pub(super) retry_after_s: Option<u64>,
 }
 
 impl ApiError {
@@ -31,7 +33,14 @@ impl ApiError {
             title: title.into(),
             detail: detail.into(),
             problems: Vec::new(),
+            retry_after_s: None,
         }
+    }
+
+    /// This error with a `Retry-After` of `s` seconds.
+    pub(super) fn retry_after(mut self, s: u64) -> Self {
+        self.retry_after_s = Some(s);
+        self
     }
 
     pub(super) fn bad(detail: impl Into<String>) -> Self {
@@ -106,6 +115,11 @@ impl IntoResponse for ApiError {
             header::CONTENT_TYPE,
             HeaderValue::from_static("application/problem+json"),
         );
+        if let Some(s) = self.retry_after_s
+            && let Ok(v) = HeaderValue::from_str(&s.to_string())
+        {
+            r.headers_mut().insert(header::RETRY_AFTER, v);
+        }
         if self.status == StatusCode::PAYLOAD_TOO_LARGE {
             // The body was left unread, so the connection cannot carry another request: say
             // so, or a client's pool reuses it and its next request dies with the socket.

@@ -41,6 +41,7 @@ pub(super) async fn execute(
             ])),
         };
     }
+    queue_room(&svc).await?;
     if let Some(k) = &key {
         let active = svc.store.active_jobs(&k.id).await?;
         if active >= k.max_concurrent_jobs {
@@ -66,6 +67,36 @@ pub(super) async fn execute(
         })
         .await?;
     Ok(created(&job, &headers))
+}
+
+/// Seconds a client is told to wait when the queue is full.
+const QUEUE_FULL_RETRY_S: u64 = 30;
+
+/// Refuses a new job (429 with `Retry-After`) when the queue holds the server's most.
+async fn queue_room(svc: &Service) -> ApiResult<()> {
+    let Some(max) = svc.cfg.max_queued else {
+        return Ok(());
+    };
+    let queued = svc
+        .store
+        .counts()
+        .await?
+        .into_iter()
+        .find(|c| c.0 == Status::Accepted)
+        .map_or(0, |c| c.1);
+    if queued >= max as i64 {
+        return Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "urn:levee:error:queue-full",
+            "Queue full",
+            format!(
+                "{queued} jobs are waiting, this server's limit (levee serve --max-queued); try \
+                 again later"
+            ),
+        )
+        .retry_after(QUEUE_FULL_RETRY_S));
+    }
+    Ok(())
 }
 
 /// An execute request's envelope: its inputs, whether it asks to run asynchronously, and the
@@ -158,6 +189,7 @@ async fn execute_echo(
     if !req.prefer_async {
         return Ok((StatusCode::OK, Json(outputs)).into_response());
     }
+    queue_room(svc).await?;
     let job = svc
         .store
         .create(NewJob {
