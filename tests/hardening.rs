@@ -286,3 +286,92 @@ async fn queue_limit_and_periodic_reaper() {
     assert!(j["message"].as_str().unwrap().contains("requeued"), "{j}");
     srv.shutdown().await;
 }
+
+/// A job belongs to the key that submitted it: another key can neither dismiss it (403, with
+/// Bearer, X-Api-Key or ?api_key= alike) nor see it (404, absent from its list); without a key
+/// nothing is readable; an admin key reads and dismisses every job; the scheme is
+/// case-insensitive; `public_read` opens reads and nothing else.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keys_own_their_jobs() {
+    for public_read in [false, true] {
+        let dir = scratch(&format!("owners-{public_read}"));
+        let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+        cfg.workers = 0;
+        cfg.require_api_keys = Some(true);
+        cfg.public_read = public_read;
+        let srv = Server::with(cfg).await;
+        let mut keys = Vec::new();
+        for (name, admin) in [("alice", false), ("bob", false), ("ops", true)] {
+            let k = levee::service::new_key();
+            srv.svc
+                .store
+                .add_api_key(name, &levee::service::key_hash(&k), 4, admin)
+                .await
+                .unwrap();
+            keys.push(k);
+        }
+        let (alice, bob, ops) = (&keys[0], &keys[1], &keys[2]);
+        let c = reqwest::Client::new();
+        let b = &srv.base;
+        let r = c
+            .post(format!("{b}/processes/levee-failure/execution"))
+            .header("Authorization", format!("bearer {alice}"))
+            .json(&json!({ "inputs": { "scenario": tiny() } }))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            r.status().as_u16(),
+            201,
+            "a lower-case scheme is a Bearer key"
+        );
+        let id = r.json::<Value>().await.unwrap()["jobID"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let status =
+            |r: reqwest::RequestBuilder| async move { r.send().await.unwrap().status().as_u16() };
+        let job = format!("{b}/jobs/{id}");
+        // bob may not dismiss it, however he gives his key
+        assert_eq!(
+            status(c.delete(&job).bearer_auth(bob)).await,
+            if public_read { 403 } else { 404 }
+        );
+        assert_eq!(
+            status(c.delete(&job).header("X-Api-Key", bob.as_str())).await,
+            if public_read { 403 } else { 404 }
+        );
+        assert_eq!(
+            status(c.delete(format!("{job}?api_key={bob}"))).await,
+            if public_read { 403 } else { 404 }
+        );
+        // reads
+        let read = if public_read { 200 } else { 404 };
+        assert_eq!(status(c.get(&job).bearer_auth(bob)).await, read);
+        assert_eq!(status(c.get(&job).bearer_auth(alice)).await, 200);
+        assert_eq!(
+            status(c.get(&job)).await,
+            if public_read { 200 } else { 401 }
+        );
+        let list = |k: &str| {
+            let req = c.get(format!("{b}/jobs")).bearer_auth(k);
+            async move {
+                req.send().await.unwrap().json::<Value>().await.unwrap()["numberMatched"]
+                    .as_i64()
+                    .unwrap()
+            }
+        };
+        assert_eq!(list(alice).await, 1);
+        assert_eq!(list(bob).await, if public_read { 1 } else { 0 });
+        assert_eq!(list(ops).await, 1);
+        if !public_read {
+            assert_eq!(status(c.get(format!("{b}/jobs"))).await, 401);
+        }
+        // the admin key reads and dismisses it
+        assert_eq!(status(c.get(&job).bearer_auth(ops)).await, 200);
+        assert_eq!(status(c.delete(&job).bearer_auth(ops)).await, 200);
+        let (_, j) = get(&c, &format!("{job}?api_key={alice}")).await;
+        assert_eq!(j["status"], "dismissed", "{j}");
+        srv.shutdown().await;
+    }
+}

@@ -616,7 +616,7 @@ async fn service_api_keys_and_per_key_limits() {
     let svc = Service::open(cfg).await.unwrap();
     let key = levee::service::new_key();
     svc.store
-        .add_api_key("tester", &levee::service::key_hash(&key), 1)
+        .add_api_key("tester", &levee::service::key_hash(&key), 1, false)
         .await
         .unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -644,7 +644,9 @@ async fn service_api_keys_and_per_key_limits() {
     let r = post(&key).await.unwrap();
     assert_eq!(r.status().as_u16(), 429, "the key's one job is queued");
     let (code, _) = get(&c, &format!("{b}/jobs/{id}")).await;
-    assert_eq!(code, 200, "reads need no key");
+    assert_eq!(code, 401, "with keys required, reads need a key too");
+    let (code, _) = get(&c, &format!("{b}/jobs/{id}?api_key={key}")).await;
+    assert_eq!(code, 200, "the job's own key reads it");
     let r = c.delete(format!("{b}/jobs/{id}")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 401);
     let r = c

@@ -75,9 +75,12 @@ pub struct ServeArgs {
     /// Largest request body (MiB).
     #[arg(long, default_value_t = 8)]
     body_limit_mb: usize,
-    /// Require API keys for writes even on loopback.
+    /// Require API keys even on loopback (a key then reads and dismisses its own jobs).
     #[arg(long)]
     require_api_keys: bool,
+    /// With keys required, let anyone read jobs (statuses, results, files, streams).
+    #[arg(long)]
+    public_read: bool,
     /// Most jobs waiting in the queue (0: no limit); a submission beyond it gets 429 with
     /// Retry-After.
     #[arg(long, default_value_t = 1000)]
@@ -133,6 +136,9 @@ pub enum ApiKeyCommand {
         /// Queued and running jobs the key may have at once.
         #[arg(long, default_value_t = 4)]
         max_jobs: i64,
+        /// The key may read and dismiss every key's jobs.
+        #[arg(long)]
+        admin: bool,
         /// Data directory (for the default SQLite database).
         #[arg(long, default_value = "./levee-data")]
         data_dir: PathBuf,
@@ -166,6 +172,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }
+    cfg.public_read = a.public_read;
     Ok(runtime()?.block_on(service::serve(cfg))?)
 }
 
@@ -175,15 +182,17 @@ pub fn apikey(c: ApiKeyCommand) -> Result<()> {
         ApiKeyCommand::Create {
             name,
             max_jobs,
+            admin,
             data_dir,
             database,
         } => {
             let key = runtime()?.block_on(service::create_api_key(
-                &data_dir, database, &name, max_jobs,
+                &data_dir, database, &name, max_jobs, admin,
             ))?;
             println!("{key}");
             eprintln!(
-                "API key for {name:?} (at most {max_jobs} jobs at once); it is not shown again"
+                "{} API key for {name:?} (at most {max_jobs} jobs at once); it is not shown again",
+                if admin { "An admin" } else { "An" }
             );
             Ok(())
         }

@@ -94,6 +94,9 @@ pub struct Config {
     /// Where the simulations run: threads of this process, or child processes
     /// (`levee serve` and `levee worker` use children).
     pub isolation: isolate::Isolation,
+    /// With keys required, whether anyone may read the jobs (statuses, results, files,
+    /// streams); otherwise a key reads its own jobs and an admin key all.
+    pub public_read: bool,
     /// Most jobs waiting in the queue; a submission beyond it gets 429 with `Retry-After`.
     pub max_queued: Option<usize>,
     /// The listener's connection limit and timeouts.
@@ -121,6 +124,7 @@ impl Config {
             isolation: isolate::Isolation::Thread,
             connections: listen::ConnectionLimits::default(),
             max_queued: Some(1000),
+            public_read: false,
         }
     }
 
@@ -398,6 +402,7 @@ pub async fn create_api_key(
     database: Option<String>,
     name: &str,
     max_concurrent_jobs: i64,
+    admin: bool,
 ) -> Result<String> {
     let mut cfg = Config::new(
         SocketAddr::from(([127, 0, 0, 1], 0)),
@@ -408,7 +413,7 @@ pub async fn create_api_key(
     let store = SqlStore::open(&cfg.database_url()).await?;
     let key = new_key();
     store
-        .add_api_key(name, &key_hash(&key), max_concurrent_jobs)
+        .add_api_key(name, &key_hash(&key), max_concurrent_jobs, admin)
         .await?;
     Ok(key)
 }

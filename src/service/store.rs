@@ -125,6 +125,8 @@ pub struct JobFilter {
     pub limit: i64,
     /// Jobs to skip (newest first).
     pub offset: i64,
+    /// Only the jobs of this API key (by id).
+    pub owner: Option<String>,
 }
 
 /// What a heartbeat learns.
@@ -174,6 +176,8 @@ pub struct ApiKey {
     pub name: String,
     /// Accepted and running jobs allowed at once.
     pub max_concurrent_jobs: i64,
+    /// Whether the key may read and dismiss every key's jobs.
+    pub admin: bool,
 }
 
 /// The job store.
@@ -212,8 +216,13 @@ pub trait JobStore: Send + Sync {
     /// Waits until a job may be waiting, or `timeout`.
     async fn wait_for_work(&self, timeout: Duration);
     /// Stores a new API key's hash.
-    async fn add_api_key(&self, name: &str, hash: &str, max_concurrent_jobs: i64)
-    -> Result<ApiKey>;
+    async fn add_api_key(
+        &self,
+        name: &str,
+        hash: &str,
+        max_concurrent_jobs: i64,
+        admin: bool,
+    ) -> Result<ApiKey>;
     /// The key with this hash.
     async fn api_key(&self, hash: &str) -> Result<Option<ApiKey>>;
     /// Accepted and running jobs of a key.
@@ -254,9 +263,11 @@ pub struct SqlStore {
     frames: tokio::sync::broadcast::Sender<String>,
 }
 
-const JOB_COLUMNS: &str = "id, process_id, status, progress, message, inputs, api_key_id, \
-     created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, \
-     lease_until_ms, dismiss_requested, results, error";
+/// The columns of a job list: the job's documents (inputs and results, megabytes each for a
+/// listed deposit) are left out.
+const LIST_COLUMNS: &str = "id, process_id, status, progress, message, '' AS inputs, \
+     api_key_id, created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, \
+     worker, lease_until_ms, dismiss_requested, NULL AS results, error";
 
 /// The PostgreSQL notification channel that wakes workers.
 const CHANNEL: &str = "levee_jobs";
@@ -505,14 +516,19 @@ impl JobStore for SqlStore {
         };
         let status_bit = "(CASE status WHEN 'accepted' THEN 1 WHEN 'running' THEN 2 \
              WHEN 'successful' THEN 4 WHEN 'failed' THEN 8 ELSE 16 END)";
-        let filter = format!("(({status_bit} & $1) <> 0) AND ($2 = '' OR process_id = $2)");
+        let filter = format!(
+            "(({status_bit} & $1) <> 0) AND ($2 = '' OR process_id = $2) \
+             AND ($3 = '' OR api_key_id = $3)"
+        );
+        // a list shows statuses: the documents (inputs, results) stay in the database
         let sql = format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE {filter} \
-             ORDER BY created_ms DESC, id DESC LIMIT $3 OFFSET $4"
+            "SELECT {LIST_COLUMNS} FROM jobs WHERE {filter} \
+             ORDER BY created_ms DESC, id DESC LIMIT $4 OFFSET $5"
         );
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(mask)
             .bind(f.process_id.clone().unwrap_or_default())
+            .bind(f.owner.clone().unwrap_or_default())
             .bind(f.limit)
             .bind(f.offset)
             .fetch_all(&self.pool)
@@ -521,6 +537,7 @@ impl JobStore for SqlStore {
         let n: i64 = sqlx::query(sqlx::AssertSqlSafe(count_sql))
             .bind(mask)
             .bind(f.process_id.clone().unwrap_or_default())
+            .bind(f.owner.clone().unwrap_or_default())
             .fetch_one(&self.pool)
             .await?
             .try_get("n")?;
@@ -715,36 +732,42 @@ impl JobStore for SqlStore {
         name: &str,
         hash: &str,
         max_concurrent_jobs: i64,
+        admin: bool,
     ) -> Result<ApiKey> {
         let id = Uuid::now_v7().to_string();
         sqlx::query(
-            "INSERT INTO api_keys (id, name, hash, max_concurrent_jobs, created_ms) \
-             VALUES ($1, $2, $3, $4, $5)",
+            "INSERT INTO api_keys (id, name, hash, max_concurrent_jobs, created_ms, admin) \
+             VALUES ($1, $2, $3, $4, $5, $6)",
         )
         .bind(id.clone())
         .bind(name.to_string())
         .bind(hash.to_string())
         .bind(max_concurrent_jobs)
         .bind(now_ms())
+        .bind(admin as i64)
         .execute(&self.pool)
         .await?;
         Ok(ApiKey {
             id,
             name: name.to_string(),
             max_concurrent_jobs,
+            admin,
         })
     }
 
     async fn api_key(&self, hash: &str) -> Result<Option<ApiKey>> {
-        let row = sqlx::query("SELECT id, name, max_concurrent_jobs FROM api_keys WHERE hash = $1")
-            .bind(hash.to_string())
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = sqlx::query(
+            "SELECT id, name, max_concurrent_jobs, admin FROM api_keys WHERE hash = $1",
+        )
+        .bind(hash.to_string())
+        .fetch_optional(&self.pool)
+        .await?;
         row.map(|r| -> Result<ApiKey> {
             Ok(ApiKey {
                 id: r.try_get("id")?,
                 name: r.try_get("name")?,
                 max_concurrent_jobs: r.try_get("max_concurrent_jobs")?,
+                admin: r.try_get::<i64, _>("admin")? != 0,
             })
         })
         .transpose()

@@ -334,9 +334,10 @@ pub(super) async fn load(svc: &Service, id: &str) -> ApiResult<Job> {
 pub(super) async fn job(
     State((svc, _)): State<AppState>,
     Path(id): Path<String>,
+    Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
-    let j = load(&svc, &id).await?;
+    let j = readable(&svc, &headers, kq.api_key.as_deref(), &id).await?;
     Ok(Json(status_info(&j, &base(&headers))))
 }
 
@@ -354,8 +355,18 @@ pub(super) struct ListQuery {
 pub(super) async fn jobs(
     State((svc, _)): State<AppState>,
     Query(q): Query<ListQuery>,
+    Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
+    // with reads by owner, a key lists its own jobs (an admin key all of them)
+    let owner = if reads_by_owner(&svc) {
+        caller_key(&svc, &headers, kq.api_key.as_deref())
+            .await?
+            .filter(|k| !k.admin)
+            .map(|k| k.id)
+    } else {
+        None
+    };
     let mut problems = Vec::new();
     let mut statuses = Vec::new();
     for s in q.status.iter().flat_map(|s| s.split(',')) {
@@ -399,6 +410,7 @@ pub(super) async fn jobs(
             process_id: q.process_id.clone(),
             limit,
             offset,
+            owner,
         })
         .await?;
     let b = base(&headers);
@@ -448,13 +460,31 @@ pub(super) async fn dismiss(
     Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
-    caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
+    let key = caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
     let uid = parse_id(&id)?;
     let before = svc
         .store
         .get(uid)
         .await?
         .ok_or_else(|| ApiError::no_job(&id))?;
+    if !may_read(&svc, key.as_ref(), &before) {
+        return Err(ApiError::no_job(&id));
+    }
+    if !may_dismiss(&svc, key.as_ref(), &before) {
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "urn:levee:error:forbidden",
+            "Not your job",
+            match key {
+                Some(_) => {
+                    "the job belongs to another API key; only that key or an admin key may dismiss it"
+                }
+                None => {
+                    "the job was submitted with an API key; only that key or an admin key may dismiss it"
+                }
+            },
+        ));
+    }
     let j = svc
         .store
         .dismiss(uid)
@@ -489,9 +519,10 @@ pub(super) async fn dismiss(
 pub(super) async fn results(
     State((svc, _)): State<AppState>,
     Path(id): Path<String>,
+    Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
-    let j = load(&svc, &id).await?;
+    let j = readable(&svc, &headers, kq.api_key.as_deref(), &id).await?;
     match j.status {
         Status::Successful => {
             let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))?;
@@ -531,8 +562,25 @@ pub(super) async fn results(
     }
 }
 
-pub(super) async fn job_file(svc: &Service, id: &str, name: &str) -> ApiResult<std::path::PathBuf> {
-    let j = load(svc, id).await?;
+/// The headers and the `api_key` query parameter of a request: who asks.
+pub(super) fn asker(req: &Request) -> (HeaderMap, Option<String>) {
+    let key = req.uri().query().and_then(|q| {
+        url::form_urlencoded::parse(q.as_bytes())
+            .find(|(k, _)| k == "api_key")
+            .map(|(_, v)| v.into_owned())
+    });
+    (req.headers().clone(), key)
+}
+
+/// The path of file `name` of job `id`, if the caller may read the job (fetched from object
+/// storage when the data directory does not have it).
+pub(super) async fn job_file(
+    svc: &Service,
+    (headers, key): &(HeaderMap, Option<String>),
+    id: &str,
+    name: &str,
+) -> ApiResult<std::path::PathBuf> {
+    let j = readable(svc, headers, key.as_deref(), id).await?;
     let p = svc.job_dir(j.id).join(name);
     if p.is_file() {
         Ok(p)
@@ -573,10 +621,11 @@ pub(super) async fn trajectory(
     Path(id): Path<String>,
     req: Request,
 ) -> ApiResult<Response> {
-    let p = match job_file(&svc, &id, "trajectory.mcap").await {
+    let who = asker(&req);
+    let p = match job_file(&svc, &who, &id, "trajectory.mcap").await {
         Ok(p) => p,
         // a running job's file so far
-        Err(_) => job_file(&svc, &id, "trajectory.mcap.partial").await?,
+        Err(_) => job_file(&svc, &who, &id, "trajectory.mcap.partial").await?,
     };
     serve_file(p, "application/x-mcap", req).await
 }
@@ -592,7 +641,7 @@ pub(super) async fn plot_file(
     if !ok {
         return Err(ApiError::bad("a plot is NAME.png or NAME.svg"));
     }
-    let p = job_file(&svc, &id, &format!("plots/{file}")).await?;
+    let p = job_file(&svc, &asker(&req), &id, &format!("plots/{file}")).await?;
     let ty = if file.ends_with(".png") {
         "image/png"
     } else {

@@ -16,8 +16,9 @@ pub(super) async fn probes(
     State((svc, _)): State<AppState>,
     Path(id): Path<String>,
     Query(fq): Query<FormatQuery>,
+    req: Request,
 ) -> ApiResult<Response> {
-    let p = job_file(&svc, &id, "probes.csv").await?;
+    let p = job_file(&svc, &asker(&req), &id, "probes.csv").await?;
     let text = tokio::fs::read_to_string(&p).await?;
     if let (Some(_), Some(_)) = (&fq.f, &fq.format) {
         return Err(invalid(vec![

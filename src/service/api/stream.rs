@@ -2,7 +2,8 @@
 
 use super::*;
 
-/// The job of a WebSocket route; a key given as `?api_key=` must be known (reads need none).
+/// The job of a WebSocket route, if the caller may read it (browsers give the key as
+/// `?api_key=`: a WebSocket request carries no headers of the page's choosing).
 pub(super) async fn socket_job(
     svc: &Service,
     id: &str,
@@ -12,7 +13,7 @@ pub(super) async fn socket_job(
     if kq.api_key.is_some() {
         caller_key(svc, headers, kq.api_key.as_deref()).await?;
     }
-    load(svc, id).await
+    readable(svc, headers, kq.api_key.as_deref(), id).await
 }
 
 pub(super) async fn stream(
