@@ -155,13 +155,15 @@ paths:
           in: query
           required: false
           schema: { type: integer, minimum: 0, default: 0 }
+        - $ref: '#/components/parameters/apiKey'
       responses:
         '200':
-          description: A page of jobs with next/prev links.
+          description: A page of jobs with next/prev links (where keys are required, the key's own jobs; an admin key's, all).
           content:
             application/json:
               schema: { $ref: '#/components/schemas/jobList' }
         '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
   /jobs/{jobID}:
     get:
       tags: [Jobs]
@@ -169,12 +171,14 @@ paths:
       operationId: getStatus
       parameters:
         - $ref: '#/components/parameters/jobID'
+        - $ref: '#/components/parameters/apiKey'
       responses:
         '200':
           description: statusInfo
           content:
             application/json:
               schema: { $ref: '#/components/schemas/statusInfo' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/NotFound' }
     delete:
       tags: [Jobs]
@@ -191,6 +195,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/statusInfo' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
   /jobs/{jobID}/results:
     get:
@@ -199,6 +204,7 @@ paths:
       operationId: getResult
       parameters:
         - $ref: '#/components/parameters/jobID'
+        - $ref: '#/components/parameters/apiKey'
       responses:
         '200':
           description: The summary inline and links to the trajectory, probes and plots.
@@ -207,7 +213,8 @@ paths:
               schema: { type: object }
         '404': { $ref: '#/components/responses/NotFound' }
         '410': { $ref: '#/components/responses/Gone' }
-        '500': { $ref: '#/components/responses/JobFailed' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '424': { $ref: '#/components/responses/JobFailed' }
   /jobs/{jobID}/stream:
     get:
       tags: [Extensions]
@@ -402,8 +409,13 @@ components:
       content:
         application/problem+json:
           schema: { $ref: '#/components/schemas/exception' }
+    Forbidden:
+      description: The job belongs to another API key; only that key or an admin key may dismiss it.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/exception' }
     TooMany:
-      description: The API key has as many jobs as it may.
+      description: The API key has as many jobs as it may, or the queue is full (then with a Retry-After header).
       content:
         application/problem+json:
           schema: { $ref: '#/components/schemas/exception' }
@@ -413,7 +425,7 @@ components:
         application/problem+json:
           schema: { $ref: '#/components/schemas/exception' }
     JobFailed:
-      description: The job failed; the detail says why.
+      description: The job failed (424 Failed Dependency, not a server error); the detail says why.
       content:
         application/problem+json:
           schema: { $ref: '#/components/schemas/exception' }

@@ -375,3 +375,101 @@ async fn keys_own_their_jobs() {
         srv.shutdown().await;
     }
 }
+
+/// Links and `Location` come from `public_url` when it is set; otherwise from a well-formed
+/// `Host` (a malformed one falls back to the listening address), and the forwarded headers
+/// count only with `trust_proxy`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn links_use_the_configured_base() {
+    let c = reqwest::Client::new();
+    let self_link = |doc: &Value| {
+        doc["links"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|l| l["rel"] == "self")
+            .unwrap()["href"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    for (public_url, trust_proxy) in [
+        (None, false),
+        (Some("https://levee.example.org/"), false),
+        (None, true),
+    ] {
+        let dir = scratch(&format!("base-{}-{trust_proxy}", public_url.is_some()));
+        let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+        cfg.workers = 0;
+        cfg.public_url = public_url.map(String::from);
+        cfg.trust_proxy = trust_proxy;
+        let srv = Server::with(cfg).await;
+        let b = &srv.base;
+        let landing = |host: &'static str| {
+            c.get(format!("{b}/"))
+                .header("Host", host)
+                .header("X-Forwarded-Proto", "https")
+                .header("X-Forwarded-Host", "proxy.example.org")
+                .send()
+        };
+        let doc: Value = landing("levee.local:8080")
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let want = match (public_url, trust_proxy) {
+            (Some(_), _) => "https://levee.example.org/",
+            (None, true) => "https://proxy.example.org/",
+            (None, false) => "http://levee.local:8080/",
+        };
+        assert_eq!(self_link(&doc), want);
+        if public_url.is_none() && !trust_proxy {
+            // a Host that is not a host and port is not copied
+            let doc: Value = landing("x\"><script>").await.unwrap().json().await.unwrap();
+            assert!(self_link(&doc).starts_with("http://127.0.0.1:"), "{doc}");
+        }
+        // the Location of a new job
+        let r = c
+            .post(format!("{b}/processes/levee-failure/execution"))
+            .header("Host", "levee.local:8080")
+            .json(&json!({ "inputs": { "scenario": tiny() } }))
+            .send()
+            .await
+            .unwrap();
+        let loc = r.headers()["location"].to_str().unwrap().to_string();
+        let root = match public_url {
+            Some(_) => "https://levee.example.org/jobs/",
+            None => "http://levee.local:8080/jobs/",
+        };
+        assert!(loc.starts_with(root), "{loc}");
+        srv.shutdown().await;
+    }
+}
+
+/// Every 4xx is an OGC exception (application/problem+json with a type), including the
+/// extractors' own: a path that is not UTF-8 and a repeated query parameter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn extractor_errors_are_ogc_exceptions() {
+    let dir = scratch("plain400");
+    let srv = Server::start(&dir, None, 0).await;
+    let c = reqwest::Client::new();
+    for path in [
+        "/jobs/%ff",
+        "/jobs?status=running&status=failed",
+        "/jobs/x/stream",
+    ] {
+        let r = c.get(format!("{}{path}", srv.base)).send().await.unwrap();
+        let code = r.status().as_u16();
+        assert!((400..500).contains(&code), "{path}: {code}");
+        let ty = r.headers()["content-type"].to_str().unwrap().to_string();
+        assert_eq!(ty, "application/problem+json", "{path}");
+        let e: Value = r.json().await.unwrap();
+        assert!(
+            e["type"].as_str().is_some_and(|t| !t.is_empty()),
+            "{path}: {e}"
+        );
+        assert_eq!(e["status"], code, "{path}: {e}");
+    }
+    srv.shutdown().await;
+}

@@ -1018,8 +1018,12 @@ async fn a_full_disk_fails_the_job_not_the_server() {
         "the message names the file and the cause: {msg}"
     );
     let (code, e) = get(&c, &format!("{b}/jobs/{id}/results")).await;
-    assert_eq!(code, 500, "{e}");
+    assert_eq!(code, 424, "a failed job is not a server error: {e}");
     assert!(e["type"].as_str().unwrap().ends_with("job-failed"), "{e}");
+    // the server's paths stay on the server: the file is named within the job's folder
+    let job_path = job_dir.display().to_string();
+    assert!(!msg.contains(&job_path), "{msg}");
+    assert!(!e["detail"].as_str().unwrap().contains(&job_path), "{e}");
     assert!(
         job_dir.join("trajectory.mcap.partial").exists(),
         "what the job wrote is kept"

@@ -78,6 +78,14 @@ pub struct ServeArgs {
     /// Require API keys even on loopback (a key then reads and dismisses its own jobs).
     #[arg(long)]
     require_api_keys: bool,
+    /// The base URL clients reach the server under, for links and Location headers
+    /// (e.g. https://levee.example.org); the request's Host header when absent.
+    #[arg(long)]
+    public_url: Option<url::Url>,
+    /// Believe X-Forwarded-Proto and X-Forwarded-Host (behind a reverse proxy that sets
+    /// them); they are ignored otherwise.
+    #[arg(long)]
+    trust_proxy: bool,
     /// With keys required, let anyone read jobs (statuses, results, files, streams).
     #[arg(long)]
     public_read: bool,
@@ -173,6 +181,8 @@ pub fn serve(a: ServeArgs) -> Result<()> {
         cfg.require_api_keys = Some(true);
     }
     cfg.public_read = a.public_read;
+    cfg.public_url = a.public_url.map(|u| u.to_string());
+    cfg.trust_proxy = a.trust_proxy;
     Ok(runtime()?.block_on(service::serve(cfg))?)
 }
 

@@ -97,6 +97,12 @@ pub struct Config {
     /// With keys required, whether anyone may read the jobs (statuses, results, files,
     /// streams); otherwise a key reads its own jobs and an admin key all.
     pub public_read: bool,
+    /// The base URL clients reach the server under (`https://levee.example.org`), for the
+    /// links and `Location` of every answer; the request's `Host` when absent.
+    pub public_url: Option<String>,
+    /// Whether `X-Forwarded-Proto` and `X-Forwarded-Host` are believed (behind a reverse
+    /// proxy that sets them); they are ignored otherwise.
+    pub trust_proxy: bool,
     /// Most jobs waiting in the queue; a submission beyond it gets 429 with `Retry-After`.
     pub max_queued: Option<usize>,
     /// The listener's connection limit and timeouts.
@@ -125,6 +131,8 @@ impl Config {
             connections: listen::ConnectionLimits::default(),
             max_queued: Some(1000),
             public_read: false,
+            public_url: None,
+            trust_proxy: false,
         }
     }
 

@@ -538,7 +538,7 @@ async fn outcome(
             ),
         },
         Err(e) => {
-            let m = e.to_string();
+            let m = without_server_paths(&e.to_string(), &svc.job_dir(id), &svc.cfg.data_dir);
             (Outcome::Failed(m.clone()), Status::Failed, m)
         }
     };
@@ -565,6 +565,31 @@ async fn outcome(
         }
         (_, o) => (o, status, msg),
     }
+}
+
+/// A failure message for clients: the server's paths left out (a file in the job's folder is
+/// named by its path within it, the data directory as such).
+fn without_server_paths(
+    msg: &str,
+    job_dir: &std::path::Path,
+    data_dir: &std::path::Path,
+) -> String {
+    let mut m = msg.to_string();
+    let forms = |p: &std::path::Path| {
+        let mut v = vec![p.display().to_string()];
+        if let Ok(c) = std::fs::canonicalize(p) {
+            v.push(c.display().to_string());
+        }
+        v.sort_by_key(|s| std::cmp::Reverse(s.len()));
+        v
+    };
+    for j in forms(job_dir) {
+        m = m.replace(&format!("{j}/"), "");
+    }
+    for d in forms(data_dir) {
+        m = m.replace(&d, "the data directory");
+    }
+    m
 }
 
 /// Where a job's frames go: this node's feed and, on PostgreSQL, the other nodes.

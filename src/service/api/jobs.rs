@@ -66,7 +66,7 @@ pub(super) async fn execute(
             done_results: None,
         })
         .await?;
-    Ok(created(&job, &headers))
+    Ok(created(&svc, &job, &headers))
 }
 
 /// Seconds a client is told to wait when the queue is full.
@@ -200,7 +200,7 @@ async fn execute_echo(
             done_results: Some(outputs.to_string()),
         })
         .await?;
-    Ok(created(&job, headers))
+    Ok(created(svc, &job, headers))
 }
 
 /// The inputs of `levee-failure` and `levee-screening`: the scenario document as given, the
@@ -262,8 +262,8 @@ fn scenario_inputs(
     }
 }
 
-pub(super) fn created(job: &Job, headers: &HeaderMap) -> Response {
-    let b = base(headers);
+pub(super) fn created(svc: &Service, job: &Job, headers: &HeaderMap) -> Response {
+    let b = base(svc, headers);
     let mut r = (StatusCode::CREATED, Json(status_info(job, &b))).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("{b}/jobs/{}", job.id)) {
         r.headers_mut().insert(header::LOCATION, v);
@@ -338,7 +338,7 @@ pub(super) async fn job(
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
     let j = readable(&svc, &headers, kq.api_key.as_deref(), &id).await?;
-    Ok(Json(status_info(&j, &base(&headers))))
+    Ok(Json(status_info(&j, &base(&svc, &headers))))
 }
 
 #[derive(serde::Deserialize)]
@@ -413,7 +413,7 @@ pub(super) async fn jobs(
             owner,
         })
         .await?;
-    let b = base(&headers);
+    let b = base(&svc, &headers);
     let mut qs = String::new();
     if let Some(s) = &q.status {
         qs.push_str(&format!("&status={s}"));
@@ -513,7 +513,7 @@ pub(super) async fn dismiss(
             "dismissed",
         ));
     }
-    Ok(Json(status_info(&j, &base(&headers))))
+    Ok(Json(status_info(&j, &base(&svc, &headers))))
 }
 
 pub(super) async fn results(
@@ -526,7 +526,7 @@ pub(super) async fn results(
     match j.status {
         Status::Successful => {
             let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))?;
-            let b = base(&headers);
+            let b = base(&svc, &headers);
             if let Value::Object(m) = &mut doc {
                 for v in m.values_mut() {
                     if let Some(h) = v.get("href").and_then(|h| h.as_str())
@@ -538,8 +538,9 @@ pub(super) async fn results(
             }
             Ok(Json(doc))
         }
+        // the job's failure is not the server's: 424 Failed Dependency, with the cause
         Status::Failed => Err(ApiError::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
+            StatusCode::FAILED_DEPENDENCY,
             "urn:levee:error:job-failed",
             "The job failed",
             j.error.unwrap_or_else(|| "the job failed".into()),

@@ -166,6 +166,7 @@ pub fn router(svc: Arc<Service>, closing: watch::Receiver<bool>) -> Router {
     let r = r
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(exceptions_only))
         .layer(middleware::from_fn_with_state(svc.clone(), count_requests))
         .with_state(state);
     match cors {
@@ -185,6 +186,28 @@ async fn count_requests(State(svc): State<Arc<Service>>, req: Request, next: Nex
     r
 }
 
+/// Every error is an OGC exception: the plain-text rejections of axum's extractors (a path
+/// that is not UTF-8, a repeated query parameter, a WebSocket request without the upgrade)
+/// are rewritten as one, their text the detail.
+async fn exceptions_only(req: Request, next: Next) -> Response {
+    let r = next.run(req).await;
+    let plain = r
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("text/plain"));
+    let status = r.status();
+    if !(plain && (status.is_client_error() || status.is_server_error())) {
+        return r;
+    }
+    let text = axum::body::to_bytes(r.into_body(), 64 << 10)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).into_owned())
+        .unwrap_or_default();
+    let title = status.canonical_reason().unwrap_or("Error");
+    ApiError::new(status, "urn:levee:error:invalid-request", title, text).into_response()
+}
+
 async fn not_found() -> ApiError {
     ApiError::new(
         StatusCode::NOT_FOUND,
@@ -195,15 +218,37 @@ async fn not_found() -> ApiError {
 }
 
 /// `http://host` of the request, for absolute links.
-fn base(h: &HeaderMap) -> String {
-    let host = h
-        .get(header::HOST)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("localhost");
-    let proto = h
-        .get("x-forwarded-proto")
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("http");
+///
+/// The configured public URL (`--public-url`) when there is one. Otherwise the request's
+/// `Host` when it is a well-formed host and port (else the address the server listens on),
+/// over `http`; the forwarded headers (`X-Forwarded-Proto`, `X-Forwarded-Host`) count only
+/// behind a proxy the server is told to trust (`--trust-proxy`).
+fn base(svc: &Service, h: &HeaderMap) -> String {
+    if let Some(u) = &svc.cfg.public_url {
+        return u.trim_end_matches('/').to_string();
+    }
+    let header = |name: &str| {
+        h.get(name)
+            .and_then(|v| v.to_str().ok())
+            .map(|v| v.split(',').next().unwrap_or("").trim())
+    };
+    let authority = |v: Option<&str>| {
+        v.filter(|v| {
+            v.parse::<axum::http::uri::Authority>()
+                .is_ok_and(|a| a.as_str() == *v && !v.contains('@'))
+        })
+        .map(str::to_string)
+    };
+    let forwarded = svc.cfg.trust_proxy;
+    let host = forwarded
+        .then(|| authority(header("x-forwarded-host")))
+        .flatten()
+        .or_else(|| authority(header(header::HOST.as_str())))
+        .unwrap_or_else(|| svc.cfg.bind.to_string());
+    let proto = match forwarded.then(|| header("x-forwarded-proto")).flatten() {
+        Some("https") => "https",
+        _ => "http",
+    };
     format!("{proto}://{host}")
 }
 

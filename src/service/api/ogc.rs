@@ -3,8 +3,8 @@
 
 use super::*;
 
-pub(super) async fn landing(headers: HeaderMap) -> Json<Value> {
-    let b = base(&headers);
+pub(super) async fn landing(State((svc, _)): State<AppState>, headers: HeaderMap) -> Json<Value> {
+    let b = base(&svc, &headers);
     Json(json!({
         "title": "levee",
         "description": "Coupled DEM / pore-fluid simulation of flood-induced failure of levees and hydraulic structures (OGC API - Processes).",
@@ -78,8 +78,8 @@ pub(super) fn process_summary(id: &str, b: &str) -> Value {
     })
 }
 
-pub(super) async fn processes(headers: HeaderMap) -> Json<Value> {
-    let b = base(&headers);
+pub(super) async fn processes(State((svc, _)): State<AppState>, headers: HeaderMap) -> Json<Value> {
+    let b = base(&svc, &headers);
     Json(json!({
         "processes": [process_summary(FAILURE, &b), process_summary(SCREENING, &b), process_summary(ECHO, &b)],
         "links": [ link(format!("{b}/processes"), "self", "application/json", "processes") ],
@@ -95,8 +95,12 @@ pub(super) fn no_process(id: &str) -> ApiError {
     )
 }
 
-pub(super) async fn process(Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Json<Value>> {
-    let b = base(&headers);
+pub(super) async fn process(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Value>> {
+    let b = base(&svc, &headers);
     let mut d = match id.as_str() {
         FAILURE | SCREENING | ECHO => process_summary(&id, &b),
         _ => return Err(no_process(&id)),

@@ -24,7 +24,7 @@ pub(super) async fn stream(
     ws: WebSocketUpgrade,
 ) -> ApiResult<Response> {
     let j = socket_job(&svc, &id, &kq, &headers).await?;
-    let b = base(&headers);
+    let b = base(&svc, &headers);
     Ok(ws.on_upgrade(move |socket| feed_socket(svc, j, b, socket, closing)))
 }
 
