@@ -37,6 +37,14 @@ pub enum ReadError {
         /// The kind of file expected.
         what: &'static str,
     },
+    /// The path names a device (such as `/dev/zero`), not a file.
+    #[error("{path} is a device, not a {what} file")]
+    Device {
+        /// The path.
+        path: std::path::PathBuf,
+        /// The kind of file expected.
+        what: &'static str,
+    },
     /// The file is not UTF-8 text.
     #[error("{path}: not UTF-8 text ({source})")]
     NotText {
@@ -48,13 +56,30 @@ pub enum ReadError {
 }
 
 /// The bytes of `path`, refused once more than `limit` have been read (`what` names the kind
-/// of file in the message).
+/// of file in the message). A regular file larger than the limit is refused by its size, before
+/// any of it is read; a device is refused outright (a pipe is read up to the limit).
 pub fn read_limited(path: &Path, limit: u64, what: &'static str) -> Result<Vec<u8>, ReadError> {
+    use std::os::unix::fs::FileTypeExt;
     let io = |source| ReadError::Io {
         path: path.to_path_buf(),
         source,
     };
     let f = std::fs::File::open(path).map_err(io)?;
+    let meta = f.metadata().map_err(io)?;
+    let ty = meta.file_type();
+    if ty.is_char_device() || ty.is_block_device() {
+        return Err(ReadError::Device {
+            path: path.to_path_buf(),
+            what,
+        });
+    }
+    if ty.is_file() && meta.len() > limit {
+        return Err(ReadError::TooLarge {
+            path: path.to_path_buf(),
+            limit,
+            what,
+        });
+    }
     let mut bytes = Vec::new();
     f.take(limit.saturating_add(1))
         .read_to_end(&mut bytes)

@@ -157,7 +157,7 @@ fn damaged_checkpoints_are_refused_by_length_and_checksum() {
     let good = checkpoint::to_bytes(&scene()).unwrap();
     assert!(checkpoint::from_bytes::<CoupledWorld>(&good).is_ok());
     let n = good.len();
-    // one bit in each of 64 places spread over the state, and its last byte
+    // one bit in each of 64 places spread over the label and the state, and its last byte
     let places: Vec<usize> = (0..64).map(|k| 28 + k * (n - 29) / 63).collect();
     for &at in &places {
         let mut bad = good.clone();
@@ -175,7 +175,7 @@ fn damaged_checkpoints_are_refused_by_length_and_checksum() {
     let err = checkpoint::from_bytes::<CoupledWorld>(&longer)
         .unwrap_err()
         .to_string();
-    assert!(err.contains(&format!("holds {}", n - 28 + 4)), "{err}");
+    assert!(err.contains(&format!("holds {}", n - 36 + 4)), "{err}");
     let mut relabelled = good.clone();
     relabelled[12] ^= 2;
     let err = checkpoint::from_bytes::<CoupledWorld>(&relabelled)

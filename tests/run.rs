@@ -954,3 +954,49 @@ fn an_abandoned_run_writes_nothing_more_and_closes_its_files() {
     assert!(open.is_empty(), "still open: {open:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A resume continues the scenario that saved the checkpoint: `--resume` of another scenario
+/// (the same grains, a faster rise) in that run's folder is refused with both identities, and
+/// nothing of the folder is touched; the same checkpoint given with `--from` to a new folder
+/// starts the other scenario from it, as documented.
+#[test]
+fn resume_of_another_scenario_is_refused() {
+    let base = std::env::temp_dir().join(format!("levee-identity-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let a = base.join("a");
+    let a = a.to_str().unwrap();
+    run_levee(&["run", &scenario, "--out", a, "--stop-after", "settle_1g"]);
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&scenario).unwrap()).unwrap();
+    v["water_levels"]["upstream"]["rise_rate_pa_s"] = 2000.into();
+    let other = base.join("fast.json");
+    std::fs::write(&other, serde_json::to_vec(&v).unwrap()).unwrap();
+    let before = std::fs::read(format!("{a}/checkpoints/latest.ckpt")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .args(["run", other.to_str().unwrap(), "--out", a, "--resume"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("another scenario") && err.contains("--from"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(format!("{a}/checkpoints/latest.ckpt")).unwrap(),
+        before
+    );
+    let copy = base.join("settled.ckpt");
+    std::fs::copy(format!("{a}/checkpoints/settle_1g.ckpt"), &copy).unwrap();
+    let b = base.join("b");
+    let s = run_levee(&[
+        "run",
+        other.to_str().unwrap(),
+        "--out",
+        b.to_str().unwrap(),
+        "--from",
+        copy.to_str().unwrap(),
+    ]);
+    assert_eq!(s["completed"], true);
+}

@@ -121,7 +121,7 @@ pub fn run(
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(&ck).map_err(OutputError::io(&ck))?;
     let wall = Instant::now();
-    let st = start_state(s, opts)?;
+    let st = start_state(s, opts, dir)?;
     // On a resume (or a start from another run's saved stage) the earlier particle frames and
     // poses come from that run's trajectory, finished or partial, read before it is replaced.
     let earlier = match &opts.from {
@@ -159,7 +159,7 @@ pub fn run_into(
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(&ck).map_err(OutputError::io(&ck))?;
     let wall = Instant::now();
-    let st = start_state(s, opts)?;
+    let st = start_state(s, opts, dir)?;
     run_state(s, dir, opts, st, out, wall, progress)
 }
 
@@ -185,10 +185,30 @@ fn run_state(
     runner.run(st, progress)
 }
 
-/// The state a run starts from: a checkpoint's (with the scenario's steps) or a fresh one.
-fn start_state(s: &Scenario, opts: &RunOptions) -> Result<RunState, RunError> {
+/// The state a run starts from: a checkpoint's (with the scenario's steps) or a fresh one. A
+/// checkpoint in this run's own folder is a resume and must be of this scenario (its header's
+/// identity); one from elsewhere (`--from`) may be of another scenario with the same grains.
+fn start_state(s: &Scenario, opts: &RunOptions, dir: &Path) -> Result<RunState, RunError> {
     match &opts.from {
         Some(p) => {
+            let own = match (
+                p.parent().map(std::fs::canonicalize),
+                std::fs::canonicalize(dir.join("checkpoints")),
+            ) {
+                (Some(Ok(a)), Ok(b)) => a == b,
+                _ => false,
+            };
+            let label = checkpoint::label(p)?;
+            if own && label != s.identity() {
+                return Err(RunError::Setup(format!(
+                    "{} was saved by a run of another scenario (identity {label:016x}, this \
+                     scenario's {:016x}): a resume continues the same scenario; to start this \
+                     scenario from that run's state, copy the checkpoint out of the folder and \
+                     give it with --from",
+                    p.display(),
+                    s.identity()
+                )));
+            }
             let mut st: RunState = checkpoint::load(p)?;
             let n = build::grains(s).len();
             if st.specs.len() != n {
@@ -232,7 +252,7 @@ impl Runner<'_> {
     fn save(&self, st: &mut RunState, name: &str) -> Result<(), RunError> {
         st.summary.wall_time_s = self.wall_before + self.wall.elapsed().as_secs_f64();
         let path = self.dir.join("checkpoints").join(format!("{name}.ckpt"));
-        Ok(checkpoint::save(&path, st)?)
+        Ok(checkpoint::save_labelled(&path, st, self.s.identity())?)
     }
 
     /// Closes the outputs of a run stopped on request (abandoning them when the stop says

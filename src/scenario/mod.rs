@@ -303,6 +303,13 @@ impl Scenario {
         }
     }
 
+    /// The scenario's identity: a hash (XXH3-64) of its checked document, which a run writes
+    /// into its checkpoints' headers so that a resume of another scenario is refused.
+    pub fn identity(&self) -> u64 {
+        let bytes = serde_json::to_vec(&self.spec).expect("a scenario serialises");
+        xxhash_rust::xxh3::xxh3_64(&bytes)
+    }
+
     /// The drag law named by the document.
     pub fn drag(&self) -> DragLaw {
         DragLaw::ALL

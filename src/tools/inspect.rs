@@ -34,7 +34,7 @@ pub fn inspect(path: &Path) -> Result<String> {
     let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
     let (mut t0, mut t1) = (u64::MAX, 0u64);
     let mut events = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(ToolError::mcap(path))? {
+    for m in crate::run::output::mcap::messages(&bytes, false) {
         let m = m.map_err(|e| {
             ToolError::mcap(path)(e).context(format!("{}: a damaged record", path.display()))
         })?;

@@ -69,7 +69,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered> {
         }
     }
     let mut channels: HashMap<u16, u16> = HashMap::new();
-    for m in mcap::MessageStream::new_with_options(&bytes, opts).map_err(ToolError::mcap(input))? {
+    for m in crate::run::output::mcap::messages(&bytes, true) {
         let Ok(m) = m else { break };
         let id = match channels.get(&m.channel.id) {
             Some(&id) => id,

@@ -284,12 +284,7 @@ pub fn earlier_frames(ck: &Path, cutoff: u64) -> Vec<(String, u64, Vec<u8>)> {
     let Some(bytes) = file.and_then(|f| std::fs::read(f).ok()) else {
         return Vec::new();
     };
-    let Ok(stream) =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-    else {
-        return Vec::new();
-    };
-    stream
+    messages(&bytes, true)
         .map_while(|m| m.ok())
         .filter(|m| {
             matches!(
@@ -299,6 +294,54 @@ pub fn earlier_frames(ck: &Path, cutoff: u64) -> Vec<(String, u64, Vec<u8>)> {
         })
         .map(|m| (m.channel.topic.clone(), m.log_time, m.data.into_owned()))
         .collect()
+}
+
+/// The largest record (and decompressed chunk) [`messages`] reads: far above what the writer
+/// makes, far below what a damaged length field asks for.
+pub const MAX_RECORD_BYTES: usize = 1 << 30;
+
+/// The messages of an MCAP file in memory, in file order, read with every length bounded
+/// ([`MAX_RECORD_BYTES`]) and each chunk's checksum checked before its records are used, so
+/// that a damaged file ends the stream with an error instead of an allocation of the size a
+/// flipped bit announces (the `mcap` crate's `MessageStream` sets no such bound). With
+/// `ignore_end_magic` the stream ends at the data end record (a file without its footer).
+pub fn messages(bytes: &[u8], ignore_end_magic: bool) -> Messages<'_> {
+    let opts = mcap::sans_io::LinearReaderOptions::default()
+        .with_record_length_limit(MAX_RECORD_BYTES)
+        .with_prevalidate_chunk_crcs(true)
+        .with_skip_end_magic(ignore_end_magic);
+    Messages {
+        reader: mcap::sans_io::MessageReader::new_with_options(opts),
+        bytes,
+        at: 0,
+    }
+}
+
+/// The iterator of [`messages`].
+pub struct Messages<'a> {
+    reader: mcap::sans_io::MessageReader,
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Iterator for Messages<'_> {
+    type Item = mcap::McapResult<mcap::Message<'static>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            match self.reader.next_event()? {
+                Err(e) => return Some(Err(e)),
+                Ok(mcap::sans_io::MessageReadEvent::Message(m)) => return Some(Ok(m)),
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(n)) => {
+                    let n = n.min(self.bytes.len() - self.at);
+                    let buf = self.reader.insert(n);
+                    buf.copy_from_slice(&self.bytes[self.at..self.at + n]);
+                    self.reader.notify_read(n);
+                    self.at += n;
+                }
+            }
+        }
+    }
 }
 
 /// The channels of the trajectory.
