@@ -6,7 +6,7 @@ use std::path::Path;
 
 use levee::tools::fews;
 
-const RUN: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
+pub(crate) const RUN: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
 <Run xmlns="http://www.wldelft.nl/fews/PI" version="1.5">
   <timeZone>1.0</timeZone>
   <startDateTime date="2026-12-13" time="06:50:00"/>
@@ -27,7 +27,7 @@ const RUN: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
 /// Two series: a discharge (not the level) and the level in a datum where the floor is at
 /// -2 m: -1.25 m before and at time zero, -1.15 m a second later, -1.05 m two seconds later,
 /// with a missing value between.
-const SERIES: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
+pub(crate) const SERIES: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
 <TimeSeries xmlns="http://www.wldelft.nl/fews/PI" version="1.2">
   <timeZone>1.0</timeZone>
   <series>
