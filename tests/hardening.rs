@@ -473,3 +473,159 @@ async fn extractor_errors_are_ogc_exceptions() {
     }
     srv.shutdown().await;
 }
+
+/// A database that cannot be used is named at once with what is wrong and what to do: a
+/// SQLite file that is not a database, and a PostgreSQL URL where nothing listens (before,
+/// both gave "pool timed out" after 10 s).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unusable_databases_are_named_at_start() {
+    let dir = scratch("baddb");
+    std::fs::write(dir.join("levee.sqlite"), vec![0x5a; 8192]).unwrap();
+    let cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    let t = Instant::now();
+    let err = match levee::service::Service::open(cfg).await {
+        Ok(_) => panic!("a damaged database file opened"),
+        Err(e) => levee::tools::error::report(&e),
+    };
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    assert!(
+        err.contains("levee.sqlite") && err.contains("not a SQLite database"),
+        "{err}"
+    );
+
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.database = Some("postgres://postgres:secret@127.0.0.1:1/test".into());
+    let t = Instant::now();
+    let err = match levee::service::Service::open(cfg).await {
+        Ok(_) => panic!("a database where nothing listens opened"),
+        Err(e) => levee::tools::error::report(&e),
+    };
+    assert!(t.elapsed() < Duration::from_secs(6), "{:?}", t.elapsed());
+    assert!(
+        err.contains("127.0.0.1:1") && err.contains("PostgreSQL runs"),
+        "{err}"
+    );
+    assert!(!err.contains("secret"), "the password is not shown: {err}");
+}
+
+/// A job whose folder is deleted while it runs fails at its next probe sample (a tenth of a
+/// prototype second here) with the cause, not at its next checkpoint a minute later.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deleted_job_folder_fails_the_job_at_once() {
+    let dir = scratch("gone");
+    let srv = Server::start(&dir, None, 1).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let mut endless = tiny();
+    endless["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(0.5);
+    let (_, job) = submit(&c, b, &endless).await;
+    let id = job["jobID"].as_str().unwrap().to_string();
+    // into the wet stages, where the probes are sampled
+    let t = Instant::now();
+    loop {
+        let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+        if j["message"]
+            .as_str()
+            .is_some_and(|m| m.starts_with("rise") || m.starts_with("seepage"))
+        {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the job reaches its wet stages: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    std::fs::remove_dir_all(srv.svc.job_dir(uuid::Uuid::parse_str(&id).unwrap())).unwrap();
+    let t = Instant::now();
+    let failed = wait_status(&c, b, &id, "failed", Duration::from_secs(5)).await;
+    eprintln!(
+        "failed {:.2} s after the folder went",
+        t.elapsed().as_secs_f64()
+    );
+    let msg = failed["message"].as_str().unwrap();
+    assert!(msg.contains("folder is gone"), "{msg}");
+    srv.shutdown().await;
+}
+
+/// Marks `paths` immutable (`chattr +i`, which holds even for root) or clears the mark; false
+/// when the file system or the user cannot.
+fn immutable(paths: &[&std::path::Path], on: bool) -> bool {
+    paths.iter().all(|p| {
+        std::process::Command::new("chattr")
+            .arg(if on { "+i" } else { "-i" })
+            .arg(p)
+            .status()
+            .is_ok_and(|s| s.success())
+    })
+}
+
+/// A data directory that cannot be written fails a submission with 503 and nothing queued,
+/// `/readyz` says so meanwhile, and once it can be written again submissions succeed with no
+/// restart (the database's connections that saw the fault are replaced). Before, 16
+/// submissions got 201 while it was read-only, 8 failed for good, and 27 of 100 writes still
+/// failed after the fault was gone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_read_only_data_directory_refuses_and_recovers() {
+    let dir = scratch("readonly");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 0;
+    let srv = Server::with(cfg).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (code, first) = submit(&c, b, &tiny()).await;
+    assert_eq!(code, 201, "{first}");
+    let jobs = dir.join("jobs");
+    let db = dir.join("levee.sqlite");
+    // the database file and the jobs' folder (not the WAL index, which SQLite maps into
+    // memory: a write to a mapped immutable page is a SIGBUS)
+    let files: Vec<&std::path::Path> = vec![&jobs, &db];
+    if !immutable(&files, true) {
+        immutable(&files, false);
+        eprintln!("skipped: chattr +i is not available here");
+        srv.shutdown().await;
+        return;
+    }
+    let (code, e) = submit(&c, b, &tiny()).await;
+    let (ready, r) = get(&c, &format!("{b}/readyz")).await;
+    // reads at once while the file is read-only: the pool opens new connections, which SQLite
+    // opens read-only (and which stay so)
+    let reads: Vec<_> = (0..8).map(|_| c.get(format!("{b}/jobs")).send()).collect();
+    for r in futures_util::future::join_all(reads).await {
+        assert!(r.unwrap().status().is_success());
+    }
+    immutable(&files, false);
+    assert_eq!(code, 503, "{e}");
+    assert!(
+        e["detail"].as_str().unwrap().contains("nothing was queued"),
+        "{e}"
+    );
+    assert_eq!(ready, 503, "{r}");
+    assert!(
+        r["data_directory"]
+            .as_str()
+            .unwrap()
+            .starts_with("not writable"),
+        "{r}"
+    );
+    let (_, list) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(list["numberMatched"], 1, "nothing was queued: {list}");
+    // the fault is gone: the first write on a read-only connection fails and replaces the
+    // pool, every later one works (without the replacement, three in four kept failing)
+    let mut ok = 0;
+    for k in 0..12 {
+        let (code, e) = submit(&c, b, &tiny()).await;
+        if code == 201 {
+            ok += 1;
+        } else {
+            assert_eq!(code, 503, "{e}");
+            assert!(k < 4, "write {k} after the fault still failed: {e}");
+        }
+    }
+    assert!(ok >= 11, "{ok} of 12 writes after the fault succeeded");
+    let (ready, r) = get(&c, &format!("{b}/readyz")).await;
+    assert_eq!(ready, 200, "{r}");
+    let (_, list) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(list["numberMatched"], 1 + ok, "{list}");
+    srv.shutdown().await;
+}

@@ -70,6 +70,12 @@ pub enum OutputError {
     /// A message could not be encoded.
     #[error("encoding a trajectory message: {0}")]
     Encode(String),
+    /// The run's folder is gone (deleted while the run went on).
+    #[error("the run's folder is gone ({}): it was deleted or moved while the run went on", path.display())]
+    FolderGone {
+        /// The folder.
+        path: PathBuf,
+    },
     /// The writer thread is gone (after an earlier error).
     #[error("the trajectory writer stopped")]
     WriterStopped,

@@ -251,6 +251,12 @@ impl Runner<'_> {
     /// Saves `checkpoints/<name>.ckpt`, with the wall time so far.
     fn save(&self, st: &mut RunState, name: &str) -> Result<(), RunError> {
         st.summary.wall_time_s = self.wall_before + self.wall.elapsed().as_secs_f64();
+        if !self.dir.is_dir() {
+            return Err(OutputError::FolderGone {
+                path: self.dir.to_path_buf(),
+            }
+            .into());
+        }
         let path = self.dir.join("checkpoints").join(format!("{name}.ckpt"));
         Ok(checkpoint::save_labelled(&path, st, self.s.identity())?)
     }

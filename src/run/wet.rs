@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::control::{Flow, Progress};
-use super::error::RunError;
+use super::error::{OutputError, RunError};
 use super::measure::{Sampling, probe};
 use super::sink::{FluidSection, Particles, Record, StructurePose};
 use super::stage::Stage;
@@ -122,6 +122,13 @@ impl Runner<'_> {
             watch_rise(s, st, &p);
         }
         self.watch_ground(st, grid_top, &p)?;
+        // the files are open, so a deleted folder would not show in their writes
+        if !self.dir.is_dir() {
+            return Err(OutputError::FolderGone {
+                path: self.dir.to_path_buf(),
+            }
+            .into());
+        }
         self.emit(|| Record::Probe(p.clone()))?;
         self.emit(|| pose.map(Record::Structure))?;
         if let Some((grains, fluid)) = frame {

@@ -16,6 +16,7 @@
 //! poll, so a lost wake-up costs at most the poll interval.
 
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use async_trait::async_trait;
@@ -39,6 +40,16 @@ pub enum StoreError {
         /// Why.
         #[source]
         source: sqlx::Error,
+    },
+    /// The database answered, but cannot be used (a damaged file, a refused login, …).
+    #[error("the database {url} cannot be used: {what}; {hint}")]
+    Unusable {
+        /// The URL, its password redacted.
+        url: String,
+        /// What is wrong.
+        what: String,
+        /// What to do.
+        hint: &'static str,
     },
     /// The migrations failed.
     #[error("migrating the database")]
@@ -101,6 +112,8 @@ pub struct Job {
 /// A job to create.
 #[derive(Clone, Debug)]
 pub struct NewJob {
+    /// The job's id (chosen by the caller, who may have made its folder already).
+    pub id: Uuid,
     /// Process id.
     pub process_id: String,
     /// The inputs (JSON).
@@ -256,7 +269,15 @@ pub enum Dialect {
 
 /// The store on SQLite or PostgreSQL.
 pub struct SqlStore {
-    pool: AnyPool,
+    /// The pool; replaced by a fresh one after a write failed on SQLite ([`SqlStore::fault`]).
+    pool: std::sync::RwLock<AnyPool>,
+    /// Set when a write failed in a way that leaves SQLite's connections unusable (a
+    /// read-only or failing file): the next use opens new connections.
+    reset: std::sync::atomic::AtomicBool,
+    /// The URL connections are made with.
+    connect_url: String,
+    /// The pool's settings, for a fresh pool.
+    options: AnyPoolOptions,
     dialect: Dialect,
     wake: Arc<Notify>,
     url: String,
@@ -276,6 +297,91 @@ const FRAMES: &str = "levee_frames";
 /// The largest `NOTIFY` payload PostgreSQL takes is 8,000 bytes.
 pub const RELAY_MAX_BYTES: usize = 7_900;
 
+/// The pool's settings: a few connections, SQLite in WAL mode with a busy timeout.
+fn pool_options(dialect: Dialect) -> AnyPoolOptions {
+    let opts = AnyPoolOptions::new()
+        .max_connections(match dialect {
+            Dialect::Sqlite => 4,
+            Dialect::Postgres => 8,
+        })
+        .acquire_timeout(Duration::from_secs(10));
+    if dialect == Dialect::Sqlite {
+        opts.after_connect(|conn, _| {
+            Box::pin(async move {
+                sqlx::raw_sql(
+                    "PRAGMA journal_mode = WAL; PRAGMA busy_timeout = 10000; \
+                     PRAGMA synchronous = NORMAL;",
+                )
+                .execute(conn)
+                .await?;
+                Ok(())
+            })
+        })
+    } else {
+        opts
+    }
+}
+
+/// Whether a SQLite error is the file's (read-only, full, unreadable, locked out of its
+/// journal) rather than the query's: SQLite's primary codes 8, 10, 13 and 14, in their
+/// extended forms too.
+fn write_fault(e: &sqlx::Error) -> bool {
+    let sqlx::Error::Database(d) = e else {
+        return matches!(e, sqlx::Error::Io(_));
+    };
+    let primary = d
+        .code()
+        .and_then(|c| c.parse::<i64>().ok())
+        .map(|c| c & 0xff);
+    matches!(primary, Some(8 | 10 | 13 | 14)) || d.message().contains("readonly")
+}
+
+/// How long the first connection may take before the start is given up.
+const FIRST_CONNECT: Duration = Duration::from_secs(5);
+
+/// One connection and one query before the pool is made, so that a database that cannot be
+/// used is named at once with what is wrong (the pool alone answers "pool timed out" after its
+/// acquire timeout, whatever the cause).
+async fn check_first(connect_url: &str, url: &str, dialect: Dialect) -> Result<()> {
+    use sqlx::Connection;
+    let unusable = |what: String| {
+        let hint = match dialect {
+            Dialect::Sqlite => {
+                "the file is not a SQLite database or is damaged: move it aside (its jobs are \
+                 lost) or give another with --database sqlite://PATH"
+            }
+            Dialect::Postgres => {
+                "check that PostgreSQL runs and listens there, and the URL's host, port, user, \
+                 password and database name"
+            }
+        };
+        StoreError::Unusable {
+            url: redact(url),
+            what,
+            hint,
+        }
+    };
+    let first = async {
+        let mut c = sqlx::AnyConnection::connect(connect_url).await?;
+        sqlx::query("SELECT 1").execute(&mut c).await?;
+        if dialect == Dialect::Sqlite {
+            // a file that is not a database fails on its first read of the schema
+            sqlx::query("SELECT COUNT(*) FROM sqlite_master")
+                .execute(&mut c)
+                .await?;
+        }
+        c.close().await
+    };
+    match tokio::time::timeout(FIRST_CONNECT, first).await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(unusable(e.to_string())),
+        Err(_) => Err(unusable(format!(
+            "no answer within {} s",
+            FIRST_CONNECT.as_secs()
+        ))),
+    }
+}
+
 impl SqlStore {
     /// Opens (creating a SQLite file if needed) and migrates the database at `url`
     /// (`sqlite://PATH` or `postgres://…`).
@@ -292,38 +398,26 @@ impl SqlStore {
             Dialect::Sqlite if !url.contains('?') => format!("{url}?mode=rwc"),
             _ => url.to_string(),
         };
-        let opts = AnyPoolOptions::new()
-            .max_connections(match dialect {
-                Dialect::Sqlite => 4,
-                Dialect::Postgres => 8,
-            })
-            .acquire_timeout(Duration::from_secs(10));
-        let opts = if dialect == Dialect::Sqlite {
-            opts.after_connect(|conn, _| {
-                Box::pin(async move {
-                    sqlx::raw_sql("PRAGMA journal_mode = WAL; PRAGMA busy_timeout = 10000; PRAGMA synchronous = NORMAL;")
-                        .execute(conn)
-                        .await?;
-                    Ok(())
-                })
-            })
-        } else {
-            opts
-        };
-        let pool = opts
-            .connect(&connect_url)
-            .await
-            .map_err(|source| StoreError::Connect {
-                url: redact(url),
-                source,
-            })?;
+        check_first(&connect_url, url, dialect).await?;
+        let opts = pool_options(dialect);
+        let pool =
+            opts.clone()
+                .connect(&connect_url)
+                .await
+                .map_err(|source| StoreError::Connect {
+                    url: redact(url),
+                    source,
+                })?;
         match dialect {
             Dialect::Sqlite => sqlx::migrate!("migrations/sqlite").run(&pool).await,
             Dialect::Postgres => sqlx::migrate!("migrations/postgres").run(&pool).await,
         }
         .map_err(StoreError::Migrate)?;
         let store = Arc::new(SqlStore {
-            pool,
+            pool: std::sync::RwLock::new(pool),
+            reset: std::sync::atomic::AtomicBool::new(false),
+            connect_url,
+            options: opts,
             dialect,
             wake: Arc::new(Notify::new()),
             url: url.to_string(),
@@ -333,6 +427,35 @@ impl SqlStore {
             store.listen();
         }
         Ok(store)
+    }
+
+    /// The pool, fresh after a write fault on SQLite: connections that saw the database
+    /// read-only (or failing) keep failing after the fault is gone, new ones do not.
+    fn pool(&self) -> AnyPool {
+        if self.reset.swap(false, Ordering::SeqCst) {
+            let fresh = self.options.clone().connect_lazy(&self.connect_url);
+            match fresh {
+                Ok(p) => {
+                    let old = std::mem::replace(
+                        &mut *self.pool.write().unwrap_or_else(|e| e.into_inner()),
+                        p,
+                    );
+                    warn("a write failed: the database's connections were reopened");
+                    tokio::spawn(async move { old.close().await });
+                }
+                Err(e) => warn(&format!("reopening the database's connections: {e}")),
+            }
+        }
+        self.pool.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// A query's error, noted: on SQLite a read-only, full or failing file marks the pool for
+    /// renewal.
+    fn fault(&self, e: sqlx::Error) -> StoreError {
+        if self.dialect == Dialect::Sqlite && write_fault(&e) {
+            self.reset.store(true, Ordering::SeqCst);
+        }
+        StoreError::Database(e)
     }
 
     /// Forwards `NOTIFY levee_jobs` from other nodes to this process's workers, reconnecting
@@ -366,7 +489,7 @@ impl SqlStore {
         self.wake.notify_waiters();
         if self.dialect == Dialect::Postgres {
             let _ = sqlx::query("SELECT pg_notify('levee_jobs', '')")
-                .execute(&self.pool)
+                .execute(&self.pool())
                 .await;
         }
     }
@@ -381,16 +504,18 @@ impl SqlStore {
         .bind(outcome.to_string())
         .bind(id.to_string())
         .bind(attempt)
-        .execute(&self.pool)
-        .await?;
+        .execute(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         Ok(())
     }
 
     async fn one(&self, sql: &'static str, id: Uuid) -> Result<Option<Job>> {
         let row = sqlx::query(sql)
             .bind(id.to_string())
-            .fetch_optional(&self.pool)
-            .await?;
+            .fetch_optional(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         row.map(|r| job_of(&r)).transpose()
     }
 }
@@ -461,13 +586,16 @@ impl JobStore for SqlStore {
     }
 
     async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        sqlx::query("SELECT 1")
+            .execute(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         Ok(())
     }
 
     async fn create(&self, new: NewJob) -> Result<Job> {
         let now = now_ms();
-        let id = Uuid::now_v7();
+        let id = new.id;
         let done = new.done_results.is_some();
         let row = sqlx::query(sql_job!(
             "INSERT INTO jobs (id, process_id, status, progress, message, inputs, api_key_id, \
@@ -485,8 +613,9 @@ impl JobStore for SqlStore {
         .bind(done.then_some(now))
         .bind(new.max_attempts)
         .bind(new.done_results)
-        .fetch_one(&self.pool)
-        .await?;
+        .fetch_one(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         let job = job_of(&row)?;
         if !done {
             self.announce().await;
@@ -531,15 +660,17 @@ impl JobStore for SqlStore {
             .bind(f.owner.clone().unwrap_or_default())
             .bind(f.limit)
             .bind(f.offset)
-            .fetch_all(&self.pool)
-            .await?;
+            .fetch_all(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         let count_sql = format!("SELECT COUNT(*) AS n FROM jobs WHERE {filter}");
         let n: i64 = sqlx::query(sqlx::AssertSqlSafe(count_sql))
             .bind(mask)
             .bind(f.process_id.clone().unwrap_or_default())
             .bind(f.owner.clone().unwrap_or_default())
-            .fetch_one(&self.pool)
-            .await?
+            .fetch_one(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?
             .try_get("n")?;
         let jobs = rows.iter().map(job_of).collect::<Result<Vec<_>>>()?;
         Ok((jobs, n))
@@ -563,13 +694,14 @@ impl JobStore for SqlStore {
                  ORDER BY created_ms, id LIMIT 1 FOR UPDATE SKIP LOCKED)"
             ),
         };
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
         let row = sqlx::query(sql)
             .bind(worker.to_string())
             .bind(now + lease.as_millis() as i64)
             .bind(now)
             .fetch_optional(&mut *tx)
-            .await?;
+            .await
+            .map_err(|e| self.fault(e))?;
         let job = row.map(|r| job_of(&r)).transpose()?;
         if let Some(j) = &job {
             sqlx::query(
@@ -580,9 +712,9 @@ impl JobStore for SqlStore {
             .bind(worker.to_string())
             .bind(now)
             .execute(&mut *tx)
-            .await?;
+            .await.map_err(|e| self.fault(e))?;
         }
-        tx.commit().await?;
+        tx.commit().await.map_err(|e| self.fault(e))?;
         Ok(job)
     }
 
@@ -605,8 +737,9 @@ impl JobStore for SqlStore {
         .bind(now)
         .bind(id.to_string())
         .bind(attempt)
-        .fetch_optional(&self.pool)
-        .await?;
+        .fetch_optional(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         Ok(Heartbeat {
             owned: row.is_some(),
         })
@@ -643,8 +776,9 @@ impl JobStore for SqlStore {
             .bind(now)
             .bind(id.to_string())
             .bind(attempt)
-            .execute(&self.pool)
-            .await?;
+            .execute(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         let owned = r.rows_affected() == 1;
         let ended = match (&outcome, owned) {
             (_, false) => "lost lease",
@@ -669,8 +803,9 @@ impl JobStore for SqlStore {
         ))
         .bind(now)
         .bind(id.to_string())
-        .fetch_optional(&self.pool)
-        .await?;
+        .fetch_optional(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         row.map(|r| job_of(&r)).transpose()
     }
 
@@ -684,8 +819,9 @@ impl JobStore for SqlStore {
              RETURNING id, attempt",
         )
         .bind(now)
-        .fetch_all(&self.pool)
-        .await?;
+        .fetch_all(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         let requeued = sqlx::query(
             "UPDATE jobs SET status = 'accepted', \
              message = 'requeued after its worker stopped answering', updated_ms = $1, \
@@ -693,8 +829,9 @@ impl JobStore for SqlStore {
              WHERE status = 'running' AND lease_until_ms < $1 RETURNING id, attempt",
         )
         .bind(now)
-        .fetch_all(&self.pool)
-        .await?;
+        .fetch_all(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         for r in failed.iter().chain(&requeued) {
             let id: String = r.try_get("id")?;
             let attempt: i64 = r.try_get("attempt")?;
@@ -710,8 +847,9 @@ impl JobStore for SqlStore {
 
     async fn counts(&self) -> Result<Vec<(Status, i64)>> {
         let rows = sqlx::query("SELECT status, COUNT(*) AS n FROM jobs GROUP BY status")
-            .fetch_all(&self.pool)
-            .await?;
+            .fetch_all(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         let mut out: Vec<(Status, i64)> = Status::ALL.iter().map(|s| (*s, 0)).collect();
         for r in rows {
             let s: String = r.try_get("status")?;
@@ -745,8 +883,9 @@ impl JobStore for SqlStore {
         .bind(max_concurrent_jobs)
         .bind(now_ms())
         .bind(admin as i64)
-        .execute(&self.pool)
-        .await?;
+        .execute(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         Ok(ApiKey {
             id,
             name: name.to_string(),
@@ -760,8 +899,9 @@ impl JobStore for SqlStore {
             "SELECT id, name, max_concurrent_jobs, admin FROM api_keys WHERE hash = $1",
         )
         .bind(hash.to_string())
-        .fetch_optional(&self.pool)
-        .await?;
+        .fetch_optional(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         row.map(|r| -> Result<ApiKey> {
             Ok(ApiKey {
                 id: r.try_get("id")?,
@@ -779,8 +919,9 @@ impl JobStore for SqlStore {
              AND status IN ('accepted', 'running')",
         )
         .bind(api_key_id.to_string())
-        .fetch_one(&self.pool)
-        .await?
+        .fetch_one(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?
         .try_get("n")?)
     }
 
@@ -790,8 +931,9 @@ impl JobStore for SqlStore {
              FROM attempts WHERE job_id = $1 ORDER BY attempt",
         )
         .bind(id.to_string())
-        .fetch_all(&self.pool)
-        .await?;
+        .fetch_all(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
         rows.iter()
             .map(|r| {
                 Ok(Attempt {
@@ -811,8 +953,9 @@ impl JobStore for SqlStore {
             .bind(model_time_s)
             .bind(id.to_string())
             .bind(attempt)
-            .execute(&self.pool)
-            .await?;
+            .execute(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
         Ok(())
     }
 
@@ -820,8 +963,9 @@ impl JobStore for SqlStore {
         if self.dialect == Dialect::Postgres {
             sqlx::query("SELECT pg_notify('levee_frames', $1)")
                 .bind(payload.to_string())
-                .execute(&self.pool)
-                .await?;
+                .execute(&self.pool())
+                .await
+                .map_err(|e| self.fault(e))?;
         }
         Ok(())
     }

@@ -56,17 +56,49 @@ pub(super) async fn execute(
             ));
         }
     }
+    // the job's folder first: a data directory that cannot be written fails the request with
+    // nothing queued (a queued job would fail for good when its worker met it)
+    let id = Uuid::now_v7();
+    let dir = svc.job_dir(id);
+    if let Err(e) = tokio::fs::create_dir_all(&dir).await {
+        return Err(storage_unavailable(format!(
+            "the job's folder cannot be made in the data directory ({e})"
+        )));
+    }
     let job = svc
         .store
         .create(NewJob {
+            id,
             process_id: FAILURE.into(),
             inputs: json!({ "scenario": scenario_doc }).to_string(),
             api_key_id: key.map(|k| k.id),
             max_attempts: svc.cfg.max_attempts,
             done_results: None,
         })
-        .await?;
+        .await;
+    let job = match job {
+        Ok(j) => j,
+        Err(e) => {
+            let _ = tokio::fs::remove_dir_all(&dir).await;
+            return Err(storage_unavailable(format!(
+                "the job cannot be recorded in the database ({})",
+                crate::tools::error::report(&e)
+            )));
+        }
+    };
     Ok(created(&svc, &job, &headers))
+}
+
+/// 503 for a submission the server cannot store: nothing was queued.
+fn storage_unavailable(cause: String) -> ApiError {
+    eprintln!("levee: a submission was refused: {cause}");
+    ApiError::new(
+        StatusCode::SERVICE_UNAVAILABLE,
+        "urn:levee:error:storage-unavailable",
+        "Storage unavailable",
+        format!("{cause}; nothing was queued: try again once the server's storage is back"),
+    )
+    .retry_after(QUEUE_FULL_RETRY_S)
 }
 
 /// Seconds a client is told to wait when the queue is full.
@@ -193,6 +225,7 @@ async fn execute_echo(
     let job = svc
         .store
         .create(NewJob {
+            id: Uuid::now_v7(),
             process_id: ECHO.into(),
             inputs: Value::Object(req.inputs).to_string(),
             api_key_id: key.map(|k| k.id),
