@@ -42,7 +42,7 @@ impl Default for ConnectionLimits {
 const DRAIN: Duration = Duration::from_secs(10);
 
 /// Serves `app` on `listener` until `shutdown` resolves, then lets the open connections finish
-/// (up to [`DRAIN`]).
+/// (up to 10 s).
 pub async fn serve(
     listener: TcpListener,
     app: Router,

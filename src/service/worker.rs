@@ -1,6 +1,7 @@
-//! The worker pool: loops that claim jobs from the store and run each simulation on its own OS
-//! thread with its own rayon pool, renewing the lease every second. The heartbeat also records
-//! progress and carries stop requests (a dismissal made on another node, a lost lease).
+//! The worker pool: loops that claim jobs from the store and run each simulation in a child
+//! process of its own ([`super::isolate`]) or on a thread of this one, with its own rayon
+//! pool, renewing the lease every half second. The heartbeat also records progress and carries
+//! stop requests (a dismissal made on another node, a lost lease).
 //!
 //! A retried job (its worker died, or the server shut down) resumes from the job folder's
 //! `checkpoints/latest.ckpt` when there is one.
