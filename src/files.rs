@@ -20,7 +20,7 @@ pub const MAX_TRAJECTORY_BYTES: u64 = 8 << 30;
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
     /// The file could not be opened or read.
-    #[error("reading {path}: {source}")]
+    #[error("reading {}", path.display())]
     Io {
         /// The file.
         path: std::path::PathBuf,
@@ -46,7 +46,7 @@ pub enum ReadError {
         what: &'static str,
     },
     /// The file is not UTF-8 text.
-    #[error("{path}: not UTF-8 text ({source})")]
+    #[error("{}: not UTF-8 text", path.display())]
     NotText {
         /// The file.
         path: std::path::PathBuf,

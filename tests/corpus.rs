@@ -243,3 +243,47 @@ fn damaged_inputs_get_clean_errors() {
         &["fews-adapter", run_file.to_str().unwrap()],
     );
 }
+
+/// A command whose reader goes away (`levee export DIR | head`) ends quietly by SIGPIPE, as
+/// other command-line tools do; it panicked on the broken pipe before.
+#[test]
+fn a_closed_pipe_ends_a_command_quietly() {
+    use std::io::Read;
+    // the run's probe table ten times over (times shifted): an export of half a megabyte, more
+    // than a pipe holds
+    let run = fixture().join("run");
+    let table = fixture().join("long-table");
+    std::fs::create_dir_all(&table).unwrap();
+    let text = std::fs::read_to_string(run.join("probes.csv")).unwrap();
+    let mut lines = text.lines();
+    let mut long = format!("{}\n", lines.next().unwrap());
+    let rows: Vec<&str> = lines.collect();
+    for k in 0..10 {
+        for r in &rows {
+            let mut c: Vec<String> = r.split(',').map(String::from).collect();
+            c[1] = (c[1].parse::<f64>().unwrap() + 100.0 * k as f64).to_string();
+            long.push_str(&c.join(","));
+            long.push('\n');
+        }
+    }
+    std::fs::write(table.join("probes.csv"), long).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+        .arg("export")
+        .arg(&table)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 100];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap();
+    // the pipe is closed here, with most of the export unread
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    use std::os::unix::process::ExitStatusExt;
+    assert!(
+        out.status.signal() == Some(13) || out.status.success(),
+        "{:?}: {err}",
+        out.status
+    );
+}

@@ -154,6 +154,18 @@ enum Command {
 /// Parses the arguments and runs the command; errors are printed with their causes.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(
+        cli.command,
+        Command::Serve(_) | Command::Worker(_) | Command::Submit(_) | Command::JobExec { .. }
+    ) {
+        // a command that prints ends quietly when its reader goes (`levee preset x | head`),
+        // as other command-line tools do, instead of panicking on the broken pipe; the
+        // server and the job's child keep ignoring the signal and handle the error
+        // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     let result = match cli.command {
         Command::Bench(b) => bench::run(b),
         Command::Serve(a) => serve::serve(a),

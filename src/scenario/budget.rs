@@ -3,9 +3,9 @@
 //! or aborting when the job's allocations come.
 //!
 //! The per-item figures are the sizes of the run's arrays (counted from the data structures,
-//! rounded up) and were checked against the peak resident set of `levee run` (the test
-//! `budget_bounds_the_measured_peak` runs the binary and reads its peak from the kernel): the
-//! estimate is meant to be an upper bound within a small factor, not a prediction.
+//! rounded up), with the writer's queue of particle frames full and a checkpoint's encoding
+//! beside the state: the estimate is meant to be an upper bound, not a prediction (a run whose
+//! disk keeps up holds a frame or two, not 65). BENCHMARKS.md sets it beside measured peaks.
 
 use super::Scenario;
 

@@ -1,7 +1,8 @@
 """Load benchmark of the service: while one simulation runs, 200 WebSocket subscribers
 follow it and 1,000 jobs are submitted; reports the p50/p99 latency of GET /jobs/{id}, whether
-every subscriber that was not told it lagged received every frame, the server's peak memory,
-and the simulation's wall time against the same job run alone.
+every subscriber that was not told it lagged received every frame, the peak memory of the
+server and of the simulation's child process, and the simulation's wall time against the same
+job run alone.
 
     python3 -m venv /tmp/venv && /tmp/venv/bin/pip install requests websockets
     /tmp/venv/bin/python tests/bench/service_load.py [--levee target/release/levee]
@@ -32,16 +33,31 @@ def free_port():
 
 
 def rss_kb(pid):
-    for line in open(f"/proc/{pid}/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
     return 0
+
+
+def children(pid):
+    """The child processes of pid (the simulations' `levee job-exec`)."""
+    out = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            out += [int(c) for c in open(f"/proc/{pid}/task/{tid}/children").read().split()]
+    except OSError:
+        pass
+    return out
 
 
 def start(levee, data):
     port = free_port()
     p = subprocess.Popen(
-        [levee, "serve", "--bind", f"127.0.0.1:{port}", "--data-dir", data, "--workers", "1"],
+        [levee, "serve", "--bind", f"127.0.0.1:{port}", "--data-dir", data, "--workers", "1",
+         "--max-queued", "100000"],
         stderr=subprocess.DEVNULL,
     )
     base = f"http://127.0.0.1:{port}"
@@ -113,12 +129,13 @@ def main():
 
         subs = threading.Thread(target=lambda: asyncio.run(all_subscribers()))
         subs.start()
-        peak = [0]
+        peak = [0, 0]
         stop = threading.Event()
 
         def watch():
             while not stop.is_set():
                 peak[0] = max(peak[0], rss_kb(proc.pid))
+                peak[1] = max(peak[1], sum(rss_kb(c) for c in children(proc.pid)))
                 time.sleep(0.2)
 
         threading.Thread(target=watch, daemon=True).start()
@@ -168,6 +185,7 @@ def main():
         "full_subscribers_with_every_frame": sum(1 for f in frames if f == published),
         "probe_rows": csv_rows,
         "server_peak_rss_mb": round(peak[0] / 1024, 1),
+        "simulation_process_peak_rss_mb": round(peak[1] / 1024, 1),
         "simulation_wall_s": {"alone": round(alone, 2), "under_load": round(loaded, 2), "slowdown": round(loaded / alone - 1, 4)},
     }, indent=1))
 
