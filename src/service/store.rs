@@ -576,24 +576,9 @@ macro_rules! sql_job {
     };
 }
 
-#[async_trait]
-impl JobStore for SqlStore {
-    fn dialect(&self) -> &'static str {
-        match self.dialect {
-            Dialect::Sqlite => "sqlite",
-            Dialect::Postgres => "postgres",
-        }
-    }
-
-    async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1")
-            .execute(&self.pool())
-            .await
-            .map_err(|e| self.fault(e))?;
-        Ok(())
-    }
-
-    async fn create(&self, new: NewJob) -> Result<Job> {
+impl SqlStore {
+    /// Inserts a new job once.
+    async fn create_once(&self, new: NewJob) -> Result<Job> {
         let now = now_ms();
         let id = new.id;
         let done = new.done_results.is_some();
@@ -621,6 +606,36 @@ impl JobStore for SqlStore {
             self.announce().await;
         }
         Ok(job)
+    }
+}
+
+#[async_trait]
+impl JobStore for SqlStore {
+    fn dialect(&self) -> &'static str {
+        match self.dialect {
+            Dialect::Sqlite => "sqlite",
+            Dialect::Postgres => "postgres",
+        }
+    }
+
+    async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1")
+            .execute(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
+        Ok(())
+    }
+
+    async fn create(&self, new: NewJob) -> Result<Job> {
+        // once more on a fresh pool after a fault of the file: a connection SQLite opened
+        // read-only while the file was read-only stays so, and the first write after the
+        // fault would fail on it
+        match self.create_once(new.clone()).await {
+            Err(StoreError::Database(e)) if self.dialect == Dialect::Sqlite && write_fault(&e) => {
+                self.create_once(new).await
+            }
+            r => r,
+        }
     }
 
     async fn get(&self, id: Uuid) -> Result<Option<Job>> {
