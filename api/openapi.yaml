@@ -24,12 +24,24 @@ paths:
       tags: [Capabilities]
       summary: Landing page
       operationId: getLandingPage
+      parameters:
+        - name: f
+          in: query
+          required: false
+          description: >-
+            json (links for clients) or html (a page for a person); without it, HTML when the
+            Accept header asks for text/html before application/json (as a browser's does).
+          schema: { type: string, enum: [json, html] }
       responses:
         '200':
           description: Links to the API definition, conformance, processes and jobs.
           content:
             application/json:
               schema: { $ref: '#/components/schemas/landingPage' }
+            text/html:
+              schema: { type: string }
+        '400':
+          $ref: '#/components/responses/BadRequest'
   /dashboard:
     get:
       tags: [Capabilities]
@@ -221,8 +233,10 @@ paths:
       summary: Live stream (WebSocket)
       description: |
         Upgrade to a WebSocket of JSON text messages with a `type`: `status` first, the frames
-        so far, then `probe`, `event`, `status` and `lagged` as they come; a final `status`
-        before close.
+        so far, then `probe`, `event`, `particles`, `structure` (the structure's pose and box,
+        one per probe sample), `fluid` (the pore water's vertical section, with each particle
+        frame), `status` and `lagged` as they come; a final `status` before close. Of the
+        `structure` and `fluid` snapshots the frames so far hold the latest only.
       operationId: getStream
       parameters:
         - $ref: '#/components/parameters/jobID'

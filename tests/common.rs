@@ -80,3 +80,10 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+/// Says that the test `name` is skipped and why, on the test process's own stderr, past the
+/// harness's capture, so that the run shows it next to the test's `ok` (libtest has no skip).
+pub fn skipped(name: &str, reason: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "SKIPPED {name}: {reason}");
+}

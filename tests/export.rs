@@ -50,9 +50,9 @@ fn table() -> String {
     };
     format!(
         "{head}\n\
-         seepage,8,10.7,10.7,1.0,0,55.5,0.41,0.92,0.1,9.2,0.001,0,0.01,0,0.5,4.1,0,10.2{}\n\
-         rise,8.5,10.75,10.7,1.05,0.05,56.0,0.42,0.91,0.2,,0.002,0,0.02,1e-5,0.6,4.0,0,10.2{}\n\
-         rise,3600,12.5,10.7,2.8,1.8,70.25,0.45,0.88,0.5,1.76,0.06,0.01,0.3,2e-4,0.9,3.9,2,10.4{}\n\
+         seepage,8,10.7,10.7,1.0,0,55.5,0.41,0.92,0.1,9.2,0.001,0,0.01,0.02,0,0.5,4.1,0,10.2{}\n\
+         rise,8.5,10.75,10.7,1.05,0.05,56.0,0.42,0.91,0.2,,0.002,0,0.02,0.03,1e-5,0.6,4.0,0,10.2{}\n\
+         rise,3600,12.5,10.7,2.8,1.8,70.25,0.45,0.88,0.5,1.76,0.06,0.01,0.3,0.31,2e-4,0.9,3.9,2,10.4{}\n\
          rise,3601,12.6\n",
         profile(110.0),
         profile(111.0),
@@ -67,7 +67,7 @@ fn t0() -> jiff::Timestamp {
 #[test]
 fn probe_table_becomes_one_series_per_probe_and_location() {
     let s = export::series_of_csv(&table()).unwrap();
-    assert_eq!(s.len(), 13 + PROFILE_POINTS);
+    assert_eq!(s.len(), 14 + PROFILE_POINTS);
     let find = |loc: &str, par: &str| {
         s.iter()
             .find(|x| x.location_id == loc && x.parameter_id == par)
@@ -79,6 +79,8 @@ fn probe_table_becomes_one_series_per_probe_and_location() {
     let fs = find("toe", "safety_factor");
     assert!(fs.events[1].1.is_nan(), "an empty cell is a missing value");
     assert_eq!(find("structure", "uplift_force").events[2], (3600.0, 70.25));
+    assert_eq!(find("structure", "tilt").events[2], (3600.0, 0.3));
+    assert_eq!(find("structure", "absolute_tilt").events[2], (3600.0, 0.31));
     let p9 = find("base_p9", "uplift_pressure");
     assert_eq!(p9.units, "kPa");
     assert_eq!(p9.events[2].1, 130.0 - 9.0);

@@ -34,7 +34,10 @@ fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
 fn twelve_jobs_on_three_workers_survive_a_sigkill() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let Some((url, name)) = rt.block_on(pg_database()) else {
-        eprintln!("LEVEE_TEST_PG_URL is not set: the fleet test needs PostgreSQL; skipped");
+        crate::common::skipped(
+            "fleet::twelve_jobs_on_three_workers_survive_a_sigkill",
+            "LEVEE_TEST_PG_URL is not set (the fleet needs PostgreSQL)",
+        );
         return;
     };
     let dir = scratch("fleet");

@@ -580,7 +580,10 @@ async fn a_read_only_data_directory_refuses_and_recovers() {
     let files: Vec<&std::path::Path> = vec![&jobs, &db];
     if !immutable(&files, true) {
         immutable(&files, false);
-        eprintln!("skipped: chattr +i is not available here");
+        crate::common::skipped(
+            "hardening::a_read_only_data_directory_refuses_and_recovers",
+            "chattr +i is not available here",
+        );
         srv.shutdown().await;
         return;
     }

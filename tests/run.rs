@@ -47,6 +47,7 @@ fn tiny_levee_runs_and_writes_outputs() {
         "min_safety_factor_head_m",
         "final_settlement_m",
         "final_tilt_deg",
+        "final_absolute_tilt_deg",
         "particles",
         "dem_steps",
         "fluid_steps",
@@ -141,6 +142,9 @@ fn tiny_levee_runs_and_writes_outputs() {
     let mut clouds = 0;
     let mut poses = 0;
     let mut grids = 0;
+    // the first settlement's time and the probe messages written before it
+    let mut settled: Option<(serde_json::Value, usize)> = None;
+    let mut last_tf_angle = f64::NAN;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         match m.channel.topic.as_str() {
@@ -182,6 +186,10 @@ fn tiny_levee_runs_and_writes_outputs() {
                 continue;
             }
             "/tf" => {
+                use foxglove::Decode;
+                let tf = foxglove::messages::FrameTransform::decode(&m.data[..]).unwrap();
+                let q = tf.rotation.unwrap();
+                last_tf_angle = 2.0 * q.w.abs().min(1.0).acos().to_degrees();
                 poses += 1;
                 continue;
             }
@@ -202,14 +210,40 @@ fn tiny_levee_runs_and_writes_outputs() {
         match m.channel.topic.as_str() {
             "/probes" => {
                 assert!(v.get("head_m").is_some());
+                if let Some((t, _)) = settled.as_ref().filter(|(_, at)| *at == count) {
+                    assert_eq!(&v["time_s"], t, "first_settlement before its sample");
+                }
                 count += 1;
             }
-            "/events" => events.push(v["kind"].as_str().unwrap().to_string()),
+            "/events" => {
+                if v["kind"] == "first_settlement" {
+                    settled = Some((v["time_s"].clone(), count));
+                }
+                events.push(v["kind"].as_str().unwrap().to_string())
+            }
             "/log" => assert!(v["message"].as_str().unwrap().contains("stage")),
             other => panic!("unexpected channel {other}"),
         }
     }
     assert_eq!(count, rows.len());
+    // the absolute tilt is the rotation /tf carries; the tilt since the submerged equilibrium
+    // differs from it by what the water's arrival turned the structure
+    let abs_tilt: f64 = last[col("absolute_tilt_deg")].parse().unwrap();
+    let tilt: f64 = last[col("tilt_deg")].parse().unwrap();
+    assert!(
+        (abs_tilt - last_tf_angle).abs() < 1e-6,
+        "absolute tilt {abs_tilt}°, /tf {last_tf_angle}°"
+    );
+    assert!((abs_tilt - tilt).abs() > 1e-3, "{abs_tilt}° and {tilt}°");
+    assert_eq!(summary["final_absolute_tilt_deg"].as_f64(), Some(abs_tilt));
+    assert_eq!(summary["final_tilt_deg"].as_f64(), Some(tilt));
+    // the event streams when it happens: written just before its probe sample, with later
+    // samples after it (not held back to the stage's end)
+    let (_, before) = settled.expect("a first_settlement event");
+    assert!(
+        before + 1 < count,
+        "written after {before} of {count} samples"
+    );
     // a particle frame at every stage end and at the frame interval; a pose per probe sample
     assert!(clouds >= 5, "{clouds} particle frames");
     assert_eq!(poses, count);

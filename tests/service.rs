@@ -397,7 +397,10 @@ async fn service_story_on_sqlite() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn service_story_on_postgres() {
     let Some((url, name)) = pg_database().await else {
-        eprintln!("LEVEE_TEST_PG_URL is not set: the PostgreSQL story is skipped");
+        crate::common::skipped(
+            "service::service_story_on_postgres",
+            "LEVEE_TEST_PG_URL is not set",
+        );
         return;
     };
     story(Some(url), "story-pg").await;
@@ -801,7 +804,9 @@ fn sigkill_and_restart_lose_no_job() {
 /// `/jobs/{id}/foxglove` speaks the Foxglove WebSocket protocol: the subprotocol is
 /// negotiated, `serverInfo` and `advertise` name the trajectory's channels with their schemas,
 /// and a subscriber gets binary message frames (opcode 1, its subscription id, the prototype
-/// log time) of every probe sample (JSON) and particle frames (protobuf), the earlier ones first.
+/// log time) of every probe sample (JSON), particle frames, and the structure's pose, box and
+/// the fluid's section (protobuf, decoded here), the earlier ones first; the job having ended,
+/// the server then closes the socket with the final status as the reason.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn foxglove_websocket_protocol() {
     use tokio_tungstenite::tungstenite::Message as M;
@@ -840,12 +845,15 @@ async fn foxglove_websocket_protocol() {
     let by_topic = |t: &str| chans.iter().find(|c| c["topic"] == t).unwrap().clone();
     assert_eq!(by_topic("/particles")["schemaName"], "foxglove.PointCloud");
     assert_eq!(by_topic("/probes")["encoding"], "json");
-    let (probes, particles) = (
-        by_topic("/probes")["id"].clone(),
-        by_topic("/particles")["id"].clone(),
-    );
+    assert_eq!(by_topic("/tf")["schemaName"], "foxglove.FrameTransform");
+    assert_eq!(by_topic("/structure")["schemaName"], "foxglove.SceneUpdate");
+    assert_eq!(by_topic("/fluid")["schemaName"], "foxglove.Grid");
     let sub = json!({ "op": "subscribe", "subscriptions": [
-        { "id": 7, "channelId": probes }, { "id": 9, "channelId": particles } ] });
+        { "id": 7, "channelId": by_topic("/probes")["id"] },
+        { "id": 9, "channelId": by_topic("/particles")["id"] },
+        { "id": 11, "channelId": by_topic("/tf")["id"] },
+        { "id": 12, "channelId": by_topic("/structure")["id"] },
+        { "id": 13, "channelId": by_topic("/fluid")["id"] } ] });
     ws.send(M::Text(sub.to_string().into())).await.unwrap();
     let rows = {
         let p =
@@ -857,12 +865,16 @@ async fn foxglove_websocket_protocol() {
         std::fs::read_to_string(p).unwrap().lines().count() - 1
     };
     let (mut n_probe, mut n_particles, mut last_t) = (0, 0, 0u64);
-    while n_probe < rows {
+    let (mut n_tf, mut n_box, mut n_fluid) = (0, 0, 0);
+    let close = loop {
         let m = tokio::time::timeout(Duration::from_secs(10), ws.next())
             .await
-            .expect("frames come")
+            .expect("frames come, then the close")
             .unwrap()
             .unwrap();
+        if let M::Close(c) = m {
+            break c;
+        }
         let M::Binary(b) = m else { continue };
         assert_eq!(b[0], 1, "message data opcode");
         let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
@@ -880,11 +892,40 @@ async fn foxglove_websocket_protocol() {
                 assert!(b.len() > 13 + 2000, "{} bytes", b.len());
                 n_particles += 1;
             }
+            11 => {
+                use foxglove::Decode;
+                let tf = foxglove::messages::FrameTransform::decode(&b[13..]).unwrap();
+                assert_eq!(tf.child_frame_id, "structure");
+                let q = tf.rotation.unwrap();
+                let norm = q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w;
+                assert!((norm - 1.0).abs() < 1e-9, "a unit quaternion: {norm}");
+                n_tf += 1;
+            }
+            12 => {
+                use foxglove::Decode;
+                let s = foxglove::messages::SceneUpdate::decode(&b[13..]).unwrap();
+                assert_eq!(s.entities[0].cubes.len(), 1);
+                n_box += 1;
+            }
+            13 => {
+                use foxglove::Decode;
+                let g = foxglove::messages::Grid::decode(&b[13..]).unwrap();
+                // the 6 × 3 section of the tiny levee's grid, four float32 fields per cell
+                assert_eq!((g.column_count, g.data.len()), (6, 6 * 3 * 16));
+                n_fluid += 1;
+            }
             other => panic!("unknown subscription {other}"),
         }
-    }
+    };
     assert_eq!(n_probe, rows);
     assert!(n_particles >= 1);
+    // the job has ended: the latest pose, box and fluid section
+    assert_eq!((n_tf, n_box, n_fluid), (1, 1, 1));
+    let reason = close
+        .expect("a close frame with a reason")
+        .reason
+        .to_string();
+    assert!(reason.contains("successful"), "{reason}");
     srv.shutdown().await;
 }
 

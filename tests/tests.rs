@@ -19,4 +19,5 @@ mod run;
 mod scenario;
 mod screening;
 mod service;
+mod start;
 mod validator_props;

@@ -48,9 +48,10 @@ enum Command {
         /// Output directory (created).
         #[arg(long)]
         out: std::path::PathBuf,
-        /// Worker threads (the result is bitwise the same for any count).
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
+        /// Worker threads (the result is bitwise the same for any count) [default: the
+        /// machine's cores].
+        #[arg(long)]
+        threads: Option<usize>,
         /// Stop after this stage (its checkpoint is in DIR/checkpoints/STAGE.ckpt).
         #[arg(long)]
         stop_after: Option<levee::run::Stage>,
@@ -118,9 +119,9 @@ enum Command {
     FewsAdapter {
         /// The PI run file (pi_run.xml).
         run_file: std::path::PathBuf,
-        /// Threads of the simulation.
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
+        /// Threads of the simulation [default: the machine's cores].
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Runs one job of a worker in a process of its own (the worker starts it; hidden).
     #[command(name = "job-exec", hide = true)]
@@ -191,6 +192,7 @@ pub fn main() -> ExitCode {
             checkpoint_interval_s,
             max_memory_mb,
         } => {
+            let threads = threads.unwrap_or_else(levee::service::cores);
             let from = if resume {
                 Some(out.join("checkpoints").join("latest.ckpt"))
             } else {
@@ -283,7 +285,7 @@ pub fn main() -> ExitCode {
             out,
         } => export(&dir, &format, t0.as_deref(), out.as_deref()),
         Command::FewsAdapter { run_file, threads } => {
-            levee::tools::fews::adapter(&run_file, threads)
+            levee::tools::fews::adapter(&run_file, threads.unwrap_or_else(levee::service::cores))
                 .map(|r| {
                     for (level, line) in &r.diagnostics {
                         eprintln!("levee: [{level}] {line}");

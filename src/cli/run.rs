@@ -113,6 +113,11 @@ pub fn run(
             return ExitCode::FAILURE;
         }
     };
+    eprintln!(
+        "{} thread(s) of {} core(s)",
+        threads,
+        levee::service::cores()
+    );
     let signal = match on_signals() {
         Ok((flag, signal)) => {
             opts.stop = levee::run::Stop::new(flag);

@@ -10,9 +10,10 @@ use levee::service::{self, Config};
 /// The options of the simulations a process runs (`levee serve` and `levee worker`).
 #[derive(Args, Debug)]
 pub struct JobArgs {
-    /// Threads of each simulation.
-    #[arg(long, default_value_t = 1)]
-    threads_per_job: usize,
+    /// Threads of each simulation [default: the machine's cores shared between the workers,
+    /// workers × threads ≤ cores].
+    #[arg(long)]
+    threads_per_job: Option<usize>,
     /// Seconds a worker's lease lasts without a heartbeat (a dead worker's job is taken over
     /// after it).
     #[arg(long, default_value_t = 30.0)]
@@ -37,8 +38,10 @@ pub struct JobArgs {
 }
 
 impl JobArgs {
-    fn apply(self, cfg: &mut Config) -> Result<()> {
-        cfg.threads_per_job = self.threads_per_job.max(1);
+    /// Sets `cfg` from these options; `workers` is what was asked of the worker slots.
+    fn apply(self, cfg: &mut Config, workers: Option<usize>) -> Result<()> {
+        (cfg.workers, cfg.threads_per_job) =
+            service::share_cores(workers, self.threads_per_job, service::cores());
         cfg.lease = std::time::Duration::from_secs_f64(self.lease_s.max(1.0));
         cfg.checkpoint_interval_s = self.checkpoint_interval_s.max(0.1);
         cfg.artifacts = self.artifacts;
@@ -66,9 +69,10 @@ pub struct ServeArgs {
     /// Database URL (sqlite://PATH or postgres://…); SQLite in the data directory by default.
     #[arg(long)]
     database: Option<String>,
-    /// Simulations run at once by this process (0: the API alone; workers run elsewhere).
-    #[arg(long, default_value_t = 1)]
-    workers: usize,
+    /// Simulations run at once by this process (0: the API alone; workers run elsewhere)
+    /// [default: 1].
+    #[arg(long)]
+    workers: Option<usize>,
     /// Origins allowed by CORS (repeat, or `*`).
     #[arg(long = "cors-origin")]
     cors_origins: Vec<String>,
@@ -117,9 +121,9 @@ pub struct WorkerArgs {
     /// Data directory shared with the API nodes: job folders, checkpoints, trajectories.
     #[arg(long, default_value = "./levee-data")]
     data_dir: PathBuf,
-    /// Simulations run at once by this worker.
-    #[arg(long, default_value_t = 1)]
-    max_jobs: usize,
+    /// Simulations run at once by this worker [default: 1].
+    #[arg(long)]
+    max_jobs: Option<usize>,
     #[command(flatten)]
     jobs: JobArgs,
 }
@@ -128,8 +132,8 @@ pub struct WorkerArgs {
 pub fn worker(a: WorkerArgs) -> Result<()> {
     let mut cfg = Config::new(SocketAddr::from(([127, 0, 0, 1], 0)), a.data_dir);
     cfg.database = Some(a.database);
-    cfg.workers = a.max_jobs.max(1);
-    a.jobs.apply(&mut cfg)?;
+    a.jobs
+        .apply(&mut cfg, Some(a.max_jobs.unwrap_or(1).max(1)))?;
     Ok(runtime()?.block_on(service::work(cfg))?)
 }
 
@@ -167,7 +171,6 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 pub fn serve(a: ServeArgs) -> Result<()> {
     let mut cfg = Config::new(a.bind, a.data_dir);
     cfg.database = a.database;
-    cfg.workers = a.workers;
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
     cfg.max_queued = (a.max_queued > 0).then_some(a.max_queued);
@@ -176,7 +179,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
         header_timeout: std::time::Duration::from_secs_f64(a.header_timeout_s.max(0.1)),
         body_timeout: std::time::Duration::from_secs_f64(a.body_timeout_s.max(0.1)),
     };
-    a.jobs.apply(&mut cfg)?;
+    a.jobs.apply(&mut cfg, a.workers)?;
     if a.require_api_keys {
         cfg.require_api_keys = Some(true);
     }

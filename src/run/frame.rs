@@ -141,6 +141,10 @@ pub enum Frame {
     Event(Event),
     /// A particle frame.
     Particles(ParticlesFrame),
+    /// The first structure's pose and box (one per probe sample).
+    Structure(super::sink::StructurePose),
+    /// A vertical section of the pore water (with each particle frame).
+    Fluid(super::sink::FluidSection),
     /// The subscriber fell behind and missed frames.
     Lagged {
         /// How many.
@@ -159,6 +163,10 @@ pub enum FrameKind {
     Event,
     /// [`Frame::Particles`].
     Particles,
+    /// [`Frame::Structure`].
+    Structure,
+    /// [`Frame::Fluid`].
+    Fluid,
     /// [`Frame::Lagged`].
     Lagged,
 }
@@ -171,6 +179,8 @@ impl Frame {
             Frame::Probe(_) => FrameKind::Probe,
             Frame::Event(_) => FrameKind::Event,
             Frame::Particles(_) => FrameKind::Particles,
+            Frame::Structure(_) => FrameKind::Structure,
+            Frame::Fluid(_) => FrameKind::Fluid,
             Frame::Lagged { .. } => FrameKind::Lagged,
         }
     }
@@ -186,6 +196,8 @@ impl Frame {
             Frame::Probe(p) => Some(p.time_s),
             Frame::Event(e) => Some(e.time_s),
             Frame::Particles(p) => Some(p.time_s),
+            Frame::Structure(s) => Some(s.time_s),
+            Frame::Fluid(f) => Some(f.time_s),
             Frame::Status(_) | Frame::Lagged { .. } => None,
         }
     }

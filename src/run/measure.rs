@@ -2,7 +2,7 @@
 //! units: the water loads on the base, the toe's porosity and gradients, the structure's
 //! motion, the seepage out of the ground and the grains' state.
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 
 use super::placement;
 use super::probes::{PROFILE_POINTS, ProbeSample};
@@ -75,6 +75,8 @@ pub(crate) struct Sampling<'a> {
     pub ground: f64,
     /// The structure's reference pose.
     pub pose0: Pose,
+    /// The structure's orientation as placed (level, as built).
+    pub built: UnitQuaternion<f64>,
 }
 
 /// One probe sample (prototype units).
@@ -87,6 +89,7 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
         down,
         ground,
         pose0,
+        built,
     } = *at;
     let n = s.scaling.n;
     let upl = up.unwrap_or(f64::NAN);
@@ -122,6 +125,7 @@ pub(crate) fn probe(cw: &CoupledWorld, at: &Sampling) -> ProbeSample {
     p.settlement_m = (pose0.0.z - c.pos.z) * n;
     p.horizontal_displacement_m = (c.pos.x - pose0.0.x) * n;
     p.tilt_deg = (c.orientation * pose0.1.inverse()).angle().to_degrees();
+    p.absolute_tilt_deg = (c.orientation * built.inverse()).angle().to_degrees();
     p.discharge_m3_s_per_m = discharge(cw, base.x_down, n);
     p
 }

@@ -107,6 +107,8 @@ struct Runner<'a> {
     wall: Instant,
     /// Wall time of the run's earlier parts (a resume).
     wall_before: f64,
+    /// The summary's events already handed to the outputs.
+    events_written: usize,
 }
 
 /// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
@@ -181,6 +183,7 @@ fn run_state(
         last_checkpoint: Instant::now(),
         wall,
         wall_before: st.summary.wall_time_s,
+        events_written: 0,
     };
     runner.run(st, progress)
 }
@@ -300,7 +303,7 @@ impl Runner<'_> {
         progress: &mut dyn FnMut(&Progress),
     ) -> Result<Summary, RunError> {
         self.replay(&st)?;
-        let mut events_written = st.summary.events.len();
+        self.events_written = st.summary.events.len();
         let mut stage_start = Instant::now();
         while let Some(stage) = st.stage {
             progress(&Progress {
@@ -348,12 +351,12 @@ impl Runner<'_> {
                 }
                 return Err(self.stopped(stage, t));
             }
-            self.end_stage(&mut st, stage, &mut stage_start, &mut events_written)?;
+            self.end_stage(&mut st, stage, &mut stage_start)?;
             if self.opts.stop_after == Some(stage) {
                 break;
             }
         }
-        self.finish(st, events_written)
+        self.finish(st)
     }
 
     /// On a resume the files are rewritten from the kept samples and events (the trajectory
@@ -431,6 +434,9 @@ impl Runner<'_> {
         let (mut nw, mut placed) = place_structures(s, w, &st.specs)?;
         st.ground = s.scaling.length_to_model(placed[0].ground_level_m);
         let z_placed: Vec<f64> = nw.clumps.iter().map(|c| c.pos[2]).collect();
+        if let Some(c) = nw.clumps.first() {
+            st.built = c.orientation;
+        }
         // no checkpoint inside: a resume places the structure again
         let ramp = (WET_IN_CHECKS * self.check()).min(0.5 * s.model.settle_max_time_s);
         let mut flow = seat(&mut nw, ramp, &self.opts.stop)?;
@@ -518,7 +524,6 @@ impl Runner<'_> {
         st: &mut RunState,
         stage: Stage,
         stage_start: &mut Instant,
-        events_written: &mut usize,
     ) -> Result<(), RunError> {
         let s = self.s;
         let t_end = st.model_time();
@@ -543,7 +548,7 @@ impl Runner<'_> {
             }
             Phase::Moving => {}
         }
-        self.emit_events(st, events_written)?;
+        self.emit_events(st)?;
         let wall_s = st.summary.stages.last().map_or(0.0, |x| x.wall_s);
         self.log(
             at,
@@ -560,17 +565,18 @@ impl Runner<'_> {
         Ok(())
     }
 
-    /// The events not yet handed to the outputs.
-    fn emit_events(&mut self, st: &RunState, written: &mut usize) -> Result<(), RunError> {
-        for e in &st.summary.events[*written..] {
+    /// Hands the events not yet handed to the outputs (as they happen: a live stream sees
+    /// each before the next probe sample).
+    pub(super) fn emit_events(&mut self, st: &RunState) -> Result<(), RunError> {
+        for e in &st.summary.events[self.events_written..] {
             self.emit(|| Record::Event(e.clone()))?;
         }
-        *written = st.summary.events.len();
+        self.events_written = st.summary.events.len();
         Ok(())
     }
 
     /// The final figures, the outputs closed and `summary.json` written.
-    fn finish(&mut self, st: RunState, mut events_written: usize) -> Result<Summary, RunError> {
+    fn finish(&mut self, st: RunState) -> Result<Summary, RunError> {
         let mut summary = st.summary.clone();
         if let Some((fs, h, dh)) = st.min_fs {
             summary.min_safety_factor = Some(fs);
@@ -582,6 +588,7 @@ impl Runner<'_> {
         {
             summary.final_settlement_m = Some(last.settlement_m);
             summary.final_tilt_deg = Some(last.tilt_deg);
+            summary.final_absolute_tilt_deg = Some(last.absolute_tilt_deg);
         }
         let (steps, time, fluid_steps, hash) = match &st.phase {
             Phase::Dry(w) => (w.steps(), w.time(), 0, w.state_hash()),
@@ -599,7 +606,7 @@ impl Runner<'_> {
         summary.final_state_hash = format!("{hash:016x}");
         summary.completed = st.stage.is_none();
         summary.wall_time_s = self.wall_before + self.wall.elapsed().as_secs_f64();
-        self.emit_events(&st, &mut events_written)?;
+        self.emit_events(&st)?;
         summary.output_s = self.output_time.as_secs_f64();
         self.out.finish()?;
         let path = self.dir.join("summary.json");

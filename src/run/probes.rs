@@ -29,6 +29,11 @@ fn nullable<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     }
 }
 
+/// A probe that a sample written without it did not measure.
+fn not_measured() -> f64 {
+    f64::NAN
+}
+
 /// Numbers of which a human-readable format holds the non-finite as null.
 fn nullable_all<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
     if d.is_human_readable() {
@@ -86,9 +91,14 @@ pub struct ProbeSample {
     /// Structure horizontal displacement (m, downstream positive).
     #[serde(deserialize_with = "nullable")]
     pub horizontal_displacement_m: f64,
-    /// Structure rotation since the submerged equilibrium (degrees).
+    /// Structure rotation since the submerged equilibrium at the end of the water's arrival
+    /// (degrees): the tilt that `failure.failure_tilt_deg` is judged on.
     #[serde(deserialize_with = "nullable")]
     pub tilt_deg: f64,
+    /// Structure rotation from its orientation as placed, level as built (degrees): the
+    /// rotation of `/tf`, which includes what seating and the water's arrival turned it.
+    #[serde(default = "not_measured", deserialize_with = "nullable")]
+    pub absolute_tilt_deg: f64,
     /// Upward flow out of the ground downstream of the structure, per metre (m³/s/m).
     #[serde(deserialize_with = "nullable")]
     pub discharge_m3_s_per_m: f64,
@@ -178,7 +188,7 @@ macro_rules! profile_point {
 
 /// The columns of `probes.csv`, in order: the sample's fields, then the base profile's points
 /// `uplift_p0_kpa` (upstream) to `uplift_p9_kpa`.
-pub const COLUMNS: [Column; 19 + PROFILE_POINTS] = [
+pub const COLUMNS: [Column; 20 + PROFILE_POINTS] = [
     Column {
         name: "stage",
         unit: "",
@@ -275,7 +285,14 @@ pub const COLUMNS: [Column; 19 + PROFILE_POINTS] = [
         Number,
         "deg",
         Some(("structure", "tilt")),
-        "Structure rotation since the submerged equilibrium."
+        "Structure rotation since the submerged equilibrium (the failure criterion's tilt)."
+    ),
+    column!(
+        absolute_tilt_deg,
+        Number,
+        "deg",
+        Some(("structure", "absolute_tilt")),
+        "Structure rotation from its level orientation as placed (the rotation of /tf)."
     ),
     column!(
         discharge_m3_s_per_m,

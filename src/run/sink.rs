@@ -60,8 +60,9 @@ impl Particles {
     }
 }
 
-/// The first structure's pose and box, prototype lengths.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The first structure's pose and box, prototype lengths (also the live stream's `structure`
+/// frame).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StructurePose {
     /// Prototype time (s).
     pub time_s: f64,
@@ -93,8 +94,9 @@ impl StructurePose {
 
 /// A vertical section (x–z) of the fluid through the middle of the width: per cell pore
 /// pressure (kPa), hydraulic head (prototype m above the floor), porosity and superficial
-/// velocity magnitude (m/s); NaN in cells under a structure.
-#[derive(Clone, Debug, PartialEq)]
+/// velocity magnitude (m/s); NaN in cells under a structure (null in the live stream's `fluid`
+/// frame).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FluidSection {
     /// Prototype time (s).
     pub time_s: f64,
@@ -106,7 +108,29 @@ pub struct FluidSection {
     /// Cells along x (a row); the rows go up in z.
     pub columns: usize,
     /// `[pore pressure, head, porosity, speed]` per cell, row by row from the floor.
+    #[serde(with = "cells_nan_as_null")]
     pub values: Vec<[f32; 4]>,
+}
+
+/// Cell values whose NaNs travel as JSON null.
+mod cells_nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[[f32; 4]], s: S) -> Result<S::Ok, S::Error> {
+        let cells: Vec<[Option<f32>; 4]> = v
+            .iter()
+            .map(|c| c.map(|x| x.is_finite().then_some(x)))
+            .collect();
+        cells.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<[f32; 4]>, D::Error> {
+        let cells = Vec::<[Option<f32>; 4]>::deserialize(d)?;
+        Ok(cells
+            .into_iter()
+            .map(|c| c.map(|x| x.unwrap_or(f32::NAN)))
+            .collect())
+    }
 }
 
 impl FluidSection {
@@ -244,6 +268,8 @@ impl FrameSink for LiveSink {
             Record::Probe(p) => Frame::Probe(p.clone()),
             Record::Event(e) => Frame::Event(e.clone()),
             Record::Particles(p) => Frame::Particles(ParticlesFrame::of(p)),
+            Record::Structure(s) => Frame::Structure(*s),
+            Record::Fluid(f) => Frame::Fluid((**f).clone()),
             _ => return Ok(()),
         };
         (self.0.0)(&frame);

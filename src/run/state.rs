@@ -57,6 +57,9 @@ pub(crate) struct RunState {
     /// equilibrium once the water's load is in.
     pub(crate) ground: f64,
     pub(crate) pose0: Pose,
+    /// The structure's orientation as placed, level as built (what its absolute tilt is
+    /// measured from).
+    pub(crate) built: UnitQuaternion<f64>,
     pub(crate) seepage_end: Option<f64>,
     pub(crate) next_probe: f64,
     /// Model time of the next particle frame.
@@ -85,6 +88,7 @@ impl RunState {
             steps_offset: 0,
             ground: 0.0,
             pose0: (Vector3::zeros(), UnitQuaternion::identity()),
+            built: UnitQuaternion::identity(),
             seepage_end: None,
             next_probe: 0.0,
             next_frame: 0.0,

@@ -70,8 +70,12 @@ pub struct Summary {
     pub wetting_tilt_deg: Option<f64>,
     /// Settlement at the end (m).
     pub final_settlement_m: Option<f64>,
-    /// Tilt at the end (degrees).
+    /// Tilt at the end since the submerged equilibrium (degrees; the probes' `tilt_deg`).
     pub final_tilt_deg: Option<f64>,
+    /// Tilt at the end from the level orientation as placed (degrees; the probes'
+    /// `absolute_tilt_deg`, the rotation of `/tf`).
+    #[serde(default)]
+    pub final_absolute_tilt_deg: Option<f64>,
     /// Grains.
     pub particles: usize,
     /// DEM steps.

@@ -102,6 +102,7 @@ impl Runner<'_> {
                 down: m.downstream.map(|k| levels[k].prototype_m),
                 ground: st.ground,
                 pose0: st.pose0,
+                built: st.built,
             },
         );
         st.summary.sampling_s += t_sample.elapsed().as_secs_f64();
@@ -129,6 +130,8 @@ impl Runner<'_> {
             }
             .into());
         }
+        // the sample's events first, as a resume's replay orders them
+        self.emit_events(st)?;
         self.emit(|| Record::Probe(p.clone()))?;
         self.emit(|| pose.map(Record::Structure))?;
         if let Some((grains, fluid)) = frame {

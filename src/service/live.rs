@@ -52,6 +52,9 @@ pub struct Feed {
 struct FeedInner {
     seq: u64,
     replay: VecDeque<Published>,
+    /// The latest `structure` and `fluid` frames: snapshots, of which a late subscriber needs
+    /// only the last (kept out of `replay`, so they do not crowd the probes out of it).
+    snapshots: [Option<Published>; 2],
     closed: bool,
 }
 
@@ -61,6 +64,7 @@ impl Feed {
             inner: Mutex::new(FeedInner {
                 seq: 0,
                 replay: VecDeque::new(),
+                snapshots: [None, None],
                 closed: false,
             }),
             tx: broadcast::channel(BROADCAST_FRAMES).0,
@@ -83,10 +87,16 @@ impl Feed {
             time_s: frame.time_s(),
             kind: frame.kind(),
         };
-        if g.replay.len() == REPLAY_FRAMES {
-            g.replay.pop_front();
+        match f.kind {
+            FrameKind::Structure => g.snapshots[0] = Some(f.clone()),
+            FrameKind::Fluid => g.snapshots[1] = Some(f.clone()),
+            _ => {
+                if g.replay.len() == REPLAY_FRAMES {
+                    g.replay.pop_front();
+                }
+                g.replay.push_back(f.clone());
+            }
         }
-        g.replay.push_back(f.clone());
         // no receivers is fine
         let _ = self.tx.send(f);
     }
@@ -102,12 +112,18 @@ impl Feed {
         self.inner.lock().unwrap_or_else(|e| e.into_inner()).closed = true;
     }
 
-    /// The frames so far, whether the feed is closed, and a receiver for the ones to come
-    /// (taken together, so that nothing falls between them).
+    /// The frames so far (the latest structure and fluid snapshots among them), in order,
+    /// whether the feed is closed, and a receiver for the ones to come (taken together, so
+    /// that nothing falls between them).
     pub fn subscribe(&self) -> (Vec<Published>, bool, broadcast::Receiver<Published>) {
         let g = self.inner.lock().unwrap_or_else(|e| e.into_inner());
         let rx = self.tx.subscribe();
-        (g.replay.iter().cloned().collect(), g.closed, rx)
+        let mut frames: Vec<Published> = g.replay.iter().cloned().collect();
+        for s in g.snapshots.iter().flatten() {
+            let at = frames.partition_point(|f| f.seq < s.seq);
+            frames.insert(at, s.clone());
+        }
+        (frames, g.closed, rx)
     }
 
     /// Connected subscribers.

@@ -297,6 +297,22 @@ pub fn key_hash(key: &str) -> String {
     d.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The cores this process may use (1 when the system does not say).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Worker slots and threads per simulation from what was asked, sharing `cores` between them:
+/// one worker unless asked, and as many threads each as leaves `workers × threads ≤ cores`
+/// (at least one). An API-only node (0 workers) keeps the threads asked, or all the cores.
+pub fn share_cores(workers: Option<usize>, threads: Option<usize>, cores: usize) -> (usize, usize) {
+    let workers = workers.unwrap_or(1);
+    let threads = threads
+        .unwrap_or_else(|| cores.max(1) / workers.max(1))
+        .max(1);
+    (workers, threads)
+}
+
 /// A new random API key (`lv_` and 32 hex digits from two v4 UUIDs' random bits).
 pub fn new_key() -> String {
     format!(
@@ -318,11 +334,12 @@ pub async fn serve(cfg: Config) -> Result<()> {
         .local_addr()
         .map_err(io("the listener's address".into()))?;
     eprintln!(
-        "levee {} serving on http://{addr}/ (dashboard: http://{addr}/dashboard); database {}, {} worker(s) × {} thread(s); data in {}",
+        "levee {} serving on http://{addr}/ (dashboard: http://{addr}/dashboard); database {}, {} worker(s) × {} thread(s) of {} core(s); data in {}",
         env!("CARGO_PKG_VERSION"),
         store::redact(&svc.cfg.database_url()),
         svc.cfg.workers,
         svc.cfg.threads_per_job,
+        cores(),
         svc.cfg.data_dir.display(),
     );
     run_until(svc, listener, shutdown_signal()).await
@@ -361,12 +378,13 @@ pub async fn run_until(
 pub async fn work(cfg: Config) -> Result<()> {
     let svc = Service::open(cfg).await?;
     eprintln!(
-        "levee {} worker {}: database {}, {} job(s) × {} thread(s); data in {}",
+        "levee {} worker {}: database {}, {} job(s) × {} thread(s) of {} core(s); data in {}",
         env!("CARGO_PKG_VERSION"),
         svc.node,
         store::redact(&svc.cfg.database_url()),
         svc.cfg.workers,
         svc.cfg.threads_per_job,
+        cores(),
         svc.cfg.data_dir.display(),
     );
     let workers = worker::start(svc.clone());

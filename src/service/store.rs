@@ -322,6 +322,53 @@ fn pool_options(dialect: Dialect) -> AnyPoolOptions {
     }
 }
 
+/// The schema's migrations of each dialect, `(version, description, SQL)`, embedded in the
+/// binary from `migrations/`.
+const MIGRATIONS: [(i64, &str, &str, &str); 3] = [
+    (
+        1,
+        "jobs",
+        include_str!("../../migrations/sqlite/0001_jobs.sql"),
+        include_str!("../../migrations/postgres/0001_jobs.sql"),
+    ),
+    (
+        2,
+        "attempts",
+        include_str!("../../migrations/sqlite/0002_attempts.sql"),
+        include_str!("../../migrations/postgres/0002_attempts.sql"),
+    ),
+    (
+        3,
+        "admin keys",
+        include_str!("../../migrations/sqlite/0003_admin_keys.sql"),
+        include_str!("../../migrations/postgres/0003_admin_keys.sql"),
+    ),
+];
+
+/// The migrator of `dialect`: the embedded migrations with the checksums (SHA-384 of each
+/// file) that sqlx's `migrate!` computes, so a database it migrated is recognised.
+fn migrator(dialect: Dialect) -> sqlx::migrate::Migrator {
+    use sqlx::SqlSafeStr;
+    use sqlx::migrate::{Migration, MigrationType, Migrator};
+    let migrations = MIGRATIONS
+        .iter()
+        .map(|&(version, description, sqlite, postgres)| {
+            let sql = match dialect {
+                Dialect::Sqlite => sqlite,
+                Dialect::Postgres => postgres,
+            };
+            Migration::new(
+                version,
+                description.into(),
+                MigrationType::Simple,
+                sql.into_sql_str(),
+                sql.starts_with("-- no-transaction"),
+            )
+        })
+        .collect();
+    Migrator::with_migrations(migrations)
+}
+
 /// Whether a SQLite error is the file's (read-only, full, unreadable, locked out of its
 /// journal) rather than the query's: SQLite's primary codes 8, 10, 13 and 14, in their
 /// extended forms too.
@@ -408,11 +455,10 @@ impl SqlStore {
                     url: redact(url),
                     source,
                 })?;
-        match dialect {
-            Dialect::Sqlite => sqlx::migrate!("migrations/sqlite").run(&pool).await,
-            Dialect::Postgres => sqlx::migrate!("migrations/postgres").run(&pool).await,
-        }
-        .map_err(StoreError::Migrate)?;
+        migrator(dialect)
+            .run(&pool)
+            .await
+            .map_err(StoreError::Migrate)?;
         let store = Arc::new(SqlStore {
             pool: std::sync::RwLock::new(pool),
             reset: std::sync::atomic::AtomicBool::new(false),
@@ -987,5 +1033,48 @@ impl JobStore for SqlStore {
 
     fn relayed(&self) -> Option<tokio::sync::broadcast::Receiver<String>> {
         (self.dialect == Dialect::Postgres).then(|| self.frames.subscribe())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The embedded migrations keep the versions and checksums that databases of this schema
+    /// hold in `_sqlx_migrations` (the first 16 bytes of each file's SHA-384, as sqlx's
+    /// `migrate!` records them): a changed checksum would refuse every existing database, so
+    /// a released migration file is never edited.
+    #[test]
+    fn migrations_keep_their_checksums() {
+        let expected = [
+            (
+                Dialect::Sqlite,
+                [
+                    "a39ffc41003f02c7187b49fb98d872ad",
+                    "44e69d2c070e18528ad816890e6f0f13",
+                    "2eb0e4e9901f96b75bbaa36857f210ad",
+                ],
+            ),
+            (
+                Dialect::Postgres,
+                [
+                    "c1beffc4756ba4c6d37415311b3c7a86",
+                    "171c0fc0705254e84f8be673e0c1095c",
+                    "2eb0e4e9901f96b75bbaa36857f210ad",
+                ],
+            ),
+        ];
+        for (dialect, sums) in expected {
+            let m = migrator(dialect);
+            assert_eq!(m.migrations.len(), sums.len());
+            for (k, (mig, sum)) in m.migrations.iter().zip(sums).enumerate() {
+                assert_eq!(mig.version, k as i64 + 1);
+                let hex: String = mig.checksum[..16]
+                    .iter()
+                    .map(|b| format!("{b:02x}"))
+                    .collect();
+                assert_eq!(hex, sum, "{dialect:?} migration {}", mig.version);
+            }
+        }
     }
 }

@@ -126,7 +126,7 @@ fn encode_particles(p: &Particles) -> Result<Vec<u8>, OutputError> {
 
 /// The fluid section as a foxglove.Grid in the `world` frame: the grid's x–y plane turned
 /// onto the world's x–z plane, float32 fields per cell.
-fn encode_fluid(f: &FluidSection) -> Result<Vec<u8>, OutputError> {
+pub(crate) fn encode_fluid(f: &FluidSection) -> Result<Vec<u8>, OutputError> {
     let mut data = Vec::with_capacity(f.values.len() * 16);
     for v in &f.values {
         for x in v {
@@ -177,7 +177,7 @@ fn vector(v: nalgebra::Vector3<f64>) -> V {
 }
 
 /// The structure's pose (`world` → `structure`).
-fn encode_pose(s: &StructurePose) -> Result<Vec<u8>, OutputError> {
+pub(crate) fn encode_pose(s: &StructurePose) -> Result<Vec<u8>, OutputError> {
     let [x, y, z, w] = s.rotation;
     encode(&FrameTransform {
         timestamp: Some(timestamp(s.time_s)),
@@ -189,7 +189,7 @@ fn encode_pose(s: &StructurePose) -> Result<Vec<u8>, OutputError> {
 }
 
 /// The structure's box in its own frame.
-fn encode_scene(s: &StructurePose) -> Result<Vec<u8>, OutputError> {
+pub(crate) fn encode_scene(s: &StructurePose) -> Result<Vec<u8>, OutputError> {
     encode(&SceneUpdate {
         deletions: vec![],
         entities: vec![SceneEntity {

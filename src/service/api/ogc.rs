@@ -3,13 +3,43 @@
 
 use super::*;
 
-pub(super) async fn landing(State((svc, _)): State<AppState>, headers: HeaderMap) -> Json<Value> {
+#[derive(serde::Deserialize)]
+pub(super) struct LandingQuery {
+    f: Option<String>,
+}
+
+/// The landing page: JSON for clients, and for a browser (`Accept: text/html`, or `f=html`) a
+/// page for a person with the same links, the processes and the latest jobs.
+pub(super) async fn landing(
+    State((svc, _)): State<AppState>,
+    Query(q): Query<LandingQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let html = match q.f.as_deref() {
+        Some("html") => true,
+        Some("json") => false,
+        Some(other) => {
+            return Err(invalid(vec![json!({
+                "pointer": "f",
+                "reason": format!("{:?} is not a format of this page: json or html", other.chars().take(40).collect::<String>()),
+            })]));
+        }
+        None => prefers_html(&headers),
+    };
     let b = base(&svc, &headers);
-    Json(json!({
+    if html {
+        return Ok((
+            [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+            landing_html(&b),
+        )
+            .into_response());
+    }
+    Ok(Json(json!({
         "title": "levee",
         "description": "Coupled DEM / pore-fluid simulation of flood-induced failure of levees and hydraulic structures (OGC API - Processes).",
         "links": [
             link(format!("{b}/"), "self", "application/json", "this document"),
+            link(format!("{b}/?f=html"), "alternate", "text/html", "this document as HTML"),
             link(format!("{b}/api"), "service-desc", "application/vnd.oai.openapi+json;version=3.0", "the API definition"),
             link(format!("{b}/conformance"), &format!("{REL}conformance"), "application/json", "conformance classes"),
             link(format!("{b}/processes"), &format!("{REL}processes"), "application/json", "processes"),
@@ -17,6 +47,111 @@ pub(super) async fn landing(State((svc, _)): State<AppState>, headers: HeaderMap
             link(format!("{b}/dashboard"), "alternate", "text/html", "dashboard"),
         ]
     }))
+    .into_response())
+}
+
+/// Whether a request's `Accept` header asks for HTML before JSON (as a browser's does).
+fn prefers_html(headers: &HeaderMap) -> bool {
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let at = |t: &str| accept.find(t);
+    match (at("text/html"), at("application/json")) {
+        (Some(h), Some(j)) => h < j,
+        (Some(_), None) => true,
+        _ => false,
+    }
+}
+
+/// `s` with the characters HTML gives a meaning escaped.
+fn escape_html(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&#39;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// The landing page for a person: what levee is, where to start, and the API's parts.
+fn landing_html(b: &str) -> String {
+    let b = escape_html(b);
+    let rows = [
+        (
+            "dashboard",
+            "/dashboard",
+            "submit a preset or a scenario and watch jobs live: probes against the head difference, the side view, the verdict and every result",
+        ),
+        (
+            "processes",
+            "/processes",
+            "what the service runs: levee-failure (the simulation, asynchronous), levee-screening (the classical design checks, synchronous) and echo",
+        ),
+        (
+            "jobs",
+            "/jobs",
+            "the job list with statuses and links to results (JSON)",
+        ),
+        (
+            "API definition",
+            "/api",
+            "the OpenAPI 3.0 document of every route",
+        ),
+        (
+            "conformance",
+            "/conformance",
+            "the OGC API - Processes conformance classes",
+        ),
+        (
+            "this page as JSON",
+            "/?f=json",
+            "the landing page for clients",
+        ),
+    ];
+    let mut items = String::new();
+    for (name, path, what) in rows {
+        items.push_str(&format!(
+            "<li><a href=\"{b}{path}\">{name}</a> — {}</li>\n",
+            escape_html(what)
+        ));
+    }
+    format!(
+        r#"<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>levee</title>
+<link rel="alternate" type="application/json" href="{b}/?f=json">
+<style>
+body {{ font: 16px/1.5 system-ui, sans-serif; max-width: 46rem; margin: 2rem auto; padding: 0 1rem; color: #1d2733; }}
+h1 {{ margin-bottom: 0.2rem; }}
+.lead {{ color: #4a5868; margin-top: 0; }}
+a.start {{ display: inline-block; background: #1f6feb; color: #fff; padding: 0.5rem 1rem; border-radius: 4px; text-decoration: none; }}
+li {{ margin: 0.35rem 0; }}
+code {{ background: #eef1f4; padding: 0 0.25rem; border-radius: 3px; }}
+</style>
+</head>
+<body>
+<h1>levee</h1>
+<p class="lead">Coupled DEM / pore-fluid simulation of flood-induced piping, heave and uplift of levees and hydraulic structures, served as an OGC API – Processes.</p>
+<p><a class="start" href="{b}/dashboard">Open the dashboard</a></p>
+<h2>The API</h2>
+<ul>
+{items}</ul>
+<h2>From a script</h2>
+<p>Submit a scenario with <code>POST {b}/processes/levee-failure/execution</code> and a body <code>{{"inputs": {{"scenario": …}}}}</code>; the answer's <code>Location</code> is the job, whose <code>results</code> link gives the summary, the probe series, the plots and the trajectory (MCAP). <code>levee submit SCENARIO --server {b} --follow</code> does the same from the command line.</p>
+</body>
+</html>
+"#
+    )
 }
 
 /// The dashboard page, with the presets written into it.
