@@ -323,14 +323,26 @@ paths:
   /jobs/{jobID}/plots/{file}:
     get:
       tags: [Extensions]
-      summary: A plot of a finished job
+      summary: A figure of a job
+      description: >-
+        The probe figures (levels.svg, settlement_tilt.svg, uplift.svg,
+        toe_porosity_gradient.svg, exit_gradient_safety.svg, uplift_profile.svg) of a running
+        job, or against time, are drawn on request from its probe table so far, with its
+        scenario's failure criteria; the other files (PNG, particles_side) are those drawn
+        when the job ended.
       operationId: getPlot
       parameters:
         - $ref: '#/components/parameters/jobID'
         - name: file
           in: path
           required: true
-          schema: { type: string }
+          schema: { type: string, pattern: '^[A-Za-z0-9_-]+[.](png|svg)$' }
+        - name: x
+          in: query
+          required: false
+          description: The probe figures' x axis (the rise's head difference, or time).
+          schema: { type: string, enum: [head_difference, time] }
+        - $ref: '#/components/parameters/apiKey'
       responses:
         '200':
           description: The figure.

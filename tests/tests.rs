@@ -15,6 +15,7 @@ mod frames;
 mod hardening;
 mod layers;
 mod placement;
+mod presets;
 mod run;
 mod scenario;
 mod screening;

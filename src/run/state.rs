@@ -102,6 +102,7 @@ impl RunState {
                 scenario: s.spec.name.clone(),
                 particles: specs.len(),
                 dem_dt_s: s.dem_dt_s,
+                failure_criteria: Some(s.spec.failure.clone()),
                 scaling: s
                     .scaling
                     .table()

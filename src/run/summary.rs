@@ -76,6 +76,10 @@ pub struct Summary {
     /// `absolute_tilt_deg`, the rotation of `/tf`).
     #[serde(default)]
     pub final_absolute_tilt_deg: Option<f64>,
+    /// The thresholds the first settlement and the failure were judged on (the scenario's
+    /// `failure`).
+    #[serde(default)]
+    pub failure_criteria: Option<crate::scenario::spec::Failure>,
     /// Grains.
     pub particles: usize,
     /// DEM steps.

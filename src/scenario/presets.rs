@@ -1,16 +1,16 @@
 //! The presets of `levee preset` and of the service's dashboard: the paper's simulation, a small
 //! one for trying things, and verification set-ups.
 
-/// Name, one-line description and document of each preset.
+/// Name, short label (what it is and how long it runs) and document of each preset.
 pub const PRESETS: [(&str, &str, &str); 3] = [
     (
         "el-shamy",
-        "the paper's simulation (Table 1: 22,303 grains, 100 g, 100 Pa/s, tailwater 1.0 m)",
+        "the paper's run: 22,303 grains at 100 g (about 100 min on 2 cores)",
         include_str!("../../api/examples/el-shamy.json"),
     ),
     (
         "quick-levee",
-        "the same story with about 1,600 coarser grains",
+        "the same story with 1,600 coarser grains (about 1 min on 2 cores)",
         include_str!("../../api/examples/quick-levee.json"),
     ),
     (

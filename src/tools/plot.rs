@@ -1,13 +1,23 @@
 //! `levee plot DIR`: the pictures an engineer looks at, from a run's outputs, as PNG and SVG in
-//! `DIR/plots/` (after the figures of the reference paper):
+//! `DIR/plots/` (after the figures of the reference paper). The rise's probes go against the
+//! head difference H, each panel with its axis, ticks and unit, the series of one unit on one
+//! scale, and the run's failure criteria as dashed lines:
 //!
-//! * `uplift_profile`: pore pressure under the base at several upstream levels (Fig. 3);
-//! * `settlement_tilt`: settlement and tilt of the structure against the upstream level (Fig. 5);
+//! * `levels`: the upstream and downstream levels and H against time;
+//! * `settlement_tilt`: settlement and tilt of the structure (Fig. 5), with the first
+//!   settlement's and the failure's thresholds; the tilt since the submerged equilibrium (the
+//!   one judged) and from level as placed;
+//! * `uplift`: the water's uplift on the base, from zero;
 //! * `toe_porosity_gradient`: porosity and critical gradient at the downstream toe (Fig. 6);
-//! * `exit_gradient_safety`: exit gradient and safety factor against piping (Fig. 7);
+//! * `exit_gradient_safety`: exit and critical gradient on one scale and the safety factor
+//!   against heave with FS = 1 (Fig. 7);
+//! * `uplift_profile`: pore pressure under the base at several head differences (Fig. 3);
 //! * `particles_side`: a side view of the grains at the end of the run coloured by their
 //!   displacement since the structure was placed, with the structure's outline (Figs. 4, 8),
 //!   from the run's checkpoints.
+//!
+//! The service draws the same probe figures of a running job from its probe table so far
+//! ([`probe_figure_svg`]).
 //!
 //! Text is drawn with the DejaVu Sans font of the system (`fonts-dejavu-core` on Debian).
 
@@ -22,6 +32,7 @@ use crate::run::checkpoint;
 use crate::run::probes::{self, PROFILE_POINTS, ProbeSample};
 use crate::run::stage::Stage;
 use crate::run::state::RunState;
+use crate::scenario::spec::Failure;
 
 const FONT_PATHS: [&str; 3] = [
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
@@ -68,45 +79,319 @@ fn err<E: std::fmt::Debug>(e: E) -> ToolError {
     ToolError::invalid(format!("drawing: {e:?}"))
 }
 
-/// Stacked panels of series against one x axis.
+/// One line of a panel.
+struct Line {
+    label: &'static str,
+    y: Vec<f64>,
+}
+
+/// A panel of a figure: lines of one unit on a shared scale, with reference levels.
+struct Panel {
+    y_label: &'static str,
+    lines: Vec<Line>,
+    /// Horizontal reference lines (a criterion's level) with their labels.
+    thresholds: Vec<(String, f64)>,
+    /// Whether the scale starts at zero (a force, whose changes mean little without it).
+    from_zero: bool,
+}
+
+const LINE_COLOURS: [RGBColor; 3] = [
+    RGBColor(31, 94, 190),
+    RGBColor(214, 104, 38),
+    RGBColor(27, 127, 59),
+];
+const THRESHOLD_COLOURS: [RGBColor; 2] = [RGBColor(200, 140, 0), RGBColor(190, 30, 30)];
+
+/// Stacked panels of series against one x axis, each with its axis, ticks and units, its
+/// lines on one scale and its thresholds as dashed lines, with a legend where a panel holds
+/// more than one line.
 fn panels<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
     x_label: &str,
     x: &[f64],
-    series: &[(&str, &[f64])],
+    panels: &[Panel],
 ) -> Result<()> {
     root.fill(&WHITE).map_err(err)?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
-    let areas = root.split_evenly((series.len(), 1));
+    let areas = root.split_evenly((panels.len(), 1));
     let (x0, x1) = range(x);
-    for ((name, y), area) in series.iter().zip(areas) {
-        let (y0, y1) = range(y);
+    for (panel, area) in panels.iter().zip(areas) {
+        let mut all: Vec<f64> = panel
+            .lines
+            .iter()
+            .flat_map(|l| l.y.iter().copied())
+            .collect();
+        all.extend(panel.thresholds.iter().map(|t| t.1));
+        if panel.from_zero {
+            all.push(0.0);
+        }
+        let (y0, y1) = range(&all);
         let mut chart = ChartBuilder::on(&area)
             .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(64)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(err)?;
         chart
             .configure_mesh()
             .x_desc(x_label)
-            .y_desc(*name)
+            .y_desc(panel.y_label)
+            .x_labels(8)
+            .y_labels(6)
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(err)?;
-        let pts: Vec<(f64, f64)> = x
-            .iter()
-            .zip(y.iter())
-            .filter(|(a, b)| a.is_finite() && b.is_finite())
-            .map(|(a, b)| (*a, *b))
-            .collect();
-        chart
-            .draw_series(LineSeries::new(pts, BLUE.stroke_width(2)))
-            .map_err(err)?;
+        for (k, line) in panel.lines.iter().enumerate() {
+            let colour = LINE_COLOURS[k % LINE_COLOURS.len()];
+            let pts: Vec<(f64, f64)> = x
+                .iter()
+                .zip(line.y.iter())
+                .filter(|(a, b)| a.is_finite() && b.is_finite())
+                .map(|(a, b)| (*a, *b))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
+                .map_err(err)?
+                .label(line.label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+        }
+        for (label, level) in &panel.thresholds {
+            // a limit (failure, FS = 1) in red, an earlier mark in amber
+            let limit = label.starts_with("failure") || label.starts_with("FS");
+            let colour = THRESHOLD_COLOURS[usize::from(limit)];
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(x0, *level), (x1, *level)],
+                    8,
+                    5,
+                    colour.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label(label.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+        }
+        if panel.lines.len() + panel.thresholds.len() > 1 {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .draw()
+                .map_err(err)?;
+        }
     }
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// What the probe figures put on their x axis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum XAxis {
+    /// The head difference H (upstream minus downstream level) of the rise's samples, as the
+    /// paper plots them.
+    HeadDifference,
+    /// Prototype time, over every wet sample.
+    Time,
+}
+
+/// The probe figures of [`plot`] and of the service's plots, by stem.
+pub const PROBE_FIGURES: [&str; 6] = [
+    "levels",
+    "settlement_tilt",
+    "uplift",
+    "toe_porosity_gradient",
+    "exit_gradient_safety",
+    "uplift_profile",
+];
+
+/// Draws the probe figure `stem` of `samples` on `root`, the failure thresholds of
+/// `criteria` as reference lines. The rise's samples go against H; before the rise (or with
+/// [`XAxis::Time`]) every sample goes against time. `false` when `stem` is not a probe
+/// figure.
+fn probe_figure<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    stem: &str,
+    samples: &[ProbeSample],
+    criteria: &Failure,
+    x_axis: XAxis,
+) -> Result<bool> {
+    let rise: Vec<&ProbeSample> = samples.iter().filter(|p| p.stage == Stage::Rise).collect();
+    let by_head = x_axis == XAxis::HeadDifference && !rise.is_empty() && stem != "levels";
+    let rows: Vec<&ProbeSample> = if by_head {
+        rise
+    } else {
+        samples.iter().collect()
+    };
+    let pick = |f: fn(&ProbeSample) -> f64| -> Vec<f64> { rows.iter().map(|p| f(p)).collect() };
+    let (x, x_label) = if by_head {
+        (
+            pick(|p| p.head_difference_m),
+            "head difference H = upstream − downstream level (m)",
+        )
+    } else {
+        (pick(|p| p.time_s), "time (s, prototype)")
+    };
+    let line = |label: &'static str, f: fn(&ProbeSample) -> f64| Line { label, y: pick(f) };
+    let panel = |y_label: &'static str, lines: Vec<Line>| Panel {
+        y_label,
+        lines,
+        thresholds: Vec::new(),
+        from_zero: false,
+    };
+    let (title, list): (&str, Vec<Panel>) = match stem {
+        "levels" => (
+            "Water levels",
+            vec![
+                panel(
+                    "level (m above the floor)",
+                    vec![
+                        line("upstream", |p| p.upstream_level_m),
+                        line("downstream", |p| p.downstream_level_m),
+                    ],
+                ),
+                panel(
+                    "head difference H (m)",
+                    vec![line("H", |p| p.head_difference_m)],
+                ),
+            ],
+        ),
+        "settlement_tilt" => (
+            "Structure settlement and tilt",
+            vec![
+                Panel {
+                    thresholds: vec![
+                        (
+                            format!("first settlement {} m", criteria.first_settlement_m),
+                            criteria.first_settlement_m,
+                        ),
+                        (
+                            format!("failure {} m", criteria.failure_settlement_m),
+                            criteria.failure_settlement_m,
+                        ),
+                    ],
+                    ..panel(
+                        "settlement (m)",
+                        vec![line("settlement", |p| p.settlement_m)],
+                    )
+                },
+                Panel {
+                    thresholds: vec![(
+                        format!("failure {}°", criteria.failure_tilt_deg),
+                        criteria.failure_tilt_deg,
+                    )],
+                    ..panel(
+                        "tilt (deg)",
+                        vec![
+                            line("since the submerged equilibrium (judged)", |p| p.tilt_deg),
+                            line("from level as placed (/tf)", |p| p.absolute_tilt_deg),
+                        ],
+                    )
+                },
+            ],
+        ),
+        "uplift" => (
+            "Uplift on the base",
+            vec![Panel {
+                from_zero: true,
+                ..panel("uplift (kN/m)", vec![line("uplift", |p| p.uplift_kn_per_m)])
+            }],
+        ),
+        "toe_porosity_gradient" => (
+            "Downstream toe: porosity and critical gradient",
+            vec![
+                panel("porosity (–)", vec![line("porosity", |p| p.toe_porosity)]),
+                panel(
+                    "critical gradient i_c (–)",
+                    vec![line("i_c", |p| p.critical_gradient_toe)],
+                ),
+            ],
+        ),
+        "exit_gradient_safety" => (
+            "Exit gradient and safety factor against heave",
+            vec![
+                panel(
+                    "gradient at the toe (–)",
+                    vec![
+                        line("exit gradient i", |p| p.exit_gradient_toe),
+                        line("critical gradient i_c", |p| p.critical_gradient_toe),
+                    ],
+                ),
+                Panel {
+                    thresholds: vec![("FS = 1".into(), 1.0)],
+                    from_zero: true,
+                    ..panel(
+                        "FS = i_c / i (–)",
+                        vec![line("FS", |p| p.safety_factor.unwrap_or(f64::NAN))],
+                    )
+                },
+            ],
+        ),
+        "uplift_profile" => {
+            let heads: Vec<f64> = rows.iter().map(|p| p.head_difference_m).collect();
+            let picks = 6.min(rows.len());
+            let curves: Vec<(f64, Vec<f64>)> = (0..picks)
+                .map(|j| {
+                    let i = if picks == 1 {
+                        0
+                    } else {
+                        j * (rows.len() - 1) / (picks - 1)
+                    };
+                    let prof = (0..PROFILE_POINTS)
+                        .map(|k| {
+                            rows[i]
+                                .uplift_profile_kpa
+                                .get(k)
+                                .copied()
+                                .unwrap_or(f64::NAN)
+                        })
+                        .collect();
+                    (heads[i], prof)
+                })
+                .collect();
+            profiles(root, &curves)?;
+            return Ok(true);
+        }
+        _ => return Ok(false),
+    };
+    panels(root, title, x_label, &x, &list)?;
+    Ok(true)
+}
+
+/// The probe figure `stem` of `samples` as SVG text (the service's plots of a running job);
+/// `None` when `stem` is not a probe figure.
+pub fn probe_figure_svg(
+    stem: &str,
+    samples: &[ProbeSample],
+    criteria: &Failure,
+    x_axis: XAxis,
+) -> Result<Option<String>> {
+    ensure_font()?;
+    if samples.is_empty() {
+        return Err(ToolError::invalid("no probe samples yet"));
+    }
+    let mut svg = String::new();
+    let drawn = probe_figure(
+        SVGBackend::with_string(&mut svg, figure_size(stem)).into_drawing_area(),
+        stem,
+        samples,
+        criteria,
+        x_axis,
+    )?;
+    Ok(drawn.then_some(svg))
+}
+
+/// The pixel size of a probe figure.
+fn figure_size(stem: &str) -> (u32, u32) {
+    match stem {
+        "uplift" | "uplift_profile" => (900, 520),
+        _ => (900, 700),
+    }
 }
 
 /// Base pressure profiles at several heads.
@@ -119,7 +404,7 @@ fn profiles<DB: DrawingBackend>(
     let (y0, y1) = range(&all);
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Uplift pressure under the base (upstream at 0)",
+            "Pore pressure under the base at several head differences H (upstream at 0)",
             ("sans-serif", 22),
         )
         .margin(14)
@@ -145,7 +430,7 @@ fn profiles<DB: DrawingBackend>(
         chart
             .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
             .map_err(err)?
-            .label(format!("head {head:.2} m"))
+            .label(format!("H = {head:.2} m"))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
     }
     chart
@@ -255,73 +540,28 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>> {
     let out = dir.join("plots");
     std::fs::create_dir_all(&out).map_err(ToolError::io("creating", &out))?;
     let mut files = Vec::new();
-    // the samples of the rise stage, or all when there is none
-    let rise: Vec<&ProbeSample> = all.iter().filter(|p| p.stage == Stage::Rise).collect();
-    let rows: Vec<&ProbeSample> = if rise.is_empty() {
-        all.iter().collect()
-    } else {
-        rise
-    };
-    if rows.is_empty() {
+    if all.is_empty() {
         return Err(ToolError::invalid(format!(
             "{} holds no probe samples to plot",
             path.display()
         )));
     }
-    let pick = |f: fn(&ProbeSample) -> f64| -> Vec<f64> { rows.iter().map(|p| f(p)).collect() };
-    let level = pick(|p| p.upstream_level_m);
-    let x_label = "upstream level (m above the floor)";
-    let (set, tilt) = (pick(|p| p.settlement_m), pick(|p| p.tilt_deg));
-    figure!(out, files, "settlement_tilt", (900, 700), |a| panels(
-        a,
-        "Structure settlement and tilt",
-        x_label,
-        &level,
-        &[("settlement (m)", &set), ("tilt (deg)", &tilt)]
-    ));
-    let (por, ic) = (pick(|p| p.toe_porosity), pick(|p| p.critical_gradient_toe));
-    figure!(out, files, "toe_porosity_gradient", (900, 700), |a| panels(
-        a,
-        "Downstream toe: porosity and critical gradient",
-        x_label,
-        &level,
-        &[("porosity", &por), ("critical gradient i_c", &ic)]
-    ));
-    let (ie, fs) = (
-        pick(|p| p.exit_gradient_toe),
-        pick(|p| p.safety_factor.unwrap_or(f64::NAN)),
-    );
-    figure!(out, files, "exit_gradient_safety", (900, 700), |a| panels(
-        a,
-        "Exit gradient and safety factor against piping",
-        x_label,
-        &level,
-        &[("exit gradient i", &ie), ("FS = i_c / i", &fs)]
-    ));
-    // profiles at up to six heads spread over the rows
-    let heads = pick(|p| p.head_m);
-    let point = |p: &ProbeSample, k: usize| p.uplift_profile_kpa.get(k).copied();
-    let prof: Vec<Vec<f64>> = (0..PROFILE_POINTS)
-        .map(|k| {
-            rows.iter()
-                .map(|p| point(p, k).unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
-    let picks = 6.min(rows.len());
-    let curves: Vec<(f64, Vec<f64>)> = (0..picks)
-        .map(|j| {
-            let i = if picks == 1 {
-                0
-            } else {
-                j * (rows.len() - 1) / (picks - 1)
-            };
-            (heads[i], prof.iter().map(|c| c[i]).collect())
-        })
-        .collect();
-    figure!(out, files, "uplift_profile", (900, 600), |a| profiles(
-        a, &curves
-    ));
+    // the thresholds the run was judged on (summary.json), else the scenario's defaults
+    let criteria = std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<crate::run::summary::Summary>(&b).ok())
+        .and_then(|s| s.failure_criteria)
+        .unwrap_or_default();
+    for stem in PROBE_FIGURES {
+        figure!(out, files, stem, figure_size(stem), |a| probe_figure(
+            a,
+            stem,
+            &all,
+            &criteria,
+            XAxis::HeadDifference
+        )
+        .map(|_| ()));
+    }
     side_view_figure(dir, &out, &mut files)?;
     Ok(files)
 }

@@ -1,5 +1,6 @@
 """The dashboard in headless Chromium: upload a scenario, submit it, see the live
-plots fill and the side view of the particles drawn, see the job finish."""
+figures (drawn by the server, with real axes and ticks) and the side view of the particles,
+see the job finish with its verdict and links to every result."""
 
 import shutil
 import time
@@ -43,14 +44,38 @@ def test_dashboard_submits_and_follows_a_job(server):  # noqa: F811
         assert driver.execute_script("return side !== null && side.x.length") == 100 + driver.execute_script(
             "return side.structure.length"
         )
-        # the plots were drawn: the level plot's canvas has coloured pixels
-        coloured = driver.execute_script(
-            """const c = document.getElementById('p-level').getContext('2d');
-               const d = c.getImageData(0, 0, 520, 260).data; let k = 0;
-               for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 150 && d[i] < 120) k++;
-               return k;"""
+        # quick-levee is the preset chosen by default; el-shamy says how long it takes
+        assert driver.execute_script("return document.getElementById('preset').value") == "quick-levee"
+        labels = {o.get_attribute("value"): o.text for o in driver.find_elements(By.CSS_SELECTOR, "#preset option")}
+        assert "min on 2 cores" in labels["el-shamy"], labels
+        # the figures were drawn by the server: each loaded, each an SVG with numbered ticks
+        t = time.time()
+        while driver.execute_script(
+            "return [...document.querySelectorAll('.plots img')].filter(i => i.dataset.loaded === '1').length"
+        ) < 5:
+            assert time.time() - t < 20, "the five figures load"
+            time.sleep(0.2)
+        ticks = driver.execute_async_script(
+            """const done = arguments[arguments.length - 1];
+               Promise.all([...document.querySelectorAll('.plots img')].map(i => fetch(i.src).then(r => r.text())))
+                 .then(svgs => done(svgs.map(t => {
+                   const d = new DOMParser().parseFromString(t, 'image/svg+xml');
+                   return [...d.querySelectorAll('text')].filter(e => /^-?[0-9.]+(e-?[0-9]+)?$/.test(e.textContent.trim())).length;
+                 })));"""
         )
-        assert coloured > 50, coloured
+        assert len(ticks) == 5 and min(ticks) >= 8, f"numbered tick labels per figure: {ticks}"
+        # the verdict of the finished job, from its summary: the tiny levee first settles and
+        # does not fail
+        t = time.time()
+        while "at H =" not in driver.find_element(By.CSS_SELECTOR, "#verdict [data-k=first]").text:
+            assert time.time() - t < 10, driver.find_element(By.ID, "verdict").text
+            time.sleep(0.2)
+        assert "none by H =" in driver.find_element(By.CSS_SELECTOR, "#verdict [data-k=failure]").text
+        assert " at H = " in driver.find_element(By.CSS_SELECTOR, "#verdict [data-k=fs]").text
+        # links to every result
+        hrefs = [a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#links a")]
+        for want in ("/results", "/probes?f=csv", "format=pi-xml", "/trajectory.mcap", "app.foxglove.dev"):
+            assert any(want in h for h in hrefs), (want, hrefs)
         t = time.time()
         while not any("successful" in r.text for r in driver.find_elements(By.CSS_SELECTOR, "#jobs tr.job")):
             assert time.time() - t < 5, "the job list shows the job successful"

@@ -664,22 +664,95 @@ pub(super) async fn trajectory(
     serve_file(p, "application/x-mcap", req).await
 }
 
+#[derive(serde::Deserialize)]
+pub(super) struct PlotQuery {
+    /// `head_difference` (default) or `time`.
+    x: Option<String>,
+}
+
+/// A job's figure: a probe figure (`STEM.svg` of [`PROBE_FIGURES`]) of a running job, or
+/// against time, is drawn now from its probe table so far, with the failure criteria of its
+/// scenario; the rest are the files `levee plot` wrote when it ended.
 pub(super) async fn plot_file(
     State((svc, _)): State<AppState>,
     Path((id, file)): Path<(String, String)>,
+    Query(q): Query<PlotQuery>,
     req: Request,
 ) -> ApiResult<Response> {
+    use crate::tools::plot::{PROBE_FIGURES, XAxis};
     let ok = !file.contains('/')
         && !file.contains("..")
         && (file.ends_with(".png") || file.ends_with(".svg"));
     if !ok {
         return Err(ApiError::bad("a plot is NAME.png or NAME.svg"));
     }
-    let p = job_file(&svc, &asker(&req), &id, &format!("plots/{file}")).await?;
+    let x_axis = match q.x.as_deref() {
+        None | Some("head_difference") => XAxis::HeadDifference,
+        Some("time") => XAxis::Time,
+        Some(_) => {
+            return Err(invalid(vec![
+                json!({ "pointer": "x", "reason": "the x axis is head_difference or time" }),
+            ]));
+        }
+    };
+    let who = asker(&req);
+    let stem = file
+        .strip_suffix(".svg")
+        .filter(|s| PROBE_FIGURES.contains(s));
+    if let Some(stem) = stem {
+        let j = readable(&svc, &who.0, who.1.as_deref(), &id).await?;
+        let written = svc.job_dir(j.id).join("plots").join(&file);
+        if !(j.status.is_final() && x_axis == XAxis::HeadDifference && written.is_file()) {
+            let table = job_file(&svc, &who, &id, "probes.csv").await?;
+            let text = crate::files::read_text_limited(
+                &table,
+                crate::files::MAX_TABLE_BYTES,
+                "probe table",
+            )
+            .map_err(|e| ApiError::internal_msg(format!("reading the probe table: {e}")))?;
+            let samples = crate::run::probes::read_csv(&text)
+                .map_err(|e| ApiError::internal_msg(format!("reading the probe table: {e}")))?;
+            if samples.is_empty() {
+                return Err(ApiError::new(
+                    StatusCode::NOT_FOUND,
+                    "urn:levee:error:not-found",
+                    "Not found",
+                    format!("job {id} has no probe samples yet"),
+                ));
+            }
+            let criteria = failure_criteria(&j.inputs);
+            let stem = stem.to_string();
+            let svg = tokio::task::spawn_blocking(move || {
+                crate::tools::plot::probe_figure_svg(&stem, &samples, &criteria, x_axis)
+            })
+            .await
+            .map_err(|e| ApiError::internal_msg(format!("drawing a figure: {e}")))?
+            .map_err(|e| ApiError::internal_msg(format!("drawing a figure: {e}")))?
+            .ok_or_else(|| ApiError::internal_msg("not a probe figure"))?;
+            return Ok((
+                [
+                    (header::CONTENT_TYPE, "image/svg+xml"),
+                    (header::CACHE_CONTROL, "no-store"),
+                ],
+                svg,
+            )
+                .into_response());
+        }
+    }
+    let p = job_file(&svc, &who, &id, &format!("plots/{file}")).await?;
     let ty = if file.ends_with(".png") {
         "image/png"
     } else {
         "image/svg+xml"
     };
     serve_file(p, ty, req).await
+}
+
+/// The failure criteria of a job's scenario (its inputs' `scenario.failure`), the defaults
+/// where it names none.
+fn failure_criteria(inputs: &str) -> crate::scenario::spec::Failure {
+    serde_json::from_str::<Value>(inputs)
+        .ok()
+        .and_then(|v| serde_json::from_value(v["scenario"]["failure"].clone()).ok())
+        .unwrap_or_default()
 }
