@@ -149,8 +149,12 @@ paths:
         - name: status
           in: query
           required: false
-          description: Comma-separated statuses.
-          schema: { type: string }
+          description: The statuses to list (repeated, or comma-separated in one value).
+          style: form
+          explode: true
+          schema:
+            type: array
+            items: { type: string, enum: [accepted, running, successful, failed, dismissed] }
         - name: processID
           in: query
           required: false
@@ -166,7 +170,7 @@ paths:
         - name: offset
           in: query
           required: false
-          schema: { type: integer, minimum: 0, default: 0 }
+          schema: { type: integer, format: int64, minimum: 0, maximum: 9223372036854775807, default: 0 }
         - $ref: '#/components/parameters/apiKey'
       responses:
         '200':
@@ -244,16 +248,23 @@ paths:
       responses:
         '101':
           description: Switching to the WebSocket protocol.
-        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/NotFound' }
+        '426':
+          description: A request without the WebSocket upgrade, for a job that exists.
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/exception' }
   /jobs/{jobID}/foxglove:
     get:
       tags: [Extensions]
       summary: Live job over the Foxglove WebSocket protocol
       description: |
         Upgrade with subprotocol `foxglove.sdk.v1` or `foxglove.websocket.v1`: serverInfo and
-        advertise (`/probes`, `/events` as JSON, `/particles` as foxglove.PointCloud), then
-        binary message frames for the subscribed channels, the frames so far first.
+        advertise (`/probes`, `/events` as JSON; `/particles` as foxglove.PointCloud, `/tf`
+        as foxglove.FrameTransform, `/structure` as foxglove.SceneUpdate, `/fluid` as
+        foxglove.Grid), then binary message frames for the subscribed channels, the frames so
+        far first; closed with the final status as the reason when the job ends.
       operationId: getFoxglove
       parameters:
         - $ref: '#/components/parameters/jobID'
@@ -261,8 +272,13 @@ paths:
       responses:
         '101':
           description: Switching to the WebSocket protocol.
-        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/NotFound' }
+        '426':
+          description: A request without the WebSocket upgrade, for a job that exists.
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/exception' }
   /jobs/{jobID}/trajectory.mcap:
     get:
       tags: [Extensions]
@@ -300,7 +316,7 @@ paths:
           in: query
           required: false
           description: >-
-            As f, or a format for flood-forecasting platforms: pi-xml and pi-json (Delft-FEWS
+            As f (and it wins where both are given), or a format for flood-forecasting platforms: pi-xml and pi-json (Delft-FEWS
             PI time series, one series per probe and location), csv-long (one row per value).
           schema: { type: string, enum: [json, csv, pi-xml, pi-json, csv-long] }
         - name: t0
@@ -502,6 +518,8 @@ components:
         links: { type: array, items: { $ref: '#/components/schemas/link' } }
     execute:
       type: object
+      additionalProperties: false
+      required: [inputs]
       properties:
         inputs:
           type: object

@@ -447,17 +447,14 @@ async fn links_use_the_configured_base() {
 }
 
 /// Every 4xx is an OGC exception (application/problem+json with a type), including the
-/// extractors' own: a path that is not UTF-8 and a repeated query parameter.
+/// extractors' own: a path that is not UTF-8 and a repeated single-valued query parameter.
+/// (`status` is an array: repeated, it lists jobs of either status.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn extractor_errors_are_ogc_exceptions() {
     let dir = scratch("plain400");
     let srv = Server::start(&dir, None, 0).await;
     let c = reqwest::Client::new();
-    for path in [
-        "/jobs/%ff",
-        "/jobs?status=running&status=failed",
-        "/jobs/x/stream",
-    ] {
+    for path in ["/jobs/%ff", "/jobs?limit=1&limit=2", "/jobs/x/stream"] {
         let r = c.get(format!("{}{path}", srv.base)).send().await.unwrap();
         let code = r.status().as_u16();
         assert!((400..500).contains(&code), "{path}: {code}");
@@ -470,6 +467,14 @@ async fn extractor_errors_are_ogc_exceptions() {
         );
         assert_eq!(e["status"], code, "{path}: {e}");
     }
+    let (code, list) = get(
+        &c,
+        &format!("{}/jobs?status=running&status=failed,", srv.base),
+    )
+    .await;
+    assert_eq!(code, 200, "{list}");
+    let own = list["links"][0]["href"].as_str().unwrap();
+    assert!(own.contains("status=running,failed"), "{own}");
     srv.shutdown().await;
 }
 

@@ -154,3 +154,46 @@ fn a_skipped_test_says_so() {
         "{stderr}"
     );
 }
+
+/// What the API document says is valid, the server accepts: a plain GET on a job's WebSocket
+/// routes is 426 Upgrade Required for a job that exists (404 for one that does not), and the
+/// dismissal of a finished job removes it, its files and results: its id answers 404 after.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websocket_routes_and_a_finished_jobs_dismissal_agree_with_the_document() {
+    use crate::service::{submit, tiny, wait_status};
+    let srv = Server::start(&scratch("agree"), None, 1).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (_, info) = submit(&c, b, &tiny()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    wait_status(&c, b, &id, "successful", std::time::Duration::from_secs(60)).await;
+    for route in ["stream", "foxglove"] {
+        let r = c
+            .get(format!("{b}/jobs/{id}/{route}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 426, "{route}");
+        let e: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(e["status"], 426, "{e}");
+        let none = uuid::Uuid::now_v7();
+        let r = c
+            .get(format!("{b}/jobs/{none}/{route}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 404, "{route} of no job");
+    }
+    let dir = srv.svc.job_dir(uuid::Uuid::parse_str(&id).unwrap());
+    assert!(dir.join("summary.json").is_file());
+    let r = c.delete(format!("{b}/jobs/{id}")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let s: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(s["status"], "dismissed", "{s}");
+    for path in ["", "/results", "/probes"] {
+        let r = c.get(format!("{b}/jobs/{id}{path}")).send().await.unwrap();
+        assert_eq!(r.status(), 404, "GET /jobs/ID{path} after the dismissal");
+    }
+    assert!(!dir.exists(), "the job's folder is gone");
+    srv.shutdown().await;
+}

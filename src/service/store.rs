@@ -222,6 +222,9 @@ pub trait JobStore: Send + Sync {
     /// Dismisses a job: a queued or finished one at once, a running one is marked and its
     /// worker stops it. None when there is no such job.
     async fn dismiss(&self, id: Uuid) -> Result<Option<Job>>;
+    /// Removes a job that has ended, with its attempts (the dismissal of a finished job: it
+    /// is gone, and its id answers 404 from then on). `false` when there was no such job.
+    async fn forget(&self, id: Uuid) -> Result<bool>;
     /// Requeues (or, past their attempts, fails) running jobs whose lease expired.
     async fn reap(&self) -> Result<u64>;
     /// Jobs per status.
@@ -868,6 +871,23 @@ impl JobStore for SqlStore {
         .await
         .map_err(|e| self.fault(e))?;
         row.map(|r| job_of(&r)).transpose()
+    }
+
+    async fn forget(&self, id: Uuid) -> Result<bool> {
+        let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
+        sqlx::query("DELETE FROM attempts WHERE job_id = $1")
+            .bind(id.to_string())
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.fault(e))?;
+        let gone = sqlx::query("DELETE FROM jobs WHERE id = $1")
+            .bind(id.to_string())
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.fault(e))?
+            .rows_affected();
+        tx.commit().await.map_err(|e| self.fault(e))?;
+        Ok(gone > 0)
     }
 
     async fn reap(&self) -> Result<u64> {

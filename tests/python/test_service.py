@@ -1,6 +1,6 @@
 """levee's service with independent clients: OWSLib, a standard OGC API - Processes
 client (landing page, conformance, processes, description, execution), plain HTTP for the job
-routes, and schemathesis against the OpenAPI document at /api (no server errors)."""
+routes, and schemathesis against the OpenAPI document at /api with every check."""
 
 import json
 import os
@@ -83,14 +83,30 @@ def test_owslib_sees_an_ogc_api_processes_server(server):
     assert csv.splitlines()[0].startswith("stage,time_s")
 
 
-def test_schemathesis_finds_no_server_errors(server):
+def test_the_documented_python_client_runs(server):
+    # docs/examples/client.py, as the guide shows it: OWSLib to discover and execute, plain
+    # HTTP to poll and fetch the results
+    sys.path.insert(0, str(ROOT / "docs" / "examples"))
+    import client
+
+    res = client.run(server, tiny(), timeout_s=120)
+    assert res["summary"]["particles"] == 100
+    assert res["summary"]["first_settlement_head_difference_m"] is not None
+
+
+def test_schemathesis_finds_the_document_and_the_server_in_agreement(server):
+    # every check: no server error, status codes, content types, response schemas, schema-valid
+    # requests accepted and invalid ones refused, no use after a dismissal (schemathesis.toml
+    # holds the one exception, with its reason)
     r = subprocess.run(
         [
             str(Path(sys.executable).parent / "schemathesis"),
+            "--config-file",
+            str(Path(__file__).with_name("schemathesis.toml")),
             "run",
             f"{server}/api",
             "--checks",
-            "not_a_server_error",
+            "all",
             "--max-examples",
             "25",
             "--seed",

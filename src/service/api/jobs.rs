@@ -376,7 +376,6 @@ pub(super) async fn job(
 
 #[derive(serde::Deserialize)]
 pub(super) struct ListQuery {
-    pub(super) status: Option<String>,
     #[serde(rename = "processID")]
     pub(super) process_id: Option<String>,
     #[serde(rename = "type")]
@@ -389,6 +388,7 @@ pub(super) async fn jobs(
     State((svc, _)): State<AppState>,
     Query(q): Query<ListQuery>,
     Query(kq): Query<KeyQuery>,
+    axum::extract::RawQuery(raw): axum::extract::RawQuery,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
     // with reads by owner, a key lists its own jobs (an admin key all of them)
@@ -401,11 +401,20 @@ pub(super) async fn jobs(
         None
     };
     let mut problems = Vec::new();
+    // `status` repeated (OGC's array, exploded) or comma-separated; empty items name nothing
     let mut statuses = Vec::new();
-    for s in q.status.iter().flat_map(|s| s.split(',')) {
-        match Status::parse(s.trim()) {
-            Some(x) => statuses.push(x),
-            None => problems.push(json!({ "pointer": "status", "reason": format!("{s:?} is not a status (accepted, running, successful, failed, dismissed)") })),
+    let given: Vec<String> = url::form_urlencoded::parse(raw.as_deref().unwrap_or("").as_bytes())
+        .filter(|(k, _)| k == "status")
+        .map(|(_, v)| v.into_owned())
+        .collect();
+    for s in given.iter().flat_map(|s| s.split(',')).map(str::trim) {
+        if s.is_empty() {
+            continue;
+        }
+        match Status::parse(s) {
+            Some(x) if !statuses.contains(&x) => statuses.push(x),
+            Some(_) => {}
+            None => problems.push(json!({ "pointer": "status", "reason": format!("{:?} is not a status (accepted, running, successful, failed, dismissed)", s.chars().take(40).collect::<String>()) })),
         }
     }
     if let Some(t) = &q.kind
@@ -439,7 +448,7 @@ pub(super) async fn jobs(
     let (list, total) = svc
         .store
         .list(&JobFilter {
-            statuses,
+            statuses: statuses.clone(),
             process_id: q.process_id.clone(),
             limit,
             offset,
@@ -448,10 +457,12 @@ pub(super) async fn jobs(
         .await?;
     let b = base(&svc, &headers);
     let mut qs = String::new();
-    if let Some(s) = &q.status {
-        qs.push_str(&format!("&status={s}"));
+    if !statuses.is_empty() {
+        let names: Vec<&str> = statuses.iter().map(|s| s.as_str()).collect();
+        qs.push_str(&format!("&status={}", names.join(",")));
     }
     if let Some(p) = &q.process_id {
+        let p: String = url::form_urlencoded::byte_serialize(p.as_bytes()).collect();
         qs.push_str(&format!("&processID={p}"));
     }
     let mut links = vec![link(
@@ -518,6 +529,16 @@ pub(super) async fn dismiss(
             },
         ));
     }
+    // a finished job is removed with its files and results (the standard's dismiss): its id
+    // answers 404 from then on; a queued or running one stays, dismissed
+    if before.status.is_final() {
+        let mut j = before.clone();
+        j.status = Status::Dismissed;
+        j.message = "dismissed".into();
+        svc.store.forget(uid).await?;
+        let _ = std::fs::remove_dir_all(svc.job_dir(uid));
+        return Ok(Json(status_info(&j, &base(&svc, &headers))));
+    }
     let j = svc
         .store
         .dismiss(uid)
@@ -530,11 +551,6 @@ pub(super) async fn dismiss(
         .get(&uid)
     {
         rj.request_stop(StopReason::Dismissed);
-    }
-    // a finished job's artifacts go with it (the standard's dismiss); a running one keeps
-    // what it wrote until it has stopped
-    if before.status.is_final() && before.status != Status::Dismissed {
-        let _ = std::fs::remove_dir_all(svc.job_dir(uid));
     }
     if let Some(f) = svc.hub.get(uid)
         && before.status == Status::Accepted

@@ -263,6 +263,18 @@ pub(super) async fn process(
             "probes": { "title": "Probe series", "schema": { "type": "object" } },
             "probes_csv": { "title": "Probe series (CSV)", "schema": { "type": "string", "contentMediaType": "text/csv" } },
         });
+        // the figures `levee plot` draws, each as PNG and SVG (`plot_STEM_png`, `plot_STEM_svg`)
+        let stems = crate::tools::plot::PROBE_FIGURES
+            .iter()
+            .chain(std::iter::once(&"particles_side"));
+        for stem in stems {
+            for (ext, ty) in [("png", "image/png"), ("svg", "image/svg+xml")] {
+                d["outputs"][format!("plot_{stem}_{ext}")] = json!({
+                    "title": format!("Figure {stem} ({})", ext.to_uppercase()),
+                    "schema": { "type": "string", "contentMediaType": ty },
+                });
+            }
+        }
     } else {
         let mut inputs = serde_json::Map::new();
         let mut outputs = serde_json::Map::new();

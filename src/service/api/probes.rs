@@ -20,19 +20,15 @@ pub(super) async fn probes(
 ) -> ApiResult<Response> {
     let p = job_file(&svc, &asker(&req), &id, "probes.csv").await?;
     let text = tokio::fs::read_to_string(&p).await?;
-    if let (Some(_), Some(_)) = (&fq.f, &fq.format) {
-        return Err(invalid(vec![
-            json!({ "pointer": "format", "reason": "give f or format, not both" }),
-        ]));
-    }
+    // `format` (the exports' name) says more than `f` and wins where both are given
     let name = fq.format.as_deref().or(fq.f.as_deref());
+    // a T0 is checked wherever it is given, even for a format that does not use it
+    let t0 = match fq.t0.as_deref() {
+        Some(t) => crate::tools::export::parse_t0(t)
+            .map_err(|e| invalid(vec![json!({ "pointer": "t0", "reason": format!("{e:#}") })]))?,
+        None => jiff::Timestamp::UNIX_EPOCH,
+    };
     if let Some(fmt) = name.and_then(crate::tools::export::Format::parse) {
-        let t0 = match fq.t0.as_deref() {
-            Some(t) => crate::tools::export::parse_t0(t).map_err(|e| {
-                invalid(vec![json!({ "pointer": "t0", "reason": format!("{e:#}") })])
-            })?,
-            None => jiff::Timestamp::UNIX_EPOCH,
-        };
         let series = crate::tools::export::series_of_csv(&text)?;
         let body = crate::tools::export::write(&series, fmt, t0, &format!("levee job {id}"))
             .map_err(|e| invalid(vec![json!({ "pointer": "t0", "reason": format!("{e}") })]))?;

@@ -1,6 +1,7 @@
 //! The live stream of a job over WebSocket (JSON frames) and its Foxglove bridge.
 
 use super::*;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 
 /// The job of a WebSocket route, if the caller may read it (browsers give the key as
 /// `?api_key=`: a WebSocket request carries no headers of the page's choosing).
@@ -21,9 +22,10 @@ pub(super) async fn stream(
     Path(id): Path<String>,
     Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let j = socket_job(&svc, &id, &kq, &headers).await?;
+    let ws = ws.map_err(upgrade_required)?;
     let b = base(&svc, &headers);
     Ok(ws.on_upgrade(move |socket| feed_socket(svc, j, b, socket, closing)))
 }
@@ -33,14 +35,26 @@ pub(super) async fn foxglove(
     Path(id): Path<String>,
     Query(kq): Query<KeyQuery>,
     headers: HeaderMap,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let j = socket_job(&svc, &id, &kq, &headers).await?;
+    let ws = ws.map_err(upgrade_required)?;
     Ok(ws
         .protocols(crate::service::foxglove_ws::SUBPROTOCOLS)
         .on_upgrade(move |socket| {
             crate::service::foxglove_ws::serve_client(svc, j, socket, closing)
         }))
+}
+
+/// The answer to a plain request on a WebSocket route of a job that exists: 426 Upgrade
+/// Required, as an OGC exception with the reason.
+fn upgrade_required(e: WebSocketUpgradeRejection) -> ApiError {
+    ApiError::new(
+        StatusCode::UPGRADE_REQUIRED,
+        "urn:levee:error:upgrade-required",
+        "Upgrade required",
+        format!("this route is a WebSocket: open it with a WebSocket client ({e})"),
+    )
 }
 
 /// The first frame of a connection: the job's whole statusInfo as a status frame.
