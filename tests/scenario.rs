@@ -520,3 +520,58 @@ fn memory_estimate_gates_admission() {
         "{err}"
     );
 }
+
+/// `dem.step_fraction` sets the automatic step's share of the stability limit: 0.3 gives a
+/// step twice the default 0.15 in the validated scenario and in the world that runs it (the
+/// tiny levee's first stage: model time over DEM steps, within 1e-9); it is refused at 0, above
+/// 0.5 and beside a given `dt_s`, with its pointer.
+#[test]
+fn step_fraction_sets_the_automatic_step() {
+    use levee::run::{RunOptions, Stage};
+    let tiny: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(format!(
+            "{}/tests/data/tiny-levee.json",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    // the tiny levee gives its step; these take the automatic one
+    let mut tiny = tiny;
+    tiny["dem"].as_object_mut().unwrap().remove("dt_s");
+    let with = |f: Option<f64>| {
+        let mut v = tiny.clone();
+        if let Some(f) = f {
+            v["dem"]["step_fraction"] = f.into();
+        }
+        Scenario::parse(v.to_string().as_bytes(), &Limits::default()).unwrap()
+    };
+    let (base, fast) = (with(None), with(Some(0.3)));
+    assert!((base.dem_dt_s / base.dem_dt_limit_s - 0.15).abs() < 1e-12);
+    assert!((fast.dem_dt_s / fast.dem_dt_limit_s - 0.3).abs() < 1e-12);
+    let world_dt = |s: &Scenario, name: &str| {
+        let dir = std::env::temp_dir().join(format!("levee-frac-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = RunOptions {
+            stop_after: Some(Stage::Settle1g),
+            ..RunOptions::default()
+        };
+        let sum = levee::run::run(s, &dir, &opts, &mut |_| {}).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        sum.model_time_s / sum.dem_steps as f64
+    };
+    let ratio = world_dt(&fast, "fast") / world_dt(&base, "base");
+    assert!((ratio - 2.0).abs() < 1e-9, "the world's step ratio {ratio}");
+    for (f, dt) in [(0.0, None), (0.6, None), (0.2, Some(1e-6))] {
+        let mut v = tiny.clone();
+        v["dem"]["step_fraction"] = f.into();
+        if let Some(dt) = dt {
+            v["dem"]["dt_s"] = dt.into();
+        }
+        let p = pointers(v.to_string().as_bytes());
+        assert!(
+            p.iter().any(|p| p == "/dem/step_fraction"),
+            "{f} {dt:?}: {p:?}"
+        );
+    }
+}

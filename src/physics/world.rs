@@ -104,6 +104,8 @@ pub struct WorldBuilder {
     spheres: Vec<SphereSpec>,
     walls: Vec<Wall>,
     clumps: Vec<ClumpSpec>,
+    /// The automatic step's fraction of the stability limit.
+    step_fraction: f64,
 }
 
 impl WorldBuilder {
@@ -115,7 +117,14 @@ impl WorldBuilder {
             spheres: Vec::new(),
             walls: Vec::new(),
             clumps: Vec::new(),
+            step_fraction: AUTO_DT_SAFETY,
         }
+    }
+
+    /// The automatic step's fraction of the stability limit ([`AUTO_DT_SAFETY`] unless set;
+    /// a given `dt` ignores it).
+    pub fn set_step_fraction(&mut self, fraction: f64) {
+        self.step_fraction = fraction;
     }
 
     /// Adds a sphere; its id is the number of spheres added before it.
@@ -346,7 +355,7 @@ impl WorldBuilder {
         let (limit, detail) = stability_limit(&pair, hertz, min_mass, min_radius, mobile > 1);
         let dt = match p.dt {
             Some(dt) => checked_dt(dt, limit, || detail)?,
-            None => AUTO_DT_SAFETY * limit,
+            None => self.step_fraction * limit,
         };
         let ratio = pair.iter().any(|q| q.uses_ratio());
         let roll = pair.iter().any(|q| q.mu_roll > 0.0);

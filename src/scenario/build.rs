@@ -23,6 +23,7 @@ use crate::physics::dem::particles::MaterialId;
 use crate::physics::dem::walls::Wall;
 use crate::physics::fluid::{Face, Fluid, FluidGrid, FluidParams, Patch};
 use crate::physics::math::V3;
+use crate::physics::params::AUTO_DT_SAFETY;
 use crate::physics::params::{ContactTable, DemParams, Domain};
 use crate::physics::world::{ClumpSpec, SphereSpec, WorldBuilder};
 
@@ -333,6 +334,7 @@ pub fn builder(
     alpha: f64,
 ) -> Result<WorldBuilder, PhysicsError> {
     let mut b = WorldBuilder::new(dem_params(s, g, alpha), ContactTable::single(contact(s)));
+    b.set_step_fraction(s.spec.dem.step_fraction.unwrap_or(AUTO_DT_SAFETY));
     for w in walls(s) {
         b.add_wall(w);
     }

@@ -839,7 +839,16 @@ mod rules {
         );
         let pair = crate::physics::params::ContactTable::single(contact).compile();
         let limit = crate::physics::world::stability_limit(&pair, false, m, 0.5 * smallest, true).0;
-        let dt = spec.dem.dt_s.unwrap_or(AUTO_DT_SAFETY * limit);
+        let fraction = spec.dem.step_fraction.unwrap_or(AUTO_DT_SAFETY);
+        if spec.dem.dt_s.is_some() && spec.dem.step_fraction.is_some() {
+            p.bad(
+                "/dem/step_fraction",
+                "give dt_s (a step) or step_fraction (the automatic step's share of the \
+                 stability limit), not both"
+                    .into(),
+            );
+        }
+        let dt = spec.dem.dt_s.unwrap_or(fraction * limit);
         if !(limit.is_finite() && limit > 0.0) {
             p.bad(
                 "/soil/contact/normal_stiffness_n_m",

@@ -176,8 +176,9 @@ pub fn report(s: &Scenario) -> String {
     }
     let _ = writeln!(
         o,
-        "DEM step: {:.3e} s model (stability limit {:.3e} s); fluid step {:.3e} s model ({} DEM steps)",
+        "DEM step: {:.3e} s model ({:.3} of the stability limit {:.3e} s); fluid step {:.3e} s model ({} DEM steps)",
         s.dem_dt_s,
+        s.dem_dt_s / s.dem_dt_limit_s,
         s.dem_dt_limit_s,
         s.dem_dt_s * sp.dem.fluid_substeps as f64,
         sp.dem.fluid_substeps

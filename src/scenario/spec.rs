@@ -521,6 +521,10 @@ pub struct Dem {
     /// settled deposit); the automatic step stays the checkpoint's.
     #[serde(default)]
     pub dt_s: Option<f64>,
+    /// The automatic step's fraction of the stability limit of the smallest grain
+    /// ([`crate::physics::params::AUTO_DT_SAFETY`] when absent); not with `dt_s`.
+    #[serde(default)]
+    pub step_fraction: Option<f64>,
     /// DEM steps per fluid step (also taken from there on by a run started from a checkpoint).
     #[serde(default = "substeps")]
     pub fluid_substeps: u32,
@@ -530,6 +534,7 @@ impl Default for Dem {
     fn default() -> Self {
         Dem {
             dt_s: None,
+            step_fraction: None,
             fluid_substeps: substeps(),
         }
     }
