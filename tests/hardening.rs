@@ -566,9 +566,9 @@ fn immutable(paths: &[&std::path::Path], on: bool) -> bool {
 
 /// A data directory that cannot be written fails a submission with 503 and nothing queued,
 /// `/readyz` says so meanwhile, and once it can be written again submissions succeed with no
-/// restart (the database's connections that saw the fault are replaced). Before, 16
-/// submissions got 201 while it was read-only, 8 failed for good, and 27 of 100 writes still
-/// failed after the fault was gone.
+/// restart (the database's connections that saw the fault are replaced). Without that, a
+/// read-only directory takes submissions that then fail for good, and writes keep failing after
+/// the fault is gone.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_read_only_data_directory_refuses_and_recovers() {
     let cfg = api_only("readonly");

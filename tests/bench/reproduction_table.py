@@ -9,8 +9,8 @@ the tailwater level (the paper's axis); summary.json's heads are upstream levels
 ground, so this script reads H from the probe table at the same time instead.
 
 It prints the paper's quantities, the state at the paper's heads (2.6, 4.0 and 4.1 m), and the
-largest change of each probe from one sample to the next during the rise (a step of the grid,
-as in session 5's run, shows there as one jump far above the others). With HEAD, the same
+largest change of each probe from one sample to the next during the rise (a step of the grid
+shows there as one jump far above the others). With HEAD, the same
 again for the samples below that head difference only (before a failure, say), each change
 with the grains' kinetic energy at its sample (a slip of the structure shows there).
 """
