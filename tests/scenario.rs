@@ -560,6 +560,18 @@ fn step_fraction_sets_the_automatic_step() {
         std::fs::remove_dir_all(&dir).ok();
         sum.model_time_s / sum.dem_steps as f64
     };
+    // a fraction above the default is warned of, with the ensemble's finding
+    assert!(
+        base.warnings()
+            .iter()
+            .all(|w| w.pointer != "/dem/step_fraction")
+    );
+    let warned = fast.warnings();
+    let w = warned
+        .iter()
+        .find(|w| w.pointer == "/dem/step_fraction")
+        .expect("a warning for 0.3");
+    assert!(w.reason.contains("never came to rest"), "{}", w.reason);
     let ratio = world_dt(&fast, "fast") / world_dt(&base, "base");
     assert!((ratio - 2.0).abs() < 1e-9, "the world's step ratio {ratio}");
     for (f, dt) in [(0.0, None), (0.6, None), (0.2, Some(1e-6))] {

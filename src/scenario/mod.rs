@@ -149,6 +149,11 @@ pub struct Scenario {
     pub model: ModelSchedule,
 }
 
+/// The largest `dem.step_fraction` without a warning: the default, the only one an ensemble
+/// supports (at 0.3 the quick-levee ensemble's deposits never came to rest;
+/// `tests/bench/step_ensemble.py`, BENCHMARKS.md).
+pub const STEP_FRACTION_TRIED: f64 = AUTO_DT_SAFETY;
+
 /// Safety factor of the automatic DEM step on the stability limit (as the physics layer).
 pub const AUTO_DT_SAFETY: f64 = crate::physics::params::AUTO_DT_SAFETY;
 
@@ -205,6 +210,19 @@ impl Scenario {
     /// above the grid leave the coupling).
     pub fn warnings(&self) -> Vec<Problem> {
         let mut out = Vec::new();
+        if let Some(f) = self.spec.dem.step_fraction
+            && f > STEP_FRACTION_TRIED
+        {
+            out.push(Problem {
+                pointer: "/dem/step_fraction".into(),
+                reason: format!(
+                    "{f} of the stability limit is above the default {STEP_FRACTION_TRIED}, \
+                     and the results move with it: at 0.3, twelve seeds of quick-levee never \
+                     came to rest in the settling stages and no structure settled \
+                     (BENCHMARKS.md)"
+                ),
+            });
+        }
         let Some(g) = &self.spec.fluid_grid else {
             return out;
         };
