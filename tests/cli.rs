@@ -1,9 +1,7 @@
 //! The command line contract of DESIGN §3.1 (`levee bench dem`).
 
-use std::process::Command;
-
 fn levee(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_levee"))
+    crate::common::levee()
         .args(args)
         .output()
         .expect("runs levee")

@@ -43,6 +43,15 @@ pub fn world(
     b.build().expect("valid world")
 }
 
+/// The levee binary as a command, with prepared deposits off (`LEVEE_DEPOSITS=off`), so that
+/// one test's runs do not start from another's deposits or write into the working folder;
+/// the deposit tests ask for theirs.
+pub fn levee() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_levee"));
+    c.env("LEVEE_DEPOSITS", "off");
+    c
+}
+
 /// Runs `f` in a pool of `threads` threads.
 pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new()

@@ -15,7 +15,7 @@ fn fixture() -> &'static Path {
         let d = std::env::temp_dir().join(format!("levee-corpus-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
-        let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        let out = crate::common::levee()
             .args(["run", &scenario, "--out"])
             .arg(d.join("run"))
             .output()
@@ -62,6 +62,7 @@ fn clean(what: &str, args: &[&str]) {
         .arg("levee")
         .arg(env!("CARGO_BIN_EXE_levee"))
         .args(args)
+        .env("LEVEE_DEPOSITS", "off")
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -267,7 +268,7 @@ fn a_closed_pipe_ends_a_command_quietly() {
         }
     }
     std::fs::write(table.join("probes.csv"), long).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let mut child = crate::common::levee()
         .arg("export")
         .arg(&table)
         .stdout(std::process::Stdio::piped())

@@ -72,7 +72,7 @@ fn accepted(what: &str, args: &[String]) {
         args[0]
     );
     let expanded: Vec<String> = args.iter().map(|a| expand(a)).collect();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(&expanded)
         .arg("--help")
         .output()

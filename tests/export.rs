@@ -210,7 +210,7 @@ fn export_command_writes_the_file() {
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("probes.csv"), table()).unwrap();
     let out = dir.join("probes.pi.xml");
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let st = crate::common::levee()
         .arg("export")
         .arg(&dir)
         .args(["--format", "pi-xml", "--t0", "2026-12-13T06:00:00Z", "-o"])
@@ -220,7 +220,7 @@ fn export_command_writes_the_file() {
     assert!(st.success());
     let want = export::export_dir(&dir, Format::PiXml, t0()).unwrap();
     assert_eq!(std::fs::read_to_string(&out).unwrap(), want);
-    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let bad = crate::common::levee()
         .arg("export")
         .arg(&dir)
         .args(["--format", "pi-xml", "--t0", "yesterday"])
@@ -253,7 +253,7 @@ fn a_damaged_time_is_an_error_not_a_panic() {
         ));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("probes.csv"), &text).unwrap();
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+        let out = crate::common::levee()
             .arg("export")
             .arg(&dir)
             .output()

@@ -99,7 +99,7 @@ fn hydrograph(t: f64) -> f64 {
 #[test]
 fn fews_adapter_runs_the_hydrograph_and_writes_pi_series_and_diagnostics() {
     let dir = setup("ok", "H.obs");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .arg("fews-adapter")
         .arg(dir.join("pi_run.xml"))
         .output()
@@ -176,7 +176,7 @@ fn fews_adapter_runs_the_hydrograph_and_writes_pi_series_and_diagnostics() {
 #[test]
 fn fews_adapter_fails_clearly_without_its_series() {
     let dir = setup("missing", "H.forecast");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .arg("fews-adapter")
         .arg(dir.join("pi_run.xml"))
         .output()

@@ -2,7 +2,7 @@
 //! three worker processes (`levee worker`) share a database and a data directory; one worker is
 //! killed with SIGKILL in the middle of a job.
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
@@ -13,7 +13,7 @@ use crate::service::{get, pg_database, pg_drop, scratch, submit, tiny, wait_stat
 
 fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
     KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_levee"))
+        crate::common::levee()
             .args(args)
             .arg("--data-dir")
             .arg(dir)

@@ -13,7 +13,7 @@ fn tiny_levee_runs_and_writes_outputs() {
     let dir = std::env::temp_dir().join(format!("levee-run-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let scenario = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args([
             "run",
             &scenario,
@@ -268,7 +268,7 @@ fn tiny_levee_runs_and_writes_outputs() {
 
     // `levee inspect` lists the channels with their counts, the metadata and the events, and
     // refuses a file that is not MCAP
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(["inspect", dir.join("trajectory.mcap").to_str().unwrap()])
         .output()
         .unwrap();
@@ -293,7 +293,7 @@ fn tiny_levee_runs_and_writes_outputs() {
     ] {
         assert!(text.contains(want), "{want:?} in {text}");
     }
-    let bad = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let bad = crate::common::levee()
         .args(["inspect", dir.join("probes.csv").to_str().unwrap()])
         .output()
         .unwrap();
@@ -301,7 +301,7 @@ fn tiny_levee_runs_and_writes_outputs() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("not an MCAP file"));
 
     // `levee plot` draws the figures from these outputs, PNG and SVG
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(["plot", dir.to_str().unwrap()])
         .output()
         .unwrap();
@@ -424,10 +424,7 @@ fn presets_list_and_validate() {
 }
 
 fn run_levee(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
-        .args(args)
-        .output()
-        .unwrap();
+    let out = crate::common::levee().args(args).output().unwrap();
     assert!(
         out.status.success(),
         "{}",
@@ -681,7 +678,7 @@ fn tiny_variant(
 /// holds (asked every 5 ms, for at most two minutes), sends it SIGINT. Returns its exit code
 /// and its whole log.
 fn interrupted_run(args: &[&str], line: &str, ready: impl Fn() -> bool) -> (Option<i32>, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let mut child = crate::common::levee()
         .args(args)
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -717,7 +714,7 @@ fn interrupted_run(args: &[&str], line: &str, ready: impl Fn() -> bool) -> (Opti
 /// error and tolerance, all passing (exit 0).
 #[test]
 fn verify_quick_passes() {
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(["verify", "--quick", "--json"])
         .output()
         .unwrap();
@@ -773,7 +770,7 @@ fn recover_truncated_trajectories() {
             .map(|c| summary.stream_chunk(&full, c).unwrap().count())
             .sum();
         let out_file = dir.join(format!("rec{frac}.mcap"));
-        let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+        let out = crate::common::levee()
             .args([
                 "recover",
                 cut_file.to_str().unwrap(),
@@ -819,7 +816,7 @@ fn killed_run_is_recoverable() {
     std::fs::write(&long, serde_json::to_vec(&v).unwrap()).unwrap();
     let out = dir.join("out");
     let mut child = crate::common::KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_levee"))
+        crate::common::levee()
             .args([
                 "run",
                 long.to_str().unwrap(),
@@ -854,7 +851,7 @@ fn killed_run_is_recoverable() {
     child.wait().unwrap();
     assert!(partial.exists() && !out.join("trajectory.mcap").exists());
     let rec = dir.join("recovered.mcap");
-    let o = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let o = crate::common::levee()
         .args([
             "recover",
             partial.to_str().unwrap(),
@@ -1007,7 +1004,7 @@ fn resume_of_another_scenario_is_refused() {
     let other = base.join("fast.json");
     std::fs::write(&other, serde_json::to_vec(&v).unwrap()).unwrap();
     let before = std::fs::read(format!("{a}/checkpoints/latest.ckpt")).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(["run", other.to_str().unwrap(), "--out", a, "--resume"])
         .output()
         .unwrap();

@@ -682,7 +682,7 @@ async fn shutdown_requeues_and_the_job_resumes_bitwise() {
     // the reference, uninterrupted
     let scen = dir.join("scenario.json");
     std::fs::write(&scen, serde_json::to_vec(&s).unwrap()).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+    let out = crate::common::levee()
         .args(["run", scen.to_str().unwrap(), "--out"])
         .arg(dir.join("reference"))
         .output()
@@ -742,7 +742,7 @@ fn sigkill_and_restart_lose_no_job() {
     };
     let base = format!("http://127.0.0.1:{port}");
     let start = || {
-        let child = std::process::Command::new(env!("CARGO_BIN_EXE_levee"))
+        let child = crate::common::levee()
             .args([
                 "serve",
                 "--bind",

@@ -119,7 +119,7 @@ fn serve_says_how_it_uses_the_cores() {
         ),
     ] {
         let dir = scratch(&format!("cores-{}", workers.unwrap_or("default")));
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_levee"));
+        let mut cmd = crate::common::levee();
         cmd.args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
             .arg(&dir)
             .stdout(Stdio::null())

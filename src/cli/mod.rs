@@ -68,6 +68,15 @@ enum Command {
         /// refused with the estimate; the memory this machine has available by default.
         #[arg(long)]
         max_memory_mb: Option<f64>,
+        /// Folder of prepared deposits (`<key>.ckpt`): a run whose preparation (grains, seed,
+        /// domain, g-level, structures, settling) hashes the same as a stored one starts from
+        /// it, and a run that prepares stores its own; `off` for neither. The service keeps
+        /// its own in DATA_DIR/deposits.
+        #[arg(long, env = "LEVEE_DEPOSITS", default_value = "./levee-data/deposits")]
+        deposits: std::path::PathBuf,
+        /// Prepare the deposit even when one is stored (and store it in its place).
+        #[arg(long)]
+        no_reuse: bool,
     },
     /// Runs the verification cases and prints case, reference, expected, measured, error,
     /// tolerance and pass; exit 0 only if all pass.
@@ -141,6 +150,12 @@ enum Command {
         /// This process's data-segment limit (bytes).
         #[arg(long)]
         memory_limit_bytes: Option<u64>,
+        /// Folder of prepared deposits to reuse and store.
+        #[arg(long)]
+        deposits: Option<std::path::PathBuf>,
+        /// Prepare the deposit even when one is stored.
+        #[arg(long)]
+        no_reuse: bool,
     },
     /// Prints a preset scenario, or lists them.
     Preset {
@@ -191,8 +206,14 @@ pub fn main() -> ExitCode {
             from,
             checkpoint_interval_s,
             max_memory_mb,
+            deposits,
+            no_reuse,
         } => {
             let threads = threads.unwrap_or_else(levee::service::cores);
+            let deposits = (deposits.as_os_str() != "off").then_some(levee::run::Deposits {
+                dir: deposits,
+                reuse: !no_reuse,
+            });
             let from = if resume {
                 Some(out.join("checkpoints").join("latest.ckpt"))
             } else {
@@ -209,6 +230,7 @@ pub fn main() -> ExitCode {
                 )
                 .ok(),
                 threads,
+                deposits,
                 ..Default::default()
             };
             return run::run(
@@ -226,6 +248,8 @@ pub fn main() -> ExitCode {
             checkpoint_interval_s,
             max_memory_mb,
             memory_limit_bytes,
+            deposits,
+            no_reuse,
         } => {
             let mut limits = levee::scenario::Limits::default();
             if let Some(mb) = max_memory_mb {
@@ -237,6 +261,10 @@ pub fn main() -> ExitCode {
                 checkpoint_interval_s,
                 limits,
                 memory_limit_bytes,
+                deposits: deposits.map(|dir| levee::run::Deposits {
+                    dir,
+                    reuse: !no_reuse,
+                }),
             });
         }
         Command::Verify { quick, json } => {

@@ -178,12 +178,24 @@ pub fn run(
         }
         last_stage = Some(p.stage);
     };
+    let opts_deposits = opts.deposits.as_ref().map(|d| d.dir.clone());
     let result = pool.install(|| levee::run::run(&s, out, &opts, &mut on_progress));
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
     match result {
         Ok(summary) => {
+            if let Some(d) = &summary.deposit {
+                if d.reused {
+                    eprintln!(
+                        "started from the prepared deposit {} (its preparation took {:.1} s; \
+                         --no-reuse prepares it again)",
+                        d.key, d.preparation_wall_s
+                    );
+                } else if let Some(dir) = opts_deposits.as_ref() {
+                    eprintln!("stored the prepared deposit {} in {}", d.key, dir.display());
+                }
+            }
             eprintln!(
                 "done in {:.1} s: {} grains, {} DEM and {} fluid steps; outputs in {}",
                 summary.wall_time_s,

@@ -35,6 +35,11 @@ pub struct JobArgs {
     /// cannot take the server with it) or `thread` (in this process).
     #[arg(long, default_value = "process", value_parser = ["process", "thread"])]
     isolation: String,
+    /// Prepared deposits in DATA_DIR/deposits: `reuse` (a job whose preparation hashes the
+    /// same as a stored deposit starts from it; one that prepares stores its own), `store`
+    /// (prepare every job, and store) or `off`.
+    #[arg(long, default_value = "reuse", value_parser = ["reuse", "store", "off"])]
+    deposits: String,
 }
 
 impl JobArgs {
@@ -45,6 +50,11 @@ impl JobArgs {
         cfg.lease = std::time::Duration::from_secs_f64(self.lease_s.max(1.0));
         cfg.checkpoint_interval_s = self.checkpoint_interval_s.max(0.1);
         cfg.artifacts = self.artifacts;
+        cfg.deposits = match self.deposits.as_str() {
+            "off" => None,
+            "store" => Some(false),
+            _ => Some(true),
+        };
         cfg.limits.max_memory_bytes = self.max_job_memory_mb.max(1.0) * 1024.0 * 1024.0;
         cfg.isolation = match self.isolation.as_str() {
             "thread" => service::isolate::Isolation::Thread,

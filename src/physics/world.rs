@@ -106,6 +106,9 @@ pub struct WorldBuilder {
     clumps: Vec<ClumpSpec>,
     /// The automatic step's fraction of the stability limit.
     step_fraction: f64,
+    /// Inertia floor (kg): free spheres lighter than it integrate with this mass (see
+    /// [`WorldBuilder::set_inertia_floor`]); 0 for none.
+    inertia_floor: f64,
 }
 
 impl WorldBuilder {
@@ -118,7 +121,20 @@ impl WorldBuilder {
             walls: Vec::new(),
             clumps: Vec::new(),
             step_fraction: AUTO_DT_SAFETY,
+            inertia_floor: 0.0,
         }
+    }
+
+    /// Scales the inertia of the lightest spheres for integration only (the partial density
+    /// scaling of Itasca's codes): a free sphere lighter than `mass` (kg) moves with that mass
+    /// and its own moment of inertia times the same factor (its density scaled, so that its
+    /// rotation keeps the translation's stability margin), while its weight is still its own
+    /// mass times gravity, and the kinetic and potential energies use its own mass. The
+    /// stability limit then follows the floor. Forces the world is given (drag, buoyancy) are
+    /// forces and need no change; a grain's acceleration under them is `F / max(m, floor)`.
+    /// 0 (the default) scales nothing.
+    pub fn set_inertia_floor(&mut self, mass: f64) {
+        self.inertia_floor = mass;
     }
 
     /// The automatic step's fraction of the stability limit ([`AUTO_DT_SAFETY`] unless set;
@@ -236,12 +252,27 @@ impl WorldBuilder {
             check_mat(w.material, &format!("wall {k}"))?;
         }
 
+        let floor = self.inertia_floor;
+        if !(floor.is_finite() && floor >= 0.0) {
+            return bad(format!(
+                "the inertia floor must be a mass of at least 0 kg, got {floor}"
+            ));
+        }
         let mut ps = ParticleSet::default();
         let mut min_mass = f64::INFINITY;
         let mut mobile = 0usize;
-        for s in &self.spheres {
-            let m = s.density * 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
-            let inertia = 0.4 * m * s.radius * s.radius;
+        let mut shortfall = Vec::new();
+        for (k, s) in self.spheres.iter().enumerate() {
+            let m_true = s.density * 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            let (m, inertia) = if !s.frozen && m_true < floor {
+                if shortfall.is_empty() {
+                    shortfall = vec![0.0; self.spheres.len()];
+                }
+                shortfall[k] = m_true - floor;
+                (floor, 0.4 * floor * s.radius * s.radius)
+            } else {
+                (m_true, 0.4 * m_true * s.radius * s.radius)
+            };
             let (inv_m, inv_i) = if s.frozen {
                 (0.0, 0.0)
             } else {
@@ -322,6 +353,9 @@ impl WorldBuilder {
             }
             clumps.push(body);
         }
+        if !shortfall.is_empty() {
+            shortfall.resize(ps.len(), 0.0);
+        }
         if mobile == 0 {
             min_mass = 1.0; // nothing moves; any step is stable
         }
@@ -379,6 +413,7 @@ impl WorldBuilder {
             pre_drifted: None,
             counters: Counters::default(),
             ext_force: Vec::new(),
+            weight_shortfall: shortfall,
             ext_row: Vec::new(),
             ext_row_fresh: false,
             time: 0.0,
@@ -486,10 +521,16 @@ pub struct World {
     /// External force on each particle by persistent id (N), held until changed (the fluid's
     /// drag and pressure force); empty when there is none.
     ext_force: Vec<V3>,
-    /// `ext_force` in storage order, which the kick reads row by row (a look-up by id in
-    /// every step was a random access per particle, 8 % of el-shamy's rise). Gathered again
-    /// before the next kick whenever the forces or the storage order change (a rebuild's
-    /// re-sort); not part of the state, so a world read from a checkpoint gathers it first.
+    /// Per persistent id, a sphere's own mass minus the mass it integrates with (kg, ≤ 0; see
+    /// [`WorldBuilder::set_inertia_floor`]); empty when no sphere is scaled. Gravity enters the
+    /// kick as an acceleration, which gives a scaled sphere the weight of its integration
+    /// mass; this much times gravity is added to its external force to leave it its own.
+    #[serde(default)]
+    weight_shortfall: Vec<f64>,
+    /// `ext_force` in storage order, plus the weight shortfall's force, which the kick reads
+    /// row by row (a look-up by id in every step was a random access per particle, 8 % of
+    /// el-shamy's rise). Gathered again before the next kick whenever the forces, gravity (with
+    /// a shortfall) or the storage order change (a rebuild's re-sort); not part of the state, so a world read from a checkpoint gathers it first.
     #[serde(skip)]
     ext_row: Vec<V3>,
     #[serde(skip)]
@@ -723,7 +764,13 @@ impl World {
         if !self.ext_row_fresh {
             let (row, by_id) = (&mut self.ext_row, &self.ext_force);
             row.clear();
-            if !by_id.is_empty() {
+            let (short, g) = (&self.weight_shortfall, self.params.gravity);
+            if !short.is_empty() {
+                row.extend(self.particles.id.iter().map(|id| {
+                    let f = by_id.get(id.0 as usize).copied().unwrap_or(ZERO);
+                    axpy(f, g, short[id.0 as usize])
+                }));
+            } else if !by_id.is_empty() {
                 row.extend(self.particles.id.iter().map(|id| by_id[id.0 as usize]));
             }
             self.ext_row_fresh = true;
@@ -860,7 +907,20 @@ impl World {
 
     /// Changes gravity (m/s²), e.g. to spin the centrifuge up to N g.
     pub fn set_gravity(&mut self, g: V3) {
+        let change = sub(g, self.params.gravity);
         self.params.gravity = g;
+        if !self.weight_shortfall.is_empty() {
+            // a scaled sphere's weight correction follows gravity: in the forces to come, and
+            // in the stored load the next first half kick uses
+            self.ext_row_fresh = false;
+            let ps = &mut self.particles;
+            for (k, id) in ps.id.iter().enumerate() {
+                let short = self.weight_shortfall[id.0 as usize];
+                if short != 0.0 {
+                    ps.load[k].force = axpy(ps.load[k].force, change, short);
+                }
+            }
+        }
     }
 
     /// Changes the local damping coefficient (preparation stages on, production off).
@@ -909,11 +969,36 @@ impl World {
             .collect()
     }
 
-    /// Kinetic energy of everything that moves, translation and rotation (J).
+    /// Kinetic energy of everything that moves, translation and rotation (J), with every
+    /// sphere's own mass (not a scaled integration mass).
     pub fn kinetic_energy(&self) -> f64 {
-        self.particles.kinetic_energy_translational()
-            + self.particles.kinetic_energy_rotational()
-            + self.clumps.iter().map(Clump::kinetic_energy).sum::<f64>()
+        let spheres = if self.weight_shortfall.is_empty() {
+            self.particles.kinetic_energy_translational()
+                + self.particles.kinetic_energy_rotational()
+        } else {
+            let ps = &self.particles;
+            let mut e = 0.0;
+            for (id, &k) in ps.index_of.iter().enumerate() {
+                let (k, mo) = (k as usize, &ps.motion[k as usize]);
+                if ps.clump[k] != NO_CLUMP || mo.inv_mass == 0.0 {
+                    continue;
+                }
+                // own mass over integration mass, for the mass and the moment of inertia
+                let share = 1.0 + self.weight_shortfall[id] * mo.inv_mass;
+                e += 0.5 * share * norm2(mo.vel) / mo.inv_mass;
+                if mo.inv_inertia > 0.0 {
+                    e += 0.5 * share * norm2(mo.angvel) / mo.inv_inertia;
+                }
+            }
+            e
+        };
+        spheres + self.clumps.iter().map(Clump::kinetic_energy).sum::<f64>()
+    }
+
+    /// How many spheres integrate with a scaled mass, and the mass added to them (kg).
+    pub fn inertia_scaled(&self) -> (usize, f64) {
+        let n = self.weight_shortfall.iter().filter(|&&s| s < 0.0).count();
+        (n, -self.weight_shortfall.iter().sum::<f64>())
     }
 
     /// Gravitational potential energy `−m g·x` of free particles and clumps (J).
@@ -921,11 +1006,14 @@ impl World {
         let g = self.params.gravity;
         let ps = &self.particles;
         let mut e = 0.0;
-        for &k in &ps.index_of {
+        for (id, &k) in ps.index_of.iter().enumerate() {
             let k = k as usize;
             let im = ps.motion[k].inv_mass;
             if ps.clump[k] == NO_CLUMP && im > 0.0 {
-                e -= dot(g, ps.shape[k].pos) / im;
+                match self.weight_shortfall.get(id) {
+                    Some(&own) if own != 0.0 => e -= dot(g, ps.shape[k].pos) * (1.0 / im + own),
+                    _ => e -= dot(g, ps.shape[k].pos) / im,
+                }
             }
         }
         e - self

@@ -31,6 +31,7 @@
 
 pub mod checkpoint;
 pub mod control;
+pub mod deposit;
 pub mod error;
 pub mod frame;
 pub(crate) mod measure;
@@ -49,6 +50,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 pub use control::{Flow, Progress, Stop};
+pub use deposit::{DepositUse, Deposits};
 pub use error::{OutputError, RunError, Stopped};
 pub use measure::exit_gradient;
 pub use output::mcap::{frame_quantum, log_time, point_cloud};
@@ -93,6 +95,8 @@ pub struct RunOptions {
     /// A pause of the writer thread before each record: a slow disk, for tests of the
     /// writer's isolation (zero in use).
     pub writer_delay: Duration,
+    /// Prepared deposits to start from and to store ([`deposit`]); none by default.
+    pub deposits: Option<Deposits>,
 }
 
 /// What the stages of one run share: the scenario, the options, the folder and the outputs.
@@ -109,6 +113,8 @@ struct Runner<'a> {
     wall_before: f64,
     /// The summary's events already handed to the outputs.
     events_written: usize,
+    /// The key under which the preparation's end is stored, when it is to be.
+    store_deposit: Option<String>,
 }
 
 /// Runs the scenario, writing its outputs into `dir` (checkpoints in `dir/checkpoints`:
@@ -123,7 +129,8 @@ pub fn run(
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(&ck).map_err(OutputError::io(&ck))?;
     let wall = Instant::now();
-    let st = start_state(s, opts, dir)?;
+    let start = start_state(s, opts, dir)?;
+    let st = &start.st;
     // On a resume (or a start from another run's saved stage) the earlier particle frames and
     // poses come from that run's trajectory, finished or partial, read before it is replaced.
     let earlier = match &opts.from {
@@ -146,7 +153,7 @@ pub fn run(
         sinks.push(Box::new(LiveSink(tap.clone())));
     }
     let mut out = FanOut(sinks);
-    run_state(s, dir, opts, st, &mut out, wall, progress)
+    run_state(s, dir, opts, start, &mut out, wall, progress)
 }
 
 /// Runs the scenario as [`run`] does, handing every output to `out` instead of the files and
@@ -161,19 +168,24 @@ pub fn run_into(
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(&ck).map_err(OutputError::io(&ck))?;
     let wall = Instant::now();
-    let st = start_state(s, opts, dir)?;
-    run_state(s, dir, opts, st, out, wall, progress)
+    let start = start_state(s, opts, dir)?;
+    run_state(s, dir, opts, start, out, wall, progress)
 }
 
 fn run_state(
     s: &Scenario,
     dir: &Path,
     opts: &RunOptions,
-    st: RunState,
+    start: Start,
     out: &mut dyn FrameSink,
     wall: Instant,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<Summary, RunError> {
+    let Start {
+        st,
+        notes,
+        store_deposit,
+    } = start;
     let mut runner = Runner {
         s,
         opts,
@@ -184,14 +196,89 @@ fn run_state(
         wall,
         wall_before: st.summary.wall_time_s,
         events_written: 0,
+        store_deposit,
     };
+    let at = s.scaling.time_to_prototype(st.model_time());
+    for n in notes {
+        runner.log(at, n)?;
+    }
+    if st.summary.deposit.as_ref().is_some_and(|d| d.reused)
+        && let Phase::Dry(w) = &st.phase
+    {
+        // the prepared deposit, as the preparation's last frame showed it
+        runner.emit(|| Record::Particles(Arc::new(Particles::of(at, w, s.scaling.n))))?;
+    }
     runner.run(st, progress)
+}
+
+/// The state a run starts from, the log lines that say where it came from, and the key under
+/// which its preparation's end is to be stored (none when it starts from another run's state
+/// or from a stored deposit, or when no deposits are kept).
+struct Start {
+    st: RunState,
+    notes: Vec<String>,
+    store_deposit: Option<String>,
+}
+
+/// A fresh state, or the stored deposit of its preparation when there is one to reuse.
+fn fresh_state(s: &Scenario, opts: &RunOptions) -> Result<Start, RunError> {
+    let specs = build::grains(s);
+    let mut notes = Vec::new();
+    let key = opts.deposits.as_ref().and_then(|_| deposit::key(s));
+    if let (Some(d), Some(key)) = (&opts.deposits, &key) {
+        // a run asked to stop inside the preparation prepares
+        if d.reuse && opts.stop_after.is_none_or(|t| t > Stage::PlaceStructure) {
+            match deposit::load(&d.dir, key, specs.len()) {
+                Ok(Some(mut st)) => {
+                    let prepared = st.summary.wall_time_s;
+                    st.summary.scenario = s.spec.name.clone();
+                    st.summary.failure_criteria = Some(s.spec.failure.clone());
+                    st.summary.wall_time_s = 0.0;
+                    st.summary.deposit = Some(DepositUse {
+                        key: key.clone(),
+                        reused: true,
+                        preparation_wall_s: prepared,
+                    });
+                    notes.push(format!(
+                        "stages settle_1g to place_structure: started from the prepared \
+                         deposit {key} ({}), whose preparation took {prepared:.1} s",
+                        deposit::path(&d.dir, key).display()
+                    ));
+                    return Ok(Start {
+                        st,
+                        notes,
+                        store_deposit: None,
+                    });
+                }
+                Ok(None) => {}
+                Err(e) => notes.push(format!(
+                    "stage settle_1g: the prepared deposit {} is not used ({}): preparing it \
+                     again",
+                    deposit::path(&d.dir, key).display(),
+                    e.describe()
+                )),
+            }
+        }
+    } else if opts.deposits.is_some() {
+        notes.push(
+            "stage settle_1g: this build's identity is unknown (its executable cannot be \
+             read): deposits are neither reused nor stored"
+                .into(),
+        );
+    }
+    let g = crate::constants::STANDARD_GRAVITY;
+    let world = build::builder(s, &specs, g, PREPARATION_DAMPING)?.build()?;
+    Ok(Start {
+        st: RunState::start(s, specs, world),
+        notes,
+        store_deposit: key,
+    })
 }
 
 /// The state a run starts from: a checkpoint's (with the scenario's steps) or a fresh one. A
 /// checkpoint in this run's own folder is a resume and must be of this scenario (its header's
 /// identity); one from elsewhere (`--from`) may be of another scenario with the same grains.
-fn start_state(s: &Scenario, opts: &RunOptions, dir: &Path) -> Result<RunState, RunError> {
+fn start_state(s: &Scenario, opts: &RunOptions, dir: &Path) -> Result<Start, RunError> {
     match &opts.from {
         Some(p) => {
             let own = match (
@@ -223,14 +310,18 @@ fn start_state(s: &Scenario, opts: &RunOptions, dir: &Path) -> Result<RunState, 
             }
             st.apply_steps(s)
                 .map_err(|e| RunError::Setup(format!("starting from {}: {e}", p.display())))?;
-            Ok(st)
+            // a resume of a run that prepares its own deposit still stores it
+            let store_deposit = match &opts.deposits {
+                Some(_) if own && st.summary.deposit.is_none() => deposit::key(s),
+                _ => None,
+            };
+            Ok(Start {
+                st,
+                notes: Vec::new(),
+                store_deposit,
+            })
         }
-        None => {
-            let specs = build::grains(s);
-            let g = crate::constants::STANDARD_GRAVITY;
-            let world = build::builder(s, &specs, g, PREPARATION_DAMPING)?.build()?;
-            Ok(RunState::start(s, specs, world))
-        }
+        None => fresh_state(s, opts),
     }
 }
 
@@ -557,6 +648,28 @@ impl Runner<'_> {
         self.emit(|| Record::Flush)?;
         st.stage = if st.failed { None } else { stage.next() };
         st.summary.wall_time_s = self.wall_before + self.wall.elapsed().as_secs_f64();
+        if stage == Stage::PlaceStructure
+            && let (Some(key), Some(d)) = (self.store_deposit.take(), &self.opts.deposits)
+        {
+            st.summary.deposit = Some(DepositUse {
+                key: key.clone(),
+                reused: false,
+                preparation_wall_s: st.summary.wall_time_s,
+            });
+            match deposit::store(&d.dir, &key, st) {
+                Ok(p) => self.log(
+                    at,
+                    format!(
+                        "stage place_structure: stored the prepared deposit {}",
+                        p.display()
+                    ),
+                )?,
+                Err(e) => self.log(
+                    at,
+                    format!("stage place_structure: the prepared deposit was not stored: {e}"),
+                )?,
+            }
+        }
         if !self.opts.stop.abandons() {
             self.save(st, stage.name())?;
             self.save(st, LATEST)?;

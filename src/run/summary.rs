@@ -80,6 +80,11 @@ pub struct Summary {
     /// `failure`).
     #[serde(default)]
     pub failure_criteria: Option<crate::scenario::spec::Failure>,
+    /// The prepared deposit the run started from (`reused`) or prepared and stored; none when
+    /// the run keeps no deposits. (Always written: checkpoints hold the summary in a format
+    /// without field names.)
+    #[serde(default)]
+    pub deposit: Option<super::deposit::DepositUse>,
     /// Grains.
     pub particles: usize,
     /// DEM steps.

@@ -335,6 +335,10 @@ pub fn builder(
 ) -> Result<WorldBuilder, PhysicsError> {
     let mut b = WorldBuilder::new(dem_params(s, g, alpha), ContactTable::single(contact(s)));
     b.set_step_fraction(s.spec.dem.step_fraction.unwrap_or(AUTO_DT_SAFETY));
+    if let Some(sc) = &s.spec.dem.inertia_scaling {
+        let d = sc.min_diameter_m;
+        b.set_inertia_floor(s.spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * d.powi(3));
+    }
     for w in walls(s) {
         b.add_wall(w);
     }

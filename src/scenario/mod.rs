@@ -147,7 +147,33 @@ pub struct Scenario {
     pub dem_dt_s: f64,
     /// Its times, loads and levels in model units.
     pub model: ModelSchedule,
+    /// What `dem.inertia_scaling` does to the grains, when the scenario asks for it.
+    pub inertia: Option<InertiaReport>,
 }
+
+/// What `dem.inertia_scaling` does to the grains the run will hold (drawn as the build draws
+/// them, from the same seed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InertiaReport {
+    /// Grains that integrate with a scaled mass.
+    pub scaled: usize,
+    /// Grains drawn.
+    pub grains: usize,
+    /// Mass the scaling adds, as a share of the grains' own.
+    pub added_share: f64,
+    /// The stability limit the step would have without it (model s).
+    pub unscaled_limit_s: f64,
+}
+
+/// The most mass `dem.inertia_scaling` may add, as a share of the grains' own: 5 %.
+///
+/// The scaling leaves every force as it is and slows every acceleration of a scaled grain.
+/// A quasi-static state (a settled deposit, a structure resting on it) does not depend on the
+/// inertia at all; what does is the time scale of the deposit's dynamic response (a slide, a
+/// grain ejected from the exit), which grows as the square root of the inertia: 5 % more mass
+/// lengthens it by at most 2.5 %, less than the seed-to-seed spread of the failure head of the
+/// presets (REPRODUCTION.md) and within the spread of the grains' densities in a real soil.
+pub const MAX_ADDED_INERTIA: f64 = 0.05;
 
 /// The largest `dem.step_fraction` without a warning: the default, the only one an ensemble
 /// supports (at 0.3 the quick-levee ensemble's deposits never came to rest;
@@ -303,7 +329,8 @@ impl Scenario {
         rules::water_levels(&spec, &mut p);
         rules::fluid_grid(&spec, deposit_top, limits, &mut p);
         rules::bed_and_boundaries(&spec, &mut p);
-        let (dt, limit) = rules::dem_step(&spec, limits, particles, (d_min, d_max), &mut p);
+        let (dt, limit, inertia) =
+            rules::dem_step(&spec, limits, particles, (d_min, d_max), &mut p);
         rules::server_limits(&spec, scaling, limits, particles, &mut p);
         rules::work_and_memory(&spec, limits, particles, dt, &mut p);
         if p.0.is_empty() {
@@ -314,6 +341,7 @@ impl Scenario {
                 particles,
                 dem_dt_limit_s: limit,
                 dem_dt_s: dt,
+                inertia,
             })
         } else {
             let more = p.1;
@@ -820,34 +848,74 @@ mod rules {
         }
     }
 
-    /// The DEM step against the stability limit; the step and the limit (model s).
+    /// The DEM step against the stability limit; the step and the limit (model s), and what
+    /// the inertia scaling does.
     pub(super) fn dem_step(
         spec: &Spec,
         limits: &Limits,
         particles: u64,
         (d_min, d_max): (f64, f64),
         p: &mut Problems,
-    ) -> (f64, f64) {
+    ) -> (f64, f64, Option<InertiaReport>) {
         // the DEM step: the damped single-contact limit of two of the smallest grains that
         // the scenario makes (a deposit's are drawn as the build draws them, from the same
         // seed), 2/ω₀ (√(1 + ζ²) − ζ) with ω₀ = √(k/m*) and ζ the damping ratio of the
         // restitution
-        let smallest = match &spec.soil.source {
-            Source::Deposit { .. } if particles <= limits.max_particles => {
-                build::sample_diameters(&spec.soil.grading, particles as usize, spec.seed)
-                    .into_iter()
-                    .fold(d_max, f64::min)
-            }
-            Source::List { spheres } => spheres
-                .iter()
-                .map(|q| q.diameter_m)
-                .fold(f64::INFINITY, f64::min)
-                .min(d_max),
-            _ => d_min,
+        let drawn = match &spec.soil.source {
+            Source::Deposit { .. } if particles <= limits.max_particles => Some(
+                build::sample_diameters(&spec.soil.grading, particles as usize, spec.seed),
+            ),
+            Source::List { spheres } => Some(spheres.iter().map(|q| q.diameter_m).collect()),
+            _ => None,
         };
+        let smallest = match (&drawn, &spec.soil.source) {
+            (Some(d), Source::Deposit { .. }) => d.iter().copied().fold(d_max, f64::min),
+            (Some(d), _) => d.iter().copied().fold(f64::INFINITY, f64::min).min(d_max),
+            (None, _) => d_min,
+        };
+        let limit_at = |d: f64| {
+            let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * d.powi(3);
+            stability_limit_of(spec, m, d)
+        };
+        let unscaled = limit_at(smallest);
+        let (limit, inertia) = match &spec.dem.inertia_scaling {
+            None => (unscaled, None),
+            Some(sc) => {
+                let d0 = sc.min_diameter_m;
+                let ds = drawn.unwrap_or_else(|| vec![smallest]);
+                let own: f64 = ds.iter().map(|d| d.powi(3)).sum();
+                let added: f64 = ds.iter().map(|d| (d0.powi(3) - d.powi(3)).max(0.0)).sum();
+                let report = InertiaReport {
+                    scaled: ds.iter().filter(|&&d| d < d0).count(),
+                    grains: ds.len(),
+                    added_share: added / own,
+                    unscaled_limit_s: unscaled,
+                };
+                if report.added_share.is_nan() || report.added_share > MAX_ADDED_INERTIA {
+                    p.bad(
+                        "/dem/inertia_scaling/min_diameter_m",
+                        format!(
+                            "grains finer than {d0} m are {:.1} % of the {} drawn and scaling \
+                             them adds {:.2} % to the grains' mass, above the limit of {:.0} % \
+                             (the time scale of the deposit's dynamic response grows as the \
+                             square root of its inertia); choose a smaller diameter",
+                            100.0 * report.scaled as f64 / report.grains.max(1) as f64,
+                            report.grains,
+                            100.0 * report.added_share,
+                            100.0 * MAX_ADDED_INERTIA
+                        ),
+                    );
+                }
+                (limit_at(smallest.max(d0)), Some(report))
+            }
+        };
+        (spec_step(spec, limit, smallest, d_min, p), limit, inertia)
+    }
+
+    /// The damped single-contact limit of two grains of mass `m` (kg) and diameter `d` (m).
+    fn stability_limit_of(spec: &Spec, m: f64, d: f64) -> f64 {
         // the physics layer's own limit (its damping for the restitution, its pair masses),
         // so that a step accepted here is one the run accepts
-        let m = spec.soil.density_kg_m3 * std::f64::consts::PI / 6.0 * smallest.powi(3);
         let k = spec.soil.contact.normal_stiffness_n_m;
         let contact = crate::physics::dem::contact::ContactProps::linear(
             k,
@@ -856,7 +924,12 @@ mod rules {
             crate::physics::dem::contact::Damping::Restitution(spec.soil.contact.restitution),
         );
         let pair = crate::physics::params::ContactTable::single(contact).compile();
-        let limit = crate::physics::world::stability_limit(&pair, false, m, 0.5 * smallest, true).0;
+        crate::physics::world::stability_limit(&pair, false, m, 0.5 * d, true).0
+    }
+
+    /// The step of `spec` against the stability `limit` of its smallest grain (m).
+    fn spec_step(spec: &Spec, limit: f64, smallest: f64, d_min: f64, p: &mut Problems) -> f64 {
+        let k = spec.soil.contact.normal_stiffness_n_m;
         let fraction = spec.dem.step_fraction.unwrap_or(AUTO_DT_SAFETY);
         if spec.dem.dt_s.is_some() && spec.dem.step_fraction.is_some() {
             p.bad(
@@ -880,12 +953,18 @@ mod rules {
                 "/dem/dt_s",
                 format!(
                     "{dt:.3e} s is above the stability limit {limit:.3e} s of the smallest grain \
-                 ({d_min} m, k_n {k} N/m); use at most {limit:.3e} s or leave it automatic"
+                 ({d_min} m, k_n {k} N/m{}); use at most {limit:.3e} s or leave it automatic",
+                    match &spec.dem.inertia_scaling {
+                        Some(sc) => format!(
+                            ", integrated with the mass of a {} m grain",
+                            sc.min_diameter_m
+                        ),
+                        None => String::new(),
+                    }
                 ),
             );
         }
-
-        (dt, limit)
+        dt
     }
 
     /// The server's limits on the work (particle-steps) and on the estimated peak memory.

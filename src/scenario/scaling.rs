@@ -183,6 +183,24 @@ pub fn report(s: &Scenario) -> String {
         s.dem_dt_s * sp.dem.fluid_substeps as f64,
         sp.dem.fluid_substeps
     );
+    if let (Some(r), Some(sc)) = (&s.inertia, &sp.dem.inertia_scaling) {
+        let _ = writeln!(
+            o,
+            "inertia scaling: {} of {} grains ({:.1} %) finer than {:.3} mm integrate with the \
+             mass of a {:.3} mm grain, adding {:.3} % to the grains' mass (at most {:.0} %); the \
+             stability limit grows from {:.3e} s to {:.3e} s (x{:.2})",
+            r.scaled,
+            r.grains,
+            100.0 * r.scaled as f64 / r.grains.max(1) as f64,
+            sc.min_diameter_m * 1e3,
+            sc.min_diameter_m * 1e3,
+            100.0 * r.added_share,
+            100.0 * super::MAX_ADDED_INERTIA,
+            r.unscaled_limit_s,
+            s.dem_dt_limit_s,
+            s.dem_dt_limit_s / r.unscaled_limit_s
+        );
+    }
     let _ = writeln!(
         o,
         "cost: at most {:.3e} DEM steps ({:.3e} particle-steps) for the stages' longest times; \

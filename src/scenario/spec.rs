@@ -525,6 +525,9 @@ pub struct Dem {
     /// ([`crate::physics::params::AUTO_DT_SAFETY`] when absent); not with `dt_s`.
     #[serde(default)]
     pub step_fraction: Option<f64>,
+    /// Inertia scaling of the finest grains, for integration only; none when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inertia_scaling: Option<InertiaScaling>,
     /// DEM steps per fluid step (also taken from there on by a run started from a checkpoint).
     #[serde(default = "substeps")]
     pub fluid_substeps: u32,
@@ -535,9 +538,21 @@ impl Default for Dem {
         Dem {
             dt_s: None,
             step_fraction: None,
+            inertia_scaling: None,
             fluid_substeps: substeps(),
         }
     }
+}
+
+/// Partial density scaling of the finest grains (Itasca's codes): a grain finer than
+/// `min_diameter_m` integrates with the mass of a grain of that diameter, and its moment of
+/// inertia by the same factor; its weight, buoyancy, drag, porosity share and every output keep
+/// its own volume and mass. The DEM step's stability limit then follows that diameter.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InertiaScaling {
+    /// Diameter (model m) below which grains integrate with this diameter's mass.
+    pub min_diameter_m: f64,
 }
 
 fn substeps() -> u32 {

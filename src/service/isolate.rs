@@ -159,6 +159,8 @@ pub struct ChildOptions {
     pub limits: Limits,
     /// The data-segment limit (bytes).
     pub memory_limit_bytes: Option<u64>,
+    /// Prepared deposits to reuse and store.
+    pub deposits: Option<crate::run::Deposits>,
 }
 
 /// `levee job-exec`: runs the job whose inputs come on standard input's first line; exit 0
@@ -216,6 +218,7 @@ pub fn child_main(o: ChildOptions) -> std::process::ExitCode {
         &o.limits,
         o.threads,
         o.checkpoint_interval_s,
+        o.deposits.clone(),
         Stop::abandoning(stop, abandon),
         tap,
         &mut on_progress,

@@ -107,6 +107,9 @@ pub struct Config {
     pub max_queued: Option<usize>,
     /// The listener's connection limit and timeouts.
     pub connections: listen::ConnectionLimits,
+    /// Keep prepared deposits in `data_dir/deposits` and start jobs from them
+    /// ([`crate::run::deposit`]): `Some(true)` reuses and stores, `Some(false)` stores only.
+    pub deposits: Option<bool>,
 }
 
 impl Config {
@@ -133,6 +136,7 @@ impl Config {
             public_read: false,
             public_url: None,
             trust_proxy: false,
+            deposits: Some(true),
         }
     }
 
@@ -276,6 +280,14 @@ impl Service {
     /// The folder of a job's outputs.
     pub fn job_dir(&self, id: Uuid) -> PathBuf {
         self.cfg.data_dir.join("jobs").join(id.to_string())
+    }
+
+    /// The prepared deposits this process's jobs reuse and store, if it keeps them.
+    pub fn deposits(&self) -> Option<crate::run::Deposits> {
+        self.cfg.deposits.map(|reuse| crate::run::Deposits {
+            dir: self.cfg.data_dir.join("deposits"),
+            reuse,
+        })
     }
 
     /// Asks every running job of this process to stop at a checkpoint.

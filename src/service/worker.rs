@@ -280,6 +280,7 @@ async fn on_thread(mut b: Beat<'_>) -> Result<run::Summary, Failure> {
     let limits = svc.cfg.limits;
     let interval = svc.cfg.checkpoint_interval_s;
     let inputs = job.inputs.clone();
+    let deposits = svc.deposits();
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
     let out2 = out.clone();
     let tap = LiveTap(Arc::new(move |f: &Frame| out2.send(f)));
@@ -297,6 +298,7 @@ async fn on_thread(mut b: Beat<'_>) -> Result<run::Summary, Failure> {
                     &limits,
                     threads,
                     interval,
+                    deposits,
                     stop,
                     tap,
                     &mut progress,
@@ -360,6 +362,12 @@ async fn in_child(
         .kill_on_drop(true);
     if let Some(m) = memory_limit_bytes {
         cmd.arg("--memory-limit-bytes").arg(m.to_string());
+    }
+    if let Some(d) = svc.deposits() {
+        cmd.arg("--deposits").arg(d.dir);
+        if !d.reuse {
+            cmd.arg("--no-reuse");
+        }
     }
     let mut child = cmd.spawn().map_err(|e| {
         Failure::Other(format!(
@@ -662,6 +670,7 @@ pub(super) fn simulate(
     limits: &Limits,
     threads: usize,
     checkpoint_interval_s: f64,
+    deposits: Option<run::Deposits>,
     stop: Stop,
     live: LiveTap,
     on_progress: &mut (dyn FnMut(i64, String) + Send),
@@ -683,6 +692,7 @@ pub(super) fn simulate(
         threads,
         stop,
         live: Some(live),
+        deposits,
         ..RunOptions::default()
     };
     let mut report_progress = |p: &Progress| on_progress(percent(p), message(p));

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""An ensemble of seeds at several DEM step fractions (`dem.step_fraction`) of a levee preset,
-and the comparison of each fraction's outcomes with the default's.
+"""An ensemble of seeds at several DEM step settings of a levee preset (step fractions,
+`dem.step_fraction`, and inertia scalings, `dem.inertia_scaling`), and the comparison of each
+setting's outcomes with the default's.
 
 A granular bed under a structure is chaotic: one run against one run says nothing, so each
 fraction runs the same seeds and the spread between seeds is the yardstick. Per member: the
@@ -10,6 +11,10 @@ against the default a two-sided Mann-Whitney test (normal approximation with tie
 bootstrap 95 % interval of the difference of the medians (fixed seed). Standard library only.
 
     python3 tests/bench/step_ensemble.py --seeds 1-12 --fractions 0.15,0.3 --parallel 2
+    python3 tests/bench/step_ensemble.py --seeds 1-12 --inertia 0.0044,0.0048 --parallel 2
+
+A fraction is labelled by its value, an inertia scaling `i<diameter in m>`; the default (0.15,
+no scaling) is always run and is the reference.
 
 Runs land in --out (default /tmp/levee-steps), one folder per member; a member whose
 summary.json is there already is read, not run again.
@@ -46,18 +51,18 @@ def at_head(rows, key, h):
     return None
 
 
-def member(args, base, fraction, seed):
-    d = Path(args.out) / f"f{fraction}-s{seed}"
+def member(args, base, variant, seed):
+    label, patch = variant
+    d = Path(args.out) / f"f{label}-s{seed}"
     if not (d / "summary.json").is_file():
         d.mkdir(parents=True, exist_ok=True)
         doc = json.loads(json.dumps(base))
         doc["seed"] = seed
         doc.setdefault("dem", {}).pop("dt_s", None)
-        if fraction != DEFAULT:
-            doc["dem"]["step_fraction"] = fraction
+        doc["dem"].update(patch)
         (d / "scenario.json").write_text(json.dumps(doc))
         subprocess.run(
-            [args.levee, "run", str(d / "scenario.json"), "--out", str(d / "run"), "--threads", "1"],
+            [args.levee, "run", str(d / "scenario.json"), "--out", str(d / "run"), "--threads", "1", "--deposits", "off"],
             check=True,
             stdout=subprocess.DEVNULL,
             stderr=open(d / "log.txt", "w"),
@@ -67,7 +72,7 @@ def member(args, base, fraction, seed):
     s = json.loads((d / "summary.json").read_text())
     rows = list(csv.DictReader(open(d / "probes.csv")))
     out = {
-        "fraction": fraction,
+        "fraction": label,
         "seed": seed,
         "first": s.get("first_settlement_head_difference_m"),
         "failure": s.get("failure_head_difference_m"),
@@ -133,19 +138,27 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="quick-levee")
     ap.add_argument("--seeds", type=seeds, default=seeds("1-12"))
-    ap.add_argument("--fractions", default="0.15,0.3")
+    ap.add_argument("--fractions", default="0.15")
+    ap.add_argument("--inertia", default="", help="inertia scaling diameters (model m), comma-separated")
     ap.add_argument("--heads", type=lambda t: [float(x) for x in t.split(",")], default=[2.0, 4.0])
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--out", default="/tmp/levee-steps")
     ap.add_argument("--levee", default=str(ROOT / "target" / "release" / "levee"))
     args = ap.parse_args()
-    fractions = [float(f) for f in args.fractions.split(",")]
+    variants = [(DEFAULT, {})]
+    for f in args.fractions.split(","):
+        if f and float(f) != DEFAULT:
+            variants.append((float(f), {"step_fraction": float(f)}))
+    for d in args.inertia.split(","):
+        if d:
+            variants.append((f"i{d}", {"inertia_scaling": {"min_diameter_m": float(d)}}))
+    fractions = [v[0] for v in variants]
     base = json.loads(subprocess.run([args.levee, "preset", args.preset], check=True, capture_output=True, text=True).stdout)
-    jobs = [(f, s) for f in fractions for s in args.seeds]
+    jobs = [(v, s) for v in variants for s in args.seeds]
     with ThreadPoolExecutor(args.parallel) as pool:
         members = list(pool.map(lambda j: member(args, base, *j), jobs))
     print(f"{args.preset}, seeds {args.seeds[0]}-{args.seeds[-1]}, one thread each; H in m\n")
-    print("| fraction | seed | first settlement H | failure H | " + " | ".join(f"settlement, tilt at H = {h}" for h in args.heads) + " | DEM steps | wall (s) |")
+    print("| setting | seed | first settlement H | failure H | " + " | ".join(f"settlement, tilt at H = {h}" for h in args.heads) + " | DEM steps | wall (s) |")
     print("|---" * (6 + len(args.heads)) + "|")
     for m in members:
         at = " | ".join(f"{fmt(m[f'settle@{h}'], 3)} m, {fmt(m[f'tilt@{h}'], 2)}°" for h in args.heads)
@@ -153,7 +166,7 @@ def main():
     print()
     keys = ["first"] + [f"settle@{h}" for h in args.heads] + [f"tilt@{h}" for h in args.heads]
     ref = [m for m in members if m["fraction"] == DEFAULT] or [m for m in members if m["fraction"] == fractions[0]]
-    print("| fraction | quantity | median (IQR) | against the default: Mann-Whitney p, 95 % CI of the median difference |")
+    print("| setting | quantity | median (IQR) | against the default: Mann-Whitney p, 95 % CI of the median difference |")
     print("|---|---|---|---|")
     for f in fractions:
         mine = [m for m in members if m["fraction"] == f]

@@ -17,7 +17,7 @@ LEVEE = os.environ.get("LEVEE_BIN", str(ROOT / "target" / "release" / "levee"))
 
 def run_tiny(out: Path) -> None:
     subprocess.run(
-        [LEVEE, "run", str(ROOT / "tests" / "data" / "tiny-levee.json"), "--out", str(out)],
+        [LEVEE, "run", str(ROOT / "tests" / "data" / "tiny-levee.json"), "--out", str(out), "--deposits", "off"],
         check=True,
         capture_output=True,
     )
