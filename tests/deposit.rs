@@ -38,7 +38,7 @@ fn the_key_covers_the_preparation_and_not_the_wet_stages() {
     assert_eq!(base.len(), 32);
     assert_eq!(base, key_of(|_| {}), "the key is a function of the inputs");
     type Change = fn(&mut serde_json::Value);
-    let preparation: [(&str, Change); 13] = [
+    let preparation: [(&str, Change); 16] = [
         ("seed", |v| v["seed"] = 2.into()),
         ("grading", |v| {
             v["soil"]["grading"]["d_max_m"] = 0.0085.into()
@@ -57,6 +57,15 @@ fn the_key_covers_the_preparation_and_not_the_wet_stages() {
         }),
         ("settle speed", |v| {
             v["stages"]["settle_velocity_m_s"] = 0.002.into()
+        }),
+        ("settle force ratio", |v| {
+            v["stages"]["settle_force_ratio"] = 0.01.into()
+        }),
+        ("settle damping", |v| {
+            v["stages"]["settle_damping"] = 0.7.into()
+        }),
+        ("settle step", |v| {
+            v["stages"]["settle_step_fraction"] = 0.3.into()
         }),
         ("settle time", |v| {
             v["stages"]["settle_max_time_s"] = 2.5.into()
@@ -155,6 +164,9 @@ fn a_run_from_a_stored_deposit_ends_bitwise_equal() {
         prepared_clouds,
         "frames: reused {clouds}, prepared {prepared_clouds}"
     );
+    // and the preparation's last checkpoint, as the run that prepared it has
+    assert!(d.join("b/checkpoints/place_structure.ckpt").is_file());
+    assert!(!d.join("b/checkpoints/settle_1g.ckpt").exists());
     // a faster rise starts from the same deposit
     let mut fast = v.clone();
     fast["water_levels"]["upstream"]["rise_rate_pa_s"] = 2000.into();
@@ -168,9 +180,10 @@ fn a_run_from_a_stored_deposit_ends_bitwise_equal() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// A deposit whose body is damaged (checksum), or that holds another preparation (a foreign
-/// file under this key), is ignored with a log line; the run prepares, ends as the first run
-/// did, and stores a good deposit in its place, which the next run starts from.
+/// A deposit whose body is damaged (checksum), that another checkpoint format wrote, or that
+/// holds another preparation (a foreign file under this key), is ignored with a log line; the
+/// run prepares, ends as the first run did, and stores a good deposit in its place, which the
+/// next run starts from.
 #[test]
 fn a_damaged_or_foreign_deposit_is_ignored() {
     let d = fresh("damaged");
@@ -197,6 +210,19 @@ fn a_damaged_or_foreign_deposit_is_ignored() {
     let again = run(&v, &d.join("f"), &deposits, true);
     assert_eq!(again.deposit.as_ref().map(|u| u.reused), Some(true));
     assert_eq!(again.final_state_hash, first.final_state_hash);
+    // a deposit of another checkpoint format
+    let mut old_format = std::fs::read(&file).unwrap();
+    old_format[8..12].copy_from_slice(&(levee::run::checkpoint::VERSION - 1).to_le_bytes());
+    std::fs::write(&file, &old_format).unwrap();
+    let r = run(&v, &d.join("g"), &deposits, true);
+    assert_eq!(r.deposit.as_ref().map(|u| u.reused), Some(false));
+    assert_eq!(r.final_state_hash, first.final_state_hash);
+    let (log, _) = trajectory(&d.join("g"));
+    assert!(
+        log.iter()
+            .any(|l| l.contains("is not used (") && l.contains("format")),
+        "{log:?}"
+    );
     // another preparation's deposit under this key
     let mut other = v.clone();
     other["seed"] = 9.into();

@@ -730,6 +730,54 @@ async fn shutdown_requeues_and_the_job_resumes_bitwise() {
     srv.shutdown().await;
 }
 
+/// The service's jobs keep their prepared deposits in `DATA_DIR/deposits`: of two jobs of the
+/// tiny levee, the second starts from the first's deposit and ends bitwise equal; a third with
+/// a faster rise starts from it too; with `deposits` off a job keeps none.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_start_from_the_deposits_of_earlier_jobs() {
+    let dir = scratch("deposits");
+    let srv = Server::start(&dir, None, 1).await;
+    let c = reqwest::Client::new();
+    let mut summaries = Vec::new();
+    let mut fast = tiny();
+    fast["water_levels"]["upstream"]["rise_rate_pa_s"] = json!(2000);
+    for s in [tiny(), tiny(), fast] {
+        let (_, info) = submit(&c, &srv.base, &s).await;
+        let id = info["jobID"].as_str().unwrap().to_string();
+        wait_status(&c, &srv.base, &id, "successful", Duration::from_secs(60)).await;
+        let (_, res) = get(&c, &format!("{}/jobs/{id}/results", srv.base)).await;
+        summaries.push(res["summary"].clone());
+    }
+    let key = summaries[0]["deposit"]["key"].as_str().unwrap().to_string();
+    assert!(dir.join("deposits").join(format!("{key}.ckpt")).is_file());
+    assert_eq!(summaries[0]["deposit"]["reused"], false);
+    for s in &summaries[1..] {
+        assert_eq!(s["deposit"]["key"], key.as_str());
+        assert_eq!(s["deposit"]["reused"], true);
+    }
+    assert_eq!(
+        summaries[1]["final_state_hash"],
+        summaries[0]["final_state_hash"]
+    );
+    assert_ne!(
+        summaries[2]["final_state_hash"],
+        summaries[0]["final_state_hash"]
+    );
+    srv.shutdown().await;
+
+    let off = scratch("deposits-off");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), off.clone());
+    cfg.deposits = None;
+    let srv = Server::with(cfg).await;
+    let (_, info) = submit(&c, &srv.base, &tiny()).await;
+    let id = info["jobID"].as_str().unwrap().to_string();
+    wait_status(&c, &srv.base, &id, "successful", Duration::from_secs(60)).await;
+    let (_, res) = get(&c, &format!("{}/jobs/{id}/results", srv.base)).await;
+    assert!(res["summary"]["deposit"].is_null(), "{}", res["summary"]);
+    assert!(!off.join("deposits").exists());
+    srv.shutdown().await;
+}
+
 /// SIGKILL of the server process loses nothing: after a restart the queued jobs are still
 /// queued and run, and the job that was running is requeued when its lease expires and
 /// finishes.

@@ -16,6 +16,7 @@ mod frames;
 mod hardening;
 mod inertia;
 mod layers;
+mod packing;
 mod placement;
 mod presets;
 mod run;

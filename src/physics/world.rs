@@ -28,7 +28,7 @@ use rayon::prelude::*;
 
 use crate::physics::clump::{Clump, ClumpId, Member, MemberSphere};
 use crate::physics::counters::{Counters, lap};
-use crate::physics::dem::contact::{NormalLaw, PairParams, elastic_energy};
+use crate::physics::dem::contact::{NormalLaw, PairParams, contact_force, elastic_energy};
 use crate::physics::dem::kernel::Kernel;
 use crate::physics::dem::neighbor_grid::{MAX_PARTICLES, NeighborList, chunk_rows};
 use crate::physics::dem::pairs::pair_forces;
@@ -37,7 +37,7 @@ use crate::physics::dem::particles::{
 };
 use crate::physics::dem::walls::{Wall, WallList, wall_pass};
 use crate::physics::error::PhysicsError;
-use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, sub, to_na};
+use crate::physics::math::{V3, ZERO, add, axpy, dot, from_na, norm2, scale, sub, to_na};
 use crate::physics::params::{AUTO_DT_SAFETY, ContactTable, DemParams};
 
 /// A sphere to add to a world.
@@ -490,6 +490,60 @@ pub fn stability_limit(
         }
     }
     best
+}
+
+/// The contacts of a world's free grains (not clump members, not frozen) at the last force
+/// evaluation: see [`World::contact_census`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ContactCensus {
+    /// Free grains.
+    pub grains: usize,
+    /// The free grains' contacts, summed over the grains (a contact between two of them
+    /// counts twice).
+    pub contacts_of_grains: usize,
+    /// Free grains with fewer than two contacts.
+    pub rattlers: usize,
+    /// Contacts between two free grains.
+    pub grain_contacts: usize,
+    /// Contacts between a free grain and a wall.
+    pub wall_contacts: usize,
+    /// The fabric tensor: the mean of `n ⊗ n` over the grain–grain contact normals.
+    pub fabric: [[f64; 3]; 3],
+    /// Mean elastic normal force of the contacts of free grains (N).
+    pub mean_normal_force: f64,
+    /// Mean magnitude of the unbalanced force on a free grain (N).
+    pub mean_unbalanced_force: f64,
+}
+
+impl ContactCensus {
+    /// Mean contacts of a free grain.
+    pub fn coordination(&self) -> f64 {
+        self.contacts_of_grains as f64 / self.grains.max(1) as f64
+    }
+
+    /// Mean unbalanced force over mean normal force (PFC's ratio); infinite with no contact.
+    pub fn unbalanced_ratio(&self) -> f64 {
+        if self.mean_normal_force > 0.0 {
+            self.mean_unbalanced_force / self.mean_normal_force
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The fabric's anisotropy: `√(3/2 F′:F′)` of its deviator `F′` (0 for isotropic
+    /// normals, 1 for normals all along one axis).
+    pub fn fabric_deviator(&self) -> f64 {
+        let f = &self.fabric;
+        let m = (f[0][0] + f[1][1] + f[2][2]) / 3.0;
+        let mut s = 0.0;
+        for (a, row) in f.iter().enumerate() {
+            for (b, &x) in row.iter().enumerate() {
+                let d = if a == b { x - m } else { x };
+                s += d * d;
+            }
+        }
+        (1.5 * s).sqrt()
+    }
 }
 
 /// A DEM world.
@@ -1056,6 +1110,124 @@ impl World {
             }
         }
         e
+    }
+
+    /// The contacts of the free grains at the last force evaluation, with the static
+    /// (elastic) part of each contact's force: the count of each grain's contacts (grains,
+    /// structure members and walls), the contact-normal fabric of the grain–grain contacts,
+    /// the mean normal force of the contacts and the mean unbalanced force on a grain (the
+    /// elastic contact forces, its own weight and its external force). The unbalanced over
+    /// the normal force is PFC's equilibrium ratio.
+    pub fn contact_census(&self) -> ContactCensus {
+        if self.law.0 {
+            self.census::<true>()
+        } else {
+            self.census::<false>()
+        }
+    }
+
+    fn census<const HERTZ: bool>(&self) -> ContactCensus {
+        let ps = &self.particles;
+        let nmat = self.contacts.materials();
+        let free = |k: usize| ps.clump[k] == NO_CLUMP && ps.motion[k].inv_mass > 0.0;
+        let mut net = vec![ZERO; ps.len()];
+        let mut count = vec![0u32; ps.len()];
+        let mut c = ContactCensus::default();
+        let mut normal_sum = 0.0;
+        let mut contacts = 0usize;
+        for i in 0..ps.len() {
+            for k in self.list.row_start[i] as usize..self.list.row_start[i + 1] as usize {
+                let (j, d) = self.list.separation(ps, i, k);
+                if !free(i) && !free(j) {
+                    continue;
+                }
+                let (ri, rj) = (ps.shape[i].radius, ps.shape[j].radius);
+                let dist = norm2(d).sqrt();
+                let delta = ri + rj - dist;
+                if delta <= 0.0 || dist == 0.0 {
+                    continue;
+                }
+                let n = scale(d, 1.0 / dist);
+                let p = &self.pair[ps.material[i].0 as usize * nmat + ps.material[j].0 as usize];
+                let out = contact_force::<HERTZ, false, false>(
+                    p,
+                    0.0,
+                    n,
+                    delta,
+                    ZERO,
+                    ri * rj / (ri + rj),
+                    0.0,
+                    ZERO,
+                    self.list.history(i, k),
+                );
+                net[i] = add(net[i], out.force);
+                net[j] = sub(net[j], out.force);
+                count[i] += 1;
+                count[j] += 1;
+                normal_sum += -dot(out.force, n);
+                contacts += 1;
+                if free(i) && free(j) {
+                    c.grain_contacts += 1;
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            c.fabric[a][b] += n[a] * n[b];
+                        }
+                    }
+                }
+            }
+        }
+        for (&(i, w), &hist) in self.wall_list.entries.iter().zip(&self.wall_list.hist) {
+            let (i, wall) = (i as usize, &self.walls[w as usize]);
+            let r = ps.shape[i].radius;
+            let delta = r - wall.distance(ps.shape[i].pos);
+            if delta <= 0.0 || !free(i) {
+                continue;
+            }
+            let n = scale(wall.normal, -1.0);
+            let p = &self.pair[ps.material[i].0 as usize * nmat + wall.material.0 as usize];
+            let out =
+                contact_force::<HERTZ, false, false>(p, 0.0, n, delta, ZERO, r, 0.0, ZERO, hist);
+            net[i] = add(net[i], out.force);
+            count[i] += 1;
+            normal_sum += -dot(out.force, n);
+            contacts += 1;
+            c.wall_contacts += 1;
+        }
+        if c.grain_contacts > 0 {
+            let inv = 1.0 / c.grain_contacts as f64;
+            for row in &mut c.fabric {
+                for x in row {
+                    *x *= inv;
+                }
+            }
+        }
+        let g = self.params.gravity;
+        let mut unbalanced = 0.0;
+        for k in 0..ps.len() {
+            if !free(k) {
+                continue;
+            }
+            let id = ps.id[k].0 as usize;
+            let own =
+                1.0 / ps.motion[k].inv_mass + self.weight_shortfall.get(id).copied().unwrap_or(0.0);
+            let mut f = axpy(net[k], g, own);
+            if let Some(e) = self.ext_force.get(id) {
+                f = add(f, *e);
+            }
+            unbalanced += norm2(f).sqrt();
+            c.grains += 1;
+            c.contacts_of_grains += count[k] as usize;
+            if count[k] < 2 {
+                c.rattlers += 1;
+            }
+        }
+        if c.grains > 0 {
+            c.mean_unbalanced_force = unbalanced / c.grains as f64;
+        }
+        if contacts > 0 {
+            c.mean_normal_force = normal_sum / contacts as f64;
+        }
+        c
     }
 
     /// A hash of every particle's position and velocity (bit patterns, in persistent-id order)

@@ -36,6 +36,7 @@ pub mod error;
 pub mod frame;
 pub(crate) mod measure;
 pub mod output;
+pub mod packing;
 pub mod placement;
 pub mod probes;
 pub mod settle;
@@ -69,9 +70,6 @@ use state::{Phase, RunState};
 
 /// The checkpoint a run keeps up to date (`checkpoints/latest.ckpt`).
 const LATEST: &str = "latest";
-
-/// Local damping of the dry preparation (PFC's default).
-const PREPARATION_DAMPING: f64 = 0.3;
 
 /// How to run.
 #[derive(Clone, Debug, Default)]
@@ -182,7 +180,7 @@ fn run_state(
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<Summary, RunError> {
     let Start {
-        st,
+        mut st,
         notes,
         store_deposit,
     } = start;
@@ -202,11 +200,14 @@ fn run_state(
     for n in notes {
         runner.log(at, n)?;
     }
-    if st.summary.deposit.as_ref().is_some_and(|d| d.reused)
+    if opts.from.is_none()
+        && st.summary.deposit.as_ref().is_some_and(|d| d.reused)
         && let Phase::Dry(w) = &st.phase
     {
-        // the prepared deposit, as the preparation's last frame showed it
+        // the prepared deposit, as the preparation's last frame showed it, and its stage's
+        // checkpoint, as a run that prepared it has (for `--from`)
         runner.emit(|| Record::Particles(Arc::new(Particles::of(at, w, s.scaling.n))))?;
+        runner.save(&mut st, Stage::PlaceStructure.name())?;
     }
     runner.run(st, progress)
 }
@@ -267,12 +268,24 @@ fn fresh_state(s: &Scenario, opts: &RunOptions) -> Result<Start, RunError> {
         );
     }
     let g = crate::constants::STANDARD_GRAVITY;
-    let world = build::builder(s, &specs, g, PREPARATION_DAMPING)?.build()?;
+    let mut world = build::builder(s, &specs, g, s.spec.stages.settle_damping)?.build()?;
+    if let Some(dt) = preparation_dt(s, &world) {
+        world.set_dt(dt)?;
+    }
     Ok(Start {
         st: RunState::start(s, specs, world),
         notes,
         store_deposit: key,
     })
+}
+
+/// The DEM step of the dry settling stages of `s` in world `w` (s), when the scenario gives
+/// them their own fraction of the stability limit.
+fn preparation_dt(s: &Scenario, w: &crate::physics::world::World) -> Option<f64> {
+    s.spec
+        .stages
+        .settle_step_fraction
+        .map(|f| f * w.stability_limit())
 }
 
 /// The state a run starts from: a checkpoint's (with the scenario's steps) or a fresh one. A
@@ -375,6 +388,10 @@ impl Runner<'_> {
         let m = &self.s.model;
         Settling {
             v: self.s.spec.stages.settle_velocity_m_s,
+            force_ratio: match stage {
+                Stage::Seepage | Stage::Rise => None,
+                _ => self.s.spec.stages.settle_force_ratio,
+            },
             t_max: m.settle_max_time_s,
             check: self.check(),
             stage,
@@ -518,11 +535,16 @@ impl Runner<'_> {
             return Err(self.cannot_follow(Stage::PlaceStructure));
         };
         if s.spec.structures.is_empty() {
+            // the run's own step from here on
+            w.set_dt(s.dem_dt_s)?;
             return Ok(Flow::Done);
         }
         st.time_offset += w.time();
         st.steps_offset += w.steps();
         let (mut nw, mut placed) = place_structures(s, w, &st.specs)?;
+        if let Some(dt) = preparation_dt(s, &nw) {
+            nw.set_dt(dt)?;
+        }
         st.ground = s.scaling.length_to_model(placed[0].ground_level_m);
         let z_placed: Vec<f64> = nw.clumps.iter().map(|c| c.pos[2]).collect();
         if let Some(c) = nw.clumps.first() {
@@ -536,6 +558,8 @@ impl Runner<'_> {
             let how = self.settling(Stage::PlaceStructure, st.time_offset);
             flow = settle(&mut nw, &how, t0, progress, None)?;
         }
+        nw.set_dt(s.dem_dt_s)?;
+        st.summary.packing = Some(packing::measure(s, &nw, st.ground));
         if let Some(c) = nw.clumps.first() {
             st.pose0 = (c.pos, c.orientation);
         }

@@ -31,11 +31,13 @@ pub(crate) fn mean_speed(w: &World) -> f64 {
     if n == 0 { 0.0 } else { s / n as f64 }
 }
 
-/// How a settling stage runs: until the mean grain speed and every structure's is under
+/// How a settling stage runs: until the mean grain speed (or, with `force_ratio`, the
+/// mean unbalanced force over the mean contact force) and every structure's speed is under
 /// `v` (model m/s) or for `t_max` model seconds, checking every `check` model seconds and
 /// reporting each check as `stage` at model time `offset` plus the world's.
 pub(crate) struct Settling<'a> {
     pub v: f64,
+    pub force_ratio: Option<f64>,
     pub t_max: f64,
     pub check: f64,
     pub stage: Stage,
@@ -57,6 +59,7 @@ pub(crate) fn settle(
 ) -> Result<Flow, PhysicsError> {
     let Settling {
         v,
+        force_ratio,
         t_max,
         check,
         stage,
@@ -86,7 +89,11 @@ pub(crate) fn settle(
             stage_fraction: ((w.time() - t0) / t_max).min(1.0),
             mean_speed_m_s: Some(speed),
         });
-        if speed < v && clump_v < v {
+        let grains_settled = match force_ratio {
+            Some(r) => w.contact_census().unbalanced_ratio() < r,
+            None => speed < v,
+        };
+        if grains_settled && clump_v < v {
             break;
         }
         if let Some((interval, last)) = pause
@@ -150,6 +157,7 @@ pub(crate) fn wet_in(
         stage,
         offset,
         stop,
+        ..
     } = *how;
     let ramp = (WET_IN_CHECKS * check).min(0.5 * t_max);
     let t0 = cw.time();
@@ -213,7 +221,12 @@ pub fn place_structures(
     };
     let to_proto = |z: f64| s.scaling.length_to_prototype(z);
     let mut reports = Vec::new();
-    let mut b = build::builder(s, &grains, w.params().gravity[2].abs(), 0.3)?;
+    let mut b = build::builder(
+        s,
+        &grains,
+        w.params().gravity[2].abs(),
+        s.spec.stages.settle_damping,
+    )?;
     for (i, st) in s.spec.structures.iter().enumerate() {
         let l = |x: f64| s.scaling.length_to_model(x);
         let (x0, x1) = (

@@ -85,6 +85,10 @@ pub struct Summary {
     /// without field names.)
     #[serde(default)]
     pub deposit: Option<super::deposit::DepositUse>,
+    /// The packing the preparation left, at the end of the structures' seating (none without
+    /// a structure). (Always written, as `deposit`.)
+    #[serde(default)]
+    pub packing: Option<super::packing::Packing>,
     /// Grains.
     pub particles: usize,
     /// DEM steps.

@@ -201,6 +201,23 @@ pub fn report(s: &Scenario) -> String {
             s.dem_dt_limit_s / r.unscaled_limit_s
         );
     }
+    let st = &sp.stages;
+    let _ = writeln!(
+        o,
+        "preparation: local damping {}, step {}, settled when {}",
+        st.settle_damping,
+        match st.settle_step_fraction {
+            Some(f) => format!("{:.3e} s model ({f} of the limit)", f * s.dem_dt_limit_s),
+            None => "the run's".to_string(),
+        },
+        match st.settle_force_ratio {
+            Some(r) => format!("the mean unbalanced force is under {r} of the mean contact force"),
+            None => format!(
+                "the mean grain speed is under {} m/s model",
+                st.settle_velocity_m_s
+            ),
+        }
+    );
     let _ = writeln!(
         o,
         "cost: at most {:.3e} DEM steps ({:.3e} particle-steps) for the stages' longest times; \

@@ -412,6 +412,18 @@ pub struct Stages {
     /// Settled below this mean grain speed (model m/s).
     #[serde(default = "settle_v")]
     pub settle_velocity_m_s: f64,
+    /// Settled instead when the mean unbalanced force on a grain over the mean contact
+    /// force (PFC's equilibrium ratio) is below this, and every structure slower than
+    /// `settle_velocity_m_s`; the speed criterion when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settle_force_ratio: Option<f64>,
+    /// Local damping of the dry settling stages (0 to 0.9).
+    #[serde(default = "settle_damping")]
+    pub settle_damping: f64,
+    /// The DEM step of the dry settling stages as a fraction of the stability limit; the
+    /// run's step when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settle_step_fraction: Option<f64>,
     /// Steady seepage before the rise (prototype s).
     #[serde(default = "seepage")]
     pub seepage_time_s: f64,
@@ -422,6 +434,9 @@ impl Default for Stages {
         Stages {
             settle_max_time_s: settle_max(),
             settle_velocity_m_s: settle_v(),
+            settle_force_ratio: None,
+            settle_damping: settle_damping(),
+            settle_step_fraction: None,
             seepage_time_s: seepage(),
         }
     }
@@ -433,6 +448,10 @@ fn settle_max() -> f64 {
 
 fn settle_v() -> f64 {
     1e-3
+}
+
+fn settle_damping() -> f64 {
+    0.3
 }
 
 fn seepage() -> f64 {

@@ -12,9 +12,11 @@ bootstrap 95 % interval of the difference of the medians (fixed seed). Standard 
 
     python3 tests/bench/step_ensemble.py --seeds 1-12 --fractions 0.15,0.3 --parallel 2
     python3 tests/bench/step_ensemble.py --seeds 1-12 --inertia 0.0044,0.0048 --parallel 2
+    python3 tests/bench/step_ensemble.py --stages 'fast={"settle_damping": 0.7}'
 
-A fraction is labelled by its value, an inertia scaling `i<diameter in m>`; the default (0.15,
-no scaling) is always run and is the reference.
+A fraction is labelled by its value, an inertia scaling `i<diameter in m>`, a preparation
+(`--stages LABEL=JSON`, fields of the scenario's `stages`) by its label; the default (0.15, no
+scaling, the default preparation) is always run and is the reference.
 
 Runs land in --out (default /tmp/levee-steps), one folder per member; a member whose
 summary.json is there already is read, not run again.
@@ -59,7 +61,8 @@ def member(args, base, variant, seed):
         doc = json.loads(json.dumps(base))
         doc["seed"] = seed
         doc.setdefault("dem", {}).pop("dt_s", None)
-        doc["dem"].update(patch)
+        for section, fields in patch.items():
+            doc.setdefault(section, {}).update(fields)
         (d / "scenario.json").write_text(json.dumps(doc))
         subprocess.run(
             [args.levee, "run", str(d / "scenario.json"), "--out", str(d / "run"), "--threads", "1", "--deposits", "off"],
@@ -140,6 +143,12 @@ def main():
     ap.add_argument("--seeds", type=seeds, default=seeds("1-12"))
     ap.add_argument("--fractions", default="0.15")
     ap.add_argument("--inertia", default="", help="inertia scaling diameters (model m), comma-separated")
+    ap.add_argument(
+        "--stages",
+        action="append",
+        default=[],
+        help='a preparation, LABEL={"settle_damping": 0.7, ...} (stages fields); repeatable',
+    )
     ap.add_argument("--heads", type=lambda t: [float(x) for x in t.split(",")], default=[2.0, 4.0])
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--out", default="/tmp/levee-steps")
@@ -148,10 +157,13 @@ def main():
     variants = [(DEFAULT, {})]
     for f in args.fractions.split(","):
         if f and float(f) != DEFAULT:
-            variants.append((float(f), {"step_fraction": float(f)}))
+            variants.append((float(f), {"dem": {"step_fraction": float(f)}}))
     for d in args.inertia.split(","):
         if d:
-            variants.append((f"i{d}", {"inertia_scaling": {"min_diameter_m": float(d)}}))
+            variants.append((f"i{d}", {"dem": {"inertia_scaling": {"min_diameter_m": float(d)}}}))
+    for text in args.stages:
+        label, _, fields = text.partition("=")
+        variants.append((label, {"stages": json.loads(fields)}))
     fractions = [v[0] for v in variants]
     base = json.loads(subprocess.run([args.levee, "preset", args.preset], check=True, capture_output=True, text=True).stdout)
     jobs = [(v, s) for v in variants for s in args.seeds]
