@@ -102,7 +102,8 @@ fn the_summary_reports_the_packing_of_the_deposit() {
 
 /// A preparation with its own step fraction and damping hands the wet stages the run's own
 /// step: the fluid steps times the fluid step cover the model time after the preparation
-/// (within one fluid step), as they do with the default preparation.
+/// (within one fluid step), as they do with the default preparation. The summary splits the
+/// wet stages' wall time between the DEM, the fluid and the coupling.
 #[test]
 fn the_wet_stages_keep_the_runs_step_after_a_preparation_of_its_own() {
     let mut v = tiny();
@@ -123,5 +124,12 @@ fn the_wet_stages_keep_the_runs_step_after_a_preparation_of_its_own() {
             "{name}: {} fluid steps of {fluid_dt} s over {wet} s",
             s.fluid_steps
         );
+        // and the wet stages' wall time is split between the DEM, the fluid and the coupling
+        let w = s.wet_split_s;
+        assert!(
+            w.dem_s > 0.0 && w.fluid_s > 0.0 && w.coupling_s > 0.0,
+            "{w:?}"
+        );
+        assert!(w.dem_s + w.fluid_s + w.coupling_s < s.wall_time_s, "{w:?}");
     }
 }

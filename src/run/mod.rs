@@ -729,12 +729,19 @@ impl Runner<'_> {
         }
         let (steps, time, fluid_steps, hash) = match &st.phase {
             Phase::Dry(w) => (w.steps(), w.time(), 0, w.state_hash()),
-            Phase::Wet(c) => (
-                c.dem.steps(),
-                c.time(),
-                c.counters.fluid_steps,
-                c.dem.state_hash(),
-            ),
+            Phase::Wet(c) => {
+                summary.wet_split_s = summary::WetSplit {
+                    dem_s: c.counters.dem_time.as_secs_f64(),
+                    fluid_s: c.counters.fluid_time.as_secs_f64(),
+                    coupling_s: c.counters.coupling_time.as_secs_f64(),
+                };
+                (
+                    c.dem.steps(),
+                    c.time(),
+                    c.counters.fluid_steps,
+                    c.dem.state_hash(),
+                )
+            }
             Phase::Moving => unreachable!("the world is moved back at once"),
         };
         summary.dem_steps = st.steps_offset + steps;

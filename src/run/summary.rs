@@ -116,6 +116,22 @@ pub struct Summary {
     pub output_s: f64,
     /// Simulation-thread time spent computing the probe samples (s).
     pub sampling_s: f64,
+    /// The wet stages' wall time in the DEM substeps (s, every thread at work), in the fluid
+    /// steps and in the coupling (averaging the grains onto the cells, the structure's cover
+    /// of them, the drag and pressure forces), the last two on one thread.
+    #[serde(default)]
+    pub wet_split_s: WetSplit,
+}
+
+/// Where the wet stages' wall time went (s).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WetSplit {
+    /// The DEM substeps.
+    pub dem_s: f64,
+    /// The fluid steps (the pressure solve and the velocity update).
+    pub fluid_s: f64,
+    /// The coupling: averaging, the structure's cover of the cells, the fluid's forces.
+    pub coupling_s: f64,
 }
 
 /// A stage's wall time.
