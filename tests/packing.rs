@@ -133,3 +133,47 @@ fn the_wet_stages_keep_the_runs_step_after_a_preparation_of_its_own() {
         assert!(w.dem_s + w.fluid_s + w.coupling_s < s.wall_time_s, "{w:?}");
     }
 }
+
+/// The preparation's settings out of range are refused with their pointers, and nothing
+/// runs; a preparation step above the default fraction is warned of with the ensemble's
+/// finding; the default is not.
+#[test]
+fn the_preparation_settings_are_checked() {
+    let parse =
+        |v: &serde_json::Value| Scenario::parse(v.to_string().as_bytes(), &Limits::default());
+    let bad: [(&str, f64); 6] = [
+        ("settle_step_fraction", 0.0),
+        ("settle_step_fraction", 0.6),
+        ("settle_damping", -0.1),
+        ("settle_damping", 0.95),
+        ("settle_force_ratio", 0.0),
+        ("settle_force_ratio", 1.5),
+    ];
+    for (field, x) in bad {
+        let mut v = tiny();
+        v["stages"][field] = x.into();
+        let err = parse(&v).expect_err("out of range");
+        let pointer = format!("/stages/{field}");
+        assert!(
+            err.0.iter().any(|p| p.pointer == pointer),
+            "{field} = {x}: {:?}",
+            err.0
+        );
+    }
+    assert!(
+        parse(&tiny())
+            .unwrap()
+            .warnings()
+            .iter()
+            .all(|w| !w.pointer.starts_with("/stages/"))
+    );
+    let mut v = tiny();
+    v["stages"]["settle_step_fraction"] = 0.3.into();
+    let s = parse(&v).unwrap();
+    let w = s.warnings();
+    let w = w
+        .iter()
+        .find(|w| w.pointer == "/stages/settle_step_fraction")
+        .expect("a warning for 0.3");
+    assert!(w.reason.contains("never came to rest"), "{}", w.reason);
+}

@@ -231,9 +231,10 @@ pub const DEPOSIT_POROSITY: f64 = 0.4;
 
 impl Scenario {
     /// What is valid but outside the range in which the model is meant to work, each with its
-    /// field and the reason: fluid cells under [`RECOMMENDED_CELL_D50`] median diameters, and
-    /// a deposit whose nominal top lies within one cell of the fluid grid's top (grains heaved
-    /// above the grid leave the coupling).
+    /// field and the reason: a step fraction of the run or of its preparation above the
+    /// default, fluid cells under [`RECOMMENDED_CELL_D50`] median diameters, and a deposit
+    /// whose nominal top lies within one cell of the fluid grid's top (grains heaved above the
+    /// grid leave the coupling).
     pub fn warnings(&self) -> Vec<Problem> {
         let mut out = Vec::new();
         if let Some(f) = self.spec.dem.step_fraction
@@ -246,6 +247,18 @@ impl Scenario {
                      and the results move with it: at 0.3, twelve seeds of quick-levee never \
                      came to rest in the settling stages and no structure settled \
                      (BENCHMARKS.md)"
+                ),
+            });
+        }
+        if let Some(f) = self.spec.stages.settle_step_fraction
+            && f > STEP_FRACTION_TRIED
+        {
+            out.push(Problem {
+                pointer: "/stages/settle_step_fraction".into(),
+                reason: format!(
+                    "{f} of the stability limit is above {STEP_FRACTION_TRIED}, and the deposit \
+                     it leaves is another: at 0.3, quick-levee's deposits never came to rest and \
+                     packed denser (porosity 0.39 against 0.44, BENCHMARKS.md)"
                 ),
             });
         }
