@@ -117,8 +117,8 @@ pub struct Summary {
     /// Simulation-thread time spent computing the probe samples (s).
     pub sampling_s: f64,
     /// The wet stages' wall time in the DEM substeps (s, every thread at work), in the fluid
-    /// steps and in the coupling (averaging the grains onto the cells, the structure's cover
-    /// of them, the drag and pressure forces), the last two on one thread.
+    /// steps and in the coupling (averaging the grains onto the cells and the structure's
+    /// cover of them, on one thread; the drag and pressure forces, in parallel).
     #[serde(default)]
     pub wet_split_s: WetSplit,
 }
@@ -128,7 +128,7 @@ pub struct Summary {
 pub struct WetSplit {
     /// The DEM substeps.
     pub dem_s: f64,
-    /// The fluid steps (the pressure solve and the velocity update).
+    /// The fluid steps (the pressure solve and the velocity update, on one thread).
     pub fluid_s: f64,
     /// The coupling: averaging, the structure's cover of the cells, the fluid's forces.
     pub coupling_s: f64,
