@@ -8,6 +8,7 @@ mod corpus;
 mod dem;
 mod deploy;
 mod deposit;
+mod ensemble;
 mod export;
 mod fews;
 mod fleet;

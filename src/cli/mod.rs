@@ -1,6 +1,7 @@
 //! Command-line front end (clap). Subcommands map one to one onto library entry points.
 
 mod bench;
+mod ensemble;
 mod run;
 mod serve;
 
@@ -78,6 +79,9 @@ enum Command {
         #[arg(long)]
         no_reuse: bool,
     },
+    /// Runs an ensemble's members locally and writes its fragility curves: fragility.json,
+    /// fragility.csv and the figures.
+    Ensemble(ensemble::EnsembleArgs),
     /// Runs the verification cases and prints case, reference, expected, measured, error,
     /// tolerance and pass; exit 0 only if all pass.
     Verify {
@@ -102,9 +106,9 @@ enum Command {
         #[arg(short = 'o', long = "out")]
         out: std::path::PathBuf,
     },
-    /// Draws a run's figures (PNG and SVG) into DIR/plots.
+    /// Draws a run's figures (or an ensemble's, from its fragility.json) into DIR/plots.
     Plot {
-        /// A run's output directory.
+        /// A run's or an ensemble's output directory.
         dir: std::path::PathBuf,
     },
     /// Writes a run's probe series for a flood-forecasting platform: Delft-FEWS PI-XML or
@@ -321,13 +325,18 @@ pub fn main() -> ExitCode {
                 })
                 .map_err(anyhow::Error::from)
         }
-        Command::Plot { dir } => levee::tools::plot::plot(&dir)
-            .map(|files| {
-                for f in files {
-                    println!("{}", f.display());
-                }
-            })
-            .map_err(anyhow::Error::from),
+        Command::Ensemble(a) => return ensemble::ensemble(a),
+        Command::Plot { dir } => if dir.join("fragility.json").is_file() {
+            levee::tools::plot::plot_fragility(&dir)
+        } else {
+            levee::tools::plot::plot(&dir)
+        }
+        .map(|files| {
+            for f in files {
+                println!("{}", f.display());
+            }
+        })
+        .map_err(anyhow::Error::from),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

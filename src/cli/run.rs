@@ -43,6 +43,15 @@ fn load(path: &Path, limits: &Limits) -> Result<Scenario, ExitCode> {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         })?;
+    if levee::scenario::ensemble::is_ensemble(&bytes) {
+        eprintln!(
+            "error: {} is an ensemble document (it has an `ensemble` object): run it with \
+             `levee ensemble {} --out DIR`",
+            path.display(),
+            path.display()
+        );
+        return Err(ExitCode::from(2));
+    }
     Scenario::parse(&bytes, limits).map_err(|invalid| {
         eprint!("{}: {invalid}", path.display());
         ExitCode::from(2)
@@ -70,6 +79,25 @@ pub fn local_limits(max_memory_mb: Option<f64>) -> Limits {
 /// `levee validate`: exit 0 with the scaling report, 2 with every problem, 1 when the file
 /// cannot be read.
 pub fn validate(path: &Path, limits: &Limits) -> ExitCode {
+    let bytes = levee::files::read_limited(path, levee::files::MAX_SCENARIO_BYTES, "scenario")
+        .unwrap_or_default();
+    if levee::scenario::ensemble::is_ensemble(&bytes) {
+        let ens = levee::scenario::ensemble::EnsembleLimits::default();
+        return match super::ensemble::load(path, limits, &ens) {
+            Ok(e) => {
+                print!("{}", super::ensemble::members_table(&e, 50));
+                if let Some(m) = e.members.first() {
+                    println!("member 0:");
+                    print!("{}", levee::scenario::scaling::report(&m.scenario));
+                    for w in m.scenario.warnings() {
+                        println!("warning: {w}");
+                    }
+                }
+                ExitCode::SUCCESS
+            }
+            Err(code) => code,
+        };
+    }
     match load(path, limits) {
         Ok(s) => {
             print!("{}", levee::scenario::scaling::report(&s));

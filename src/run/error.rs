@@ -70,6 +70,9 @@ pub enum OutputError {
     /// A message could not be encoded.
     #[error("encoding a trajectory message: {0}")]
     Encode(String),
+    /// A pool of threads could not be started.
+    #[error("starting a thread pool: {0}")]
+    Thread(String),
     /// The run's folder is gone (deleted while the run went on).
     #[error("the run's folder is gone ({}): it was deleted or moved while the run went on", path.display())]
     FolderGone {

@@ -32,6 +32,7 @@
 pub mod checkpoint;
 pub mod control;
 pub mod deposit;
+pub mod ensemble;
 pub mod error;
 pub mod frame;
 pub(crate) mod measure;

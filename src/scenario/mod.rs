@@ -20,6 +20,7 @@
 
 pub mod budget;
 pub mod build;
+pub mod ensemble;
 pub mod presets;
 pub mod scaling;
 pub mod schedule;

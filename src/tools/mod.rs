@@ -9,6 +9,7 @@ pub mod bench;
 pub mod error;
 pub mod export;
 pub mod fews;
+pub mod fragility;
 pub mod inspect;
 pub mod plot;
 pub mod recover;

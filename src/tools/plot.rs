@@ -654,3 +654,250 @@ fn side_view_figure(dir: &Path, out: &Path, files: &mut Vec<PathBuf>) -> Result<
     }
     Ok(())
 }
+
+const FAILURE_COLOUR: RGBColor = RGBColor(190, 30, 30);
+const SETTLEMENT_COLOUR: RGBColor = RGBColor(31, 94, 190);
+
+/// The figure of an ensemble's fragility: P(failure by H) and P(first settlement by H), each
+/// the empirical curve (steps) in its Wilson band with the fitted log-normal (dashed), and
+/// the members' failure and first-settlement heads as rugs along the bottom.
+fn fragility_curves<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    f: &super::fragility::Fragility,
+) -> Result<()> {
+    root.fill(&WHITE).map_err(err)?;
+    let title = format!(
+        "{}: fragility from {} of {} members ({:.0} % bands)",
+        f.ensemble,
+        f.members_finished,
+        f.members_total,
+        100.0 * f.confidence
+    );
+    let root = root.titled(&title, ("sans-serif", 20)).map_err(err)?;
+    let hs: Vec<f64> = f
+        .failure
+        .points
+        .iter()
+        .map(|p| p.head_difference_m)
+        .collect();
+    let (x0, x1) = (0.0, hs.last().copied().unwrap_or(1.0).max(1e-6));
+    let mut chart = ChartBuilder::on(&root)
+        .margin(14)
+        .x_label_area_size(44)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x0..x1, -0.06..1.02)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("head difference H (m)")
+        .y_desc("probability")
+        .x_labels(10)
+        .y_labels(6)
+        .y_label_formatter(&|y| {
+            if *y < 0.0 {
+                String::new()
+            } else {
+                format!("{y:.1}")
+            }
+        })
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(err)?;
+    let curves = [
+        ("failure", &f.failure, FAILURE_COLOUR, 0usize),
+        (
+            "first settlement",
+            &f.first_settlement,
+            SETTLEMENT_COLOUR,
+            1,
+        ),
+    ];
+    for (name, c, colour, row) in curves {
+        let known: Vec<&super::fragility::CurvePoint> = c
+            .points
+            .iter()
+            .filter(|p| p.probability.is_some())
+            .collect();
+        let mut band: Vec<(f64, f64)> = known
+            .iter()
+            .filter_map(|p| Some((p.head_difference_m, p.upper?)))
+            .collect();
+        band.extend(
+            known
+                .iter()
+                .rev()
+                .filter_map(|p| Some((p.head_difference_m, p.lower?))),
+        );
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                colour.mix(0.15).filled(),
+            )))
+            .map_err(err)?;
+        let mut steps = Vec::new();
+        for p in &known {
+            let y = p.probability.unwrap_or(0.0);
+            if let Some(&(_, last)) = steps.last() {
+                steps.push((p.head_difference_m, last));
+            }
+            steps.push((p.head_difference_m, y));
+        }
+        chart
+            .draw_series(LineSeries::new(steps, colour.stroke_width(2)))
+            .map_err(err)?
+            .label(format!("P({name} by H), empirical"))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
+        if let Some(l) = &c.lognormal {
+            let pts: Vec<(f64, f64)> = (0..=200)
+                .map(|i| {
+                    let h = x0 + (x1 - x0) * i as f64 / 200.0;
+                    (h, l.probability(h))
+                })
+                .collect();
+            chart
+                .draw_series(DashedLineSeries::new(pts, 7, 4, colour.stroke_width(2)))
+                .map_err(err)?
+                .label(format!(
+                    "log-normal: median {:.2} m, beta {:.2}",
+                    l.median_m, l.beta
+                ))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(1))
+                });
+        }
+        // the members' heads of the event, a tick each
+        let (lo, hi) = if row == 0 {
+            (-0.055, -0.03)
+        } else {
+            (-0.028, -0.003)
+        };
+        let ticks: Vec<f64> = f
+            .members
+            .iter()
+            .filter_map(|m| {
+                if row == 0 {
+                    m.failure_head_difference_m
+                } else {
+                    m.first_settlement_head_difference_m
+                }
+            })
+            .collect();
+        chart
+            .draw_series(
+                ticks
+                    .into_iter()
+                    .map(|h| PathElement::new(vec![(h, lo), (h, hi)], colour.stroke_width(2))),
+            )
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// The probes' spread over the members against H: the median and the 10–90 % band of each
+/// probe of [`super::fragility::BAND_PROBES`], one panel each, where two members or more
+/// reached H (a member that failed has no samples above its failure).
+fn fragility_probes<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    f: &super::fragility::Fragility,
+) -> Result<()> {
+    root.fill(&WHITE).map_err(err)?;
+    let title = format!(
+        "{}: probes over {} members, median and 10–90 % band",
+        f.ensemble, f.members_finished
+    );
+    let root = root.titled(&title, ("sans-serif", 20)).map_err(err)?;
+    let areas = root.split_evenly((2, 2));
+    for ((name, unit, _), area) in super::fragility::BAND_PROBES.iter().zip(areas) {
+        let Some(points) = f.probes.get(*name) else {
+            continue;
+        };
+        // where two members or more have a sample
+        let known: Vec<_> = points.iter().filter(|p| p.members >= 2).collect();
+        let xs: Vec<f64> = known.iter().map(|p| p.head_difference_m).collect();
+        let ys: Vec<f64> = known
+            .iter()
+            .flat_map(|p| [p.p10, p.p90])
+            .flatten()
+            .collect();
+        let (x0, x1) = range(&xs);
+        let (y0, y1) = range(&ys);
+        let mut chart = ChartBuilder::on(&area)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(err)?;
+        let label = if unit.is_empty() {
+            name.to_string()
+        } else {
+            format!("{name} ({unit})")
+        };
+        chart
+            .configure_mesh()
+            .x_desc("head difference H (m)")
+            .y_desc(label)
+            .x_labels(6)
+            .y_labels(6)
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(err)?;
+        let colour = LINE_COLOURS[0];
+        let mut band: Vec<(f64, f64)> = known
+            .iter()
+            .filter_map(|p| Some((p.head_difference_m, p.p90?)))
+            .collect();
+        band.extend(
+            known
+                .iter()
+                .rev()
+                .filter_map(|p| Some((p.head_difference_m, p.p10?))),
+        );
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                colour.mix(0.2).filled(),
+            )))
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                known
+                    .iter()
+                    .filter_map(|p| Some((p.head_difference_m, p.p50?))),
+                colour.stroke_width(2),
+            ))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Draws an ensemble's figures from its `fragility.json` into `DIR/plots/`: `fragility` (the
+/// curves) and `fragility_probes` (the probes' bands), PNG and SVG.
+pub fn plot_fragility(dir: &Path) -> Result<Vec<PathBuf>> {
+    ensure_font()?;
+    let path = dir.join("fragility.json");
+    let bytes = std::fs::read(&path).map_err(ToolError::io("reading", &path))?;
+    let f: super::fragility::Fragility = serde_json::from_slice(&bytes)
+        .map_err(|e| ToolError::invalid(format!("{}: {e}", path.display())))?;
+    let out = dir.join("plots");
+    std::fs::create_dir_all(&out).map_err(ToolError::io("creating", &out))?;
+    let mut files = Vec::new();
+    figure!(out, files, "fragility", (1000, 640), |a| fragility_curves(
+        a, &f
+    ));
+    figure!(out, files, "fragility_probes", (1100, 760), |a| {
+        fragility_probes(a, &f)
+    });
+    Ok(files)
+}

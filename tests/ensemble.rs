@@ -1,0 +1,480 @@
+//! Ensembles and fragility curves: the statistics against hand-computed cases and closed
+//! forms, the ensemble document's validation, the draws, and a small ensemble end to end
+//! (members sharing deposits, a second run that finds them done, the aggregate's counts).
+
+use std::path::PathBuf;
+
+use levee::run::ensemble::{EnsembleOptions, MemberEnd, run_ensemble};
+use levee::scenario::Limits;
+use levee::scenario::ensemble::{Ensemble, EnsembleLimits};
+use levee::tools::fragility::{
+    self, MemberResult, Outcome, empirical, fit_lognormal, log_likelihood, wilson, z_of,
+};
+
+fn tiny() -> serde_json::Value {
+    let path = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn parse(v: &serde_json::Value) -> Result<Ensemble, levee::scenario::Invalid> {
+    Ensemble::parse(
+        v.to_string().as_bytes(),
+        &Limits::default(),
+        &EnsembleLimits::default(),
+    )
+}
+
+fn fresh(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("levee-ensemble-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Wilson's interval for 3 of 10 and 0 of 10 at 95 % (the tabulated 0.1078–0.6032 and
+/// 0–0.2775), and z = 1.959964.
+#[test]
+fn wilson_interval_matches_its_tabulated_values() {
+    let z = z_of(0.95);
+    assert!((z - 1.959_964).abs() < 1e-6, "{z}");
+    let (a, b) = wilson(3, 10, z);
+    assert!(
+        (a - 0.1078).abs() < 1e-4 && (b - 0.6032).abs() < 1e-4,
+        "{a} {b}"
+    );
+    let (a, b) = wilson(0, 10, z);
+    assert!(a == 0.0 && (b - 0.2775).abs() < 1e-4, "{a} {b}");
+    let (a, b) = wilson(10, 10, z);
+    assert!((a - 0.7225).abs() < 1e-4 && b == 1.0, "{a} {b}");
+}
+
+/// The empirical curve of a fixed set: failures at 1, 2, 2 and 3 m, two members that reached
+/// 4 m and one that stopped at 1.5 m without failing (left out above 1.5 m).
+#[test]
+fn empirical_curve_counts_known_members_at_each_head() {
+    let f = |e: f64| Outcome {
+        event_m: Some(e),
+        reached_m: e,
+    };
+    let c = |r: f64| Outcome {
+        event_m: None,
+        reached_m: r,
+    };
+    let set = [f(1.0), f(2.0), f(2.0), f(3.0), c(4.0), c(4.0), c(1.5)];
+    let curve = empirical(&set, &[0.5, 1.0, 2.0, 3.5, 4.5], z_of(0.95));
+    let got: Vec<(usize, usize)> = curve.iter().map(|p| (p.events, p.members)).collect();
+    assert_eq!(got, [(0, 7), (1, 7), (3, 6), (4, 6), (4, 4)]);
+    assert_eq!(curve[2].probability, Some(0.5));
+    assert_eq!(curve[4].probability, Some(1.0));
+    let (a, b) = wilson(3, 6, z_of(0.95));
+    assert_eq!((curve[2].lower, curve[2].upper), (Some(a), Some(b)));
+}
+
+/// Without censoring the log-normal's maximum likelihood has a closed form: ln θ the mean of
+/// ln H, β the root mean square of its deviations, and Wald intervals from the information
+/// n/β² and 2n: θ·exp(±z β/√n) and β·exp(±z/√(2n)).
+#[test]
+fn lognormal_fit_without_censoring_is_the_closed_form() {
+    let heads = [2.1, 2.4, 2.45, 2.9, 3.3, 1.8, 2.7, 3.05];
+    let set: Vec<Outcome> = heads
+        .iter()
+        .map(|&h| Outcome {
+            event_m: Some(h),
+            reached_m: h,
+        })
+        .collect();
+    let z = z_of(0.95);
+    let fit = fit_lognormal(&set, z).unwrap();
+    let n = heads.len() as f64;
+    let mu = heads.iter().map(|h: &f64| h.ln()).sum::<f64>() / n;
+    let beta = (heads.iter().map(|h| (h.ln() - mu).powi(2)).sum::<f64>() / n).sqrt();
+    let rel = |a: f64, b: f64| ((a - b) / b).abs();
+    assert!(rel(fit.median_m, mu.exp()) < 1e-9, "{fit:?}");
+    assert!(rel(fit.beta, beta) < 1e-9, "{fit:?}");
+    let m_ci = [
+        (mu - z * beta / n.sqrt()).exp(),
+        (mu + z * beta / n.sqrt()).exp(),
+    ];
+    let b_ci = [
+        beta * (-z / (2.0 * n).sqrt()).exp(),
+        beta * (z / (2.0 * n).sqrt()).exp(),
+    ];
+    for k in 0..2 {
+        assert!(rel(fit.median_interval_m[k], m_ci[k]) < 1e-7, "{fit:?}");
+        assert!(rel(fit.beta_interval[k], b_ci[k]) < 1e-7, "{fit:?}");
+    }
+    assert_eq!((fit.events, fit.censored), (8, 0));
+    assert!((fit.probability(fit.median_m) - 0.5).abs() < 1e-12);
+}
+
+/// With censoring there is no closed form: the fit must be the maximum of the likelihood,
+/// found here independently by a grid search over (ln θ, β) with the survival written from
+/// erfc; the fit's parameters agree to the grid's resolution and its likelihood is no lower.
+#[test]
+fn lognormal_fit_with_censoring_maximises_the_likelihood() {
+    let mut set: Vec<Outcome> = [1.6, 2.2, 2.5, 2.6, 3.1, 3.4]
+        .iter()
+        .map(|&h| Outcome {
+            event_m: Some(h),
+            reached_m: h,
+        })
+        .collect();
+    for r in [3.5, 3.5, 3.5, 2.0] {
+        set.push(Outcome {
+            event_m: None,
+            reached_m: r,
+        });
+    }
+    let fit = fit_lognormal(&set, z_of(0.95)).unwrap();
+    assert_eq!((fit.events, fit.censored), (6, 4));
+    let ll = |mu: f64, beta: f64| -> f64 {
+        set.iter()
+            .map(|o| match o.event_m {
+                Some(e) => {
+                    let z = (e.ln() - mu) / beta;
+                    -0.5 * z * z - beta.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                }
+                None => {
+                    let z = (o.reached_m.ln() - mu) / beta;
+                    (0.5 * statrs::function::erf::erfc(z / std::f64::consts::SQRT_2)).ln()
+                }
+            })
+            .sum()
+    };
+    let (mut best, mut at) = (f64::NEG_INFINITY, (0.0, 0.0));
+    for i in 0..=600 {
+        let mu = 0.6 + 0.9 * i as f64 / 600.0;
+        for j in 1..=600 {
+            let beta = 0.8 * j as f64 / 600.0;
+            let l = ll(mu, beta);
+            if l > best {
+                best = l;
+                at = (mu, beta);
+            }
+        }
+    }
+    assert!(
+        (fit.median_m.ln() - at.0).abs() < 2e-3 && (fit.beta - at.1).abs() < 2e-3,
+        "fit {fit:?}, grid maximum at {at:?}"
+    );
+    assert!(
+        fit.log_likelihood >= best - 1e-9,
+        "{} < {best}",
+        fit.log_likelihood
+    );
+    assert!((fit.log_likelihood - ll(fit.median_m.ln(), fit.beta)).abs() < 1e-9);
+    assert!((log_likelihood(&set, fit.median_m.ln(), fit.beta) - fit.log_likelihood).abs() < 1e-12);
+    // censoring pulls the median above the failures' own
+    let uncensored: Vec<Outcome> = set
+        .iter()
+        .copied()
+        .filter(|o| o.event_m.is_some())
+        .collect();
+    assert!(fit.median_m > fit_lognormal(&uncensored, 1.96).unwrap().median_m);
+}
+
+/// Too few failures, or all at one head, give no fit and say why.
+#[test]
+fn lognormal_fit_is_refused_without_two_distinct_failures() {
+    let one = [
+        Outcome {
+            event_m: Some(2.0),
+            reached_m: 2.0,
+        },
+        Outcome {
+            event_m: None,
+            reached_m: 4.0,
+        },
+    ];
+    assert!(
+        fit_lognormal(&one, 1.96)
+            .unwrap_err()
+            .contains("at least two")
+    );
+    let same = [one[0], one[0], one[1]];
+    assert!(fit_lognormal(&same, 1.96).unwrap_err().contains("same H"));
+}
+
+/// Quantiles (type 7) and the grid of heads.
+#[test]
+fn quantiles_and_grid() {
+    let v = [1.0, 2.0, 3.0, 4.0];
+    assert!((fragility::quantile(&v, 0.1) - 1.3).abs() < 1e-12);
+    assert_eq!(fragility::quantile(&v, 0.5), 2.5);
+    let g = fragility::grid(0.23);
+    assert!((g[1] - 0.005).abs() < 1e-15, "{g:?}");
+    assert!(*g.last().unwrap() >= 0.23 && g.len() == 47, "{g:?}");
+    assert_eq!(fragility::grid(6.0)[1], 0.2);
+    assert!(fragility::grid(0.0).is_empty());
+}
+
+/// A bad document gets every problem at once: the scenario's, the ensemble's schema and
+/// rules, each with its pointer.
+#[test]
+fn bad_ensemble_documents_name_every_field() {
+    let mut v = tiny();
+    v["domain"]["length_m"] = (-1.0).into();
+    v["ensemble"] = serde_json::json!({
+        "members": 0,
+        "perturb": [
+            {"field": "/soil/contact/friction", "distribution": "gamma"},
+            {"field": "/structures/0/density_kg_m3", "distribution": "lognormal", "mean": 3.0}
+        ],
+        "color": "red"
+    });
+    let problems = parse(&v).unwrap_err().0;
+    let pointers: Vec<&str> = problems.iter().map(|p| p.pointer.as_str()).collect();
+    for want in [
+        "/domain/length_m",
+        "/ensemble",
+        "/ensemble/members",
+        "/ensemble/perturb/0/distribution",
+        "/ensemble/perturb/1",
+    ] {
+        assert!(pointers.contains(&want), "{want} missing in {problems:#?}");
+    }
+
+    let mut v = tiny();
+    v["ensemble"] = serde_json::json!({
+        "members": 3,
+        "seeds": [1, 2],
+        "perturb": [
+            {"field": "/soil/no_such_field", "distribution": "uniform", "min": 0, "max": 1},
+            {"field": "/fluid_grid/cells/0", "distribution": "uniform", "min": 4, "max": 8},
+            {"field": "/seed", "distribution": "uniform", "min": 4, "max": 8},
+            {"field": "/soil/contact/friction", "distribution": "normal", "mean": 0.5, "sd": 0.01,
+             "min": 0.9},
+            {"field": "/soil/contact/friction", "distribution": "uniform", "min": 0.3, "max": 0.2}
+        ]
+    });
+    let problems = parse(&v).unwrap_err().0;
+    let has = |pointer: &str, text: &str| {
+        problems
+            .iter()
+            .any(|p| p.pointer == pointer && p.reason.contains(text))
+    };
+    assert!(
+        has("/ensemble/seeds", "2 seeds for 3 members"),
+        "{problems:#?}"
+    );
+    assert!(
+        has("/ensemble/perturb/0/field", "no field"),
+        "{problems:#?}"
+    );
+    assert!(
+        has("/ensemble/perturb/1/field", "whole number"),
+        "{problems:#?}"
+    );
+    assert!(
+        has("/ensemble/perturb/2/field", "/ensemble/seeds"),
+        "{problems:#?}"
+    );
+    assert!(
+        has("/ensemble/perturb/3/min", "bounds hold"),
+        "{problems:#?}"
+    );
+    assert!(has("/ensemble/perturb/4/field", "already"), "{problems:#?}");
+    assert!(has("/ensemble/perturb/4/max", "not above"), "{problems:#?}");
+
+    // a draw that makes a member's scenario invalid is pointed at its perturbation
+    let mut v = tiny();
+    v["ensemble"] = serde_json::json!({
+        "members": 2,
+        "perturb": [{"field": "/soil/contact/friction", "distribution": "uniform",
+                     "min": -1.0, "max": -0.5}]
+    });
+    let problems = parse(&v).unwrap_err().0;
+    assert_eq!(problems.len(), 2, "{problems:#?}");
+    for (k, p) in problems.iter().enumerate() {
+        assert_eq!(p.pointer, "/ensemble/perturb/0");
+        assert!(
+            p.reason.starts_with(&format!("member {k} (seed {}", k + 1)),
+            "{p:?}"
+        );
+        assert!(p.reason.contains("/soil/contact/friction"), "{p:?}");
+    }
+
+    // too many members for the limit
+    let mut v = tiny();
+    v["ensemble"] = serde_json::json!({"members": 11});
+    let lim = EnsembleLimits { max_members: 10 };
+    let err = Ensemble::parse(v.to_string().as_bytes(), &Limits::default(), &lim).unwrap_err();
+    assert_eq!(err.0[0].pointer, "/ensemble/members");
+    assert!(err.0[0].reason.contains("at most 10"), "{err}");
+}
+
+/// Members get their seeds and draws; a field the document leaves at its default can be
+/// drawn; adding members leaves the earlier members' draws as they were.
+#[test]
+fn members_carry_their_seeds_and_draws() {
+    let mut v = tiny();
+    v["ensemble"] = serde_json::json!({
+        "members": 3,
+        "sampling_seed": 11,
+        "perturb": [
+            {"field": "/soil/contact/friction", "distribution": "normal", "mean": 0.5,
+             "sd": 0.05, "min": 0.35, "max": 0.65},
+            {"field": "/water_levels/upstream/rise_rate_pa_s", "distribution": "uniform",
+             "min": 800, "max": 1200}
+        ]
+    });
+    let e = parse(&v).unwrap();
+    assert_eq!(e.members.len(), 3);
+    for (k, m) in e.members.iter().enumerate() {
+        assert_eq!(m.seed, 1 + k as u64);
+        assert_eq!(m.scenario.spec.seed, m.seed);
+        let f = m.drawn[0].value;
+        assert!((0.35..=0.65).contains(&f), "{f}");
+        assert_eq!(m.scenario.spec.soil.contact.friction, f);
+        let r = m.drawn[1].value;
+        assert!((800.0..1200.0).contains(&r), "{r}");
+        assert_eq!(
+            m.scenario.spec.water_levels["upstream"].rise_rate_pa_s, r,
+            "member {k}"
+        );
+    }
+    assert_ne!(e.members[0].drawn[0].value, e.members[1].drawn[0].value);
+    v["ensemble"]["members"] = 5.into();
+    let more = parse(&v).unwrap();
+    for k in 0..3 {
+        assert_eq!(more.members[k].drawn, e.members[k].drawn);
+    }
+}
+
+/// Four tiny members, two seeds, each seed twice with its own rise rate: two prepare their
+/// deposit and two start from it; every member finishes, the aggregate counts them and
+/// carries each member's heads from its summary; a second run finds every member done.
+#[test]
+fn a_small_ensemble_runs_end_to_end_sharing_deposits() {
+    let dir = fresh("e2e");
+    let mut v = tiny();
+    v["failure"]["failure_tilt_deg"] = 0.5.into();
+    v["ensemble"] = serde_json::json!({
+        "members": 4,
+        "seeds": [1, 1, 2, 2],
+        "perturb": [{"field": "/water_levels/upstream/rise_rate_pa_s",
+                     "distribution": "uniform", "min": 800, "max": 1200}]
+    });
+    let e = parse(&v).unwrap();
+    let opts = EnsembleOptions {
+        parallel: 2,
+        threads: 1,
+        deposits: Some(levee::run::Deposits {
+            dir: dir.join("deposits"),
+            reuse: true,
+        }),
+        ..Default::default()
+    };
+    let ends = run_ensemble(&e, &dir.join("out"), &opts, &|_| {}).unwrap();
+    let reused: Vec<bool> = ends
+        .iter()
+        .map(|end| match end {
+            Some(MemberEnd::Finished(s)) => s.deposit.as_ref().unwrap().reused,
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(reused.iter().filter(|r| **r).count(), 2, "{reused:?}");
+    // each seed's pair holds one preparation and one reuse
+    assert!(
+        reused[0] != reused[1] && reused[2] != reused[3],
+        "{reused:?}"
+    );
+
+    let f = fragility::aggregate(&dir.join("out")).unwrap();
+    assert_eq!((f.members_total, f.members_finished), (4, 4));
+    assert_eq!((f.members_failed, f.members_missing), (0, 0));
+    assert_eq!(f.deposits_reused, 2);
+    for (m, end) in f.members.iter().zip(&ends) {
+        let Some(MemberEnd::Finished(s)) = end else {
+            unreachable!()
+        };
+        assert_eq!(m.failure_head_difference_m, s.failure_head_difference_m);
+        assert_eq!(
+            m.first_settlement_head_difference_m,
+            s.first_settlement_head_difference_m
+        );
+        assert_eq!(m.failed, Some(s.failure_head_difference_m.is_some()));
+    }
+    let failed = f.members.iter().filter(|m| m.failed == Some(true)).count();
+    let last = f.failure.points.last().unwrap();
+    assert_eq!(last.events, failed, "{last:?}");
+    fragility::write(&dir.join("out"), &f).unwrap();
+    let csv = std::fs::read_to_string(dir.join("out/fragility.csv")).unwrap();
+    assert_eq!(csv.lines().count(), f.failure.points.len() + 1);
+    assert!(csv.starts_with("head_difference_m,upstream_level_m,members,failures,p_failure"));
+
+    let again = run_ensemble(&e, &dir.join("out"), &opts, &|_| {}).unwrap();
+    assert!(
+        again.iter().all(|end| matches!(end, Some(MemberEnd::Done))),
+        "{again:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The aggregate counts a member whose run failed (its error.txt) and one not run, and
+/// makes the curves of the finished ones.
+#[test]
+fn the_aggregate_reports_failed_and_missing_members() {
+    let results = vec![
+        member(0, "finished", Some(2.0), 3.0),
+        member(1, "failed", None, 0.0),
+        member(2, "missing", None, 0.0),
+        member(3, "finished", None, 3.0),
+    ];
+    let f = fragility::from_results("t", results, &[vec![], vec![], vec![], vec![]]);
+    assert_eq!(
+        (f.members_finished, f.members_failed, f.members_missing),
+        (2, 1, 1)
+    );
+    let at_3 = f
+        .failure
+        .points
+        .iter()
+        .find(|p| p.head_difference_m >= 3.0)
+        .unwrap();
+    assert_eq!((at_3.events, at_3.members), (1, 2));
+    assert!(f.failure.lognormal.is_none());
+    assert!(
+        f.failure
+            .lognormal_problem
+            .as_deref()
+            .unwrap()
+            .contains("at least two")
+    );
+}
+
+fn member(index: usize, status: &str, failure: Option<f64>, reached: f64) -> MemberResult {
+    MemberResult {
+        index,
+        seed: index as u64,
+        drawn: vec![],
+        status: status.into(),
+        error: None,
+        first_settlement_head_difference_m: None,
+        failure_head_difference_m: failure,
+        failed: Some(failure.is_some()),
+        max_head_difference_m: Some(reached),
+        deposit_reused: None,
+        wall_time_s: None,
+    }
+}
+
+/// `levee ensemble` with a bad document exits 2, lists the problems and writes nothing.
+#[test]
+fn the_ensemble_command_refuses_a_bad_document_and_writes_nothing() {
+    let dir = fresh("cli");
+    let mut v = tiny();
+    v["ensemble"] = serde_json::json!({"members": 0});
+    let doc = dir.join("bad.json");
+    std::fs::write(&doc, v.to_string()).unwrap();
+    let out = crate::common::levee()
+        .args(["ensemble", doc.to_str().unwrap(), "--out"])
+        .arg(dir.join("out"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/ensemble/members"), "{err}");
+    assert!(!dir.join("out").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
