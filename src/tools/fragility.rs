@@ -339,11 +339,7 @@ pub const BAND_PROBES: [(&str, &str, ProbeValue); 4] = [
 ];
 
 /// The band of one probe over the members' rise samples on `grid`.
-pub fn band(
-    members: &[&[ProbeSample]],
-    grid: &[f64],
-    value: ProbeValue,
-) -> Vec<BandPoint> {
+pub fn band(members: &[&[ProbeSample]], grid: &[f64], value: ProbeValue) -> Vec<BandPoint> {
     grid.iter()
         .map(|&h| {
             let mut v: Vec<f64> = members

@@ -655,6 +655,16 @@ fn side_view_figure(dir: &Path, out: &Path, files: &mut Vec<PathBuf>) -> Result<
     Ok(())
 }
 
+/// The outline of a band: its upper ends left to right, then its lower ends back; `ends`
+/// gives a point's x, lower and upper end (none to leave it out).
+fn band_outline<T>(points: &[T], ends: impl Fn(&T) -> Option<(f64, f64, f64)>) -> Vec<(f64, f64)> {
+    let e: Vec<(f64, f64, f64)> = points.iter().filter_map(ends).collect();
+    e.iter()
+        .map(|&(x, _, hi)| (x, hi))
+        .chain(e.iter().rev().map(|&(x, lo, _)| (x, lo)))
+        .collect()
+}
+
 const FAILURE_COLOUR: RGBColor = RGBColor(190, 30, 30);
 const SETTLEMENT_COLOUR: RGBColor = RGBColor(31, 94, 190);
 
@@ -718,16 +728,7 @@ fn fragility_curves<DB: DrawingBackend>(
             .iter()
             .filter(|p| p.probability.is_some())
             .collect();
-        let mut band: Vec<(f64, f64)> = known
-            .iter()
-            .filter_map(|p| Some((p.head_difference_m, p.upper?)))
-            .collect();
-        band.extend(
-            known
-                .iter()
-                .rev()
-                .filter_map(|p| Some((p.head_difference_m, p.lower?))),
-        );
+        let band = band_outline(&known, |p| Some((p.head_difference_m, p.lower?, p.upper?)));
         chart
             .draw_series(std::iter::once(Polygon::new(
                 band,
@@ -853,16 +854,7 @@ fn fragility_probes<DB: DrawingBackend>(
             .draw()
             .map_err(err)?;
         let colour = LINE_COLOURS[0];
-        let mut band: Vec<(f64, f64)> = known
-            .iter()
-            .filter_map(|p| Some((p.head_difference_m, p.p90?)))
-            .collect();
-        band.extend(
-            known
-                .iter()
-                .rev()
-                .filter_map(|p| Some((p.head_difference_m, p.p10?))),
-        );
+        let band = band_outline(&known, |p| Some((p.head_difference_m, p.p10?, p.p90?)));
         chart
             .draw_series(std::iter::once(Polygon::new(
                 band,
