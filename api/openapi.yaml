@@ -82,7 +82,7 @@ paths:
       operationId: getProcesses
       responses:
         '200':
-          description: The processes (levee-failure, echo).
+          description: The processes (levee-failure, levee-fragility, levee-screening, echo).
           content:
             application/json:
               schema: { $ref: '#/components/schemas/processList' }
@@ -106,6 +106,9 @@ paths:
       summary: Execute a process
       description: |
         `levee-failure` runs asynchronously: 201 with the job's statusInfo and its Location.
+        `levee-fragility` (inputs `ensemble`: a scenario with an `ensemble` object) queues its
+        members as levee-failure jobs and answers 201 with the ensemble's own job; its results
+        are the fragility curves once every member has ended.
         `echo` answers at once (200 with its outputs) unless `Prefer: respond-async` is sent.
       operationId: execute
       parameters:
@@ -369,6 +372,32 @@ paths:
               schema: { type: string }
         '400': { $ref: '#/components/responses/BadRequest' }
         '404': { $ref: '#/components/responses/NotFound' }
+  /jobs/{jobID}/fragility:
+    get:
+      tags: [Extensions]
+      summary: An ensemble's fragility curves
+      description: >-
+        The fragility of a levee-fragility job once its members have ended: per member its
+        seed, draws and heads; P(failure by H) and P(first settlement by H) with Wilson bands;
+        the censored log-normal fit; the probes' bands. `f=csv` gives the curves as CSV.
+      operationId: getFragility
+      parameters:
+        - $ref: '#/components/parameters/jobID'
+        - name: f
+          in: query
+          required: false
+          schema: { type: string, enum: [json, csv] }
+        - $ref: '#/components/parameters/apiKey'
+      responses:
+        '200':
+          description: The fragility.
+          content:
+            application/json:
+              schema: { type: object }
+            text/csv:
+              schema: { type: string }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
   /healthz:
     get:
       tags: [Extensions]
@@ -523,7 +552,7 @@ components:
       properties:
         inputs:
           type: object
-          description: 'For levee-failure, `scenario`: the scenario document, or {"value": document}.'
+          description: 'For levee-failure, `scenario`: the scenario document, or {"value": document}; for levee-fragility, `ensemble`: the ensemble document.'
           additionalProperties: true
         outputs: { type: object }
         response: { type: string, enum: [document, raw] }

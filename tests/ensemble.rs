@@ -3,6 +3,7 @@
 //! (members sharing deposits, a second run that finds them done, the aggregate's counts).
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use levee::run::ensemble::{EnsembleOptions, MemberEnd, run_ensemble};
 use levee::scenario::Limits;
@@ -477,4 +478,315 @@ fn the_ensemble_command_refuses_a_bad_document_and_writes_nothing() {
     assert!(err.contains("/ensemble/members"), "{err}");
     assert!(!dir.join("out").exists());
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The tiny levee as an ensemble of `members`, each failing at a tilt of 0.5°, with its rise
+/// rate drawn.
+fn tiny_ensemble(members: usize) -> serde_json::Value {
+    let mut v = tiny();
+    v["failure"]["failure_tilt_deg"] = 0.5.into();
+    v["ensemble"] = serde_json::json!({
+        "members": members,
+        "perturb": [{"field": "/water_levels/upstream/rise_rate_pa_s",
+                     "distribution": "uniform", "min": 800, "max": 1200}]
+    });
+    v
+}
+
+async fn submit_ensemble(
+    c: &reqwest::Client,
+    base: &str,
+    doc: &serde_json::Value,
+) -> (u16, serde_json::Value) {
+    let r = c
+        .post(format!("{base}/processes/levee-fragility/execution"))
+        .json(&serde_json::json!({ "inputs": { "ensemble": doc } }))
+        .send()
+        .await
+        .unwrap();
+    let code = r.status().as_u16();
+    (code, r.json().await.unwrap())
+}
+
+/// Checks a finished ensemble's results: every member finished once, the fragility counts
+/// them, the member links and the CSV answer.
+async fn check_finished(c: &reqwest::Client, base: &str, id: &str, members: usize) {
+    use crate::service::get;
+    let (code, res) = get(c, &format!("{base}/jobs/{id}/results")).await;
+    assert_eq!(code, 200, "{res}");
+    let f = &res["fragility"];
+    assert_eq!(f["members_total"], members, "{f}");
+    assert_eq!(f["members_finished"], members, "{f}");
+    assert_eq!(f["members_failed"], 0, "{f}");
+    let listed = res["members"].as_array().unwrap();
+    assert_eq!(listed.len(), members);
+    for (k, m) in listed.iter().enumerate() {
+        assert_eq!(m["status"], "successful", "{m}");
+        let (_, j) = get(c, m["href"].as_str().unwrap()).await;
+        assert_eq!(j["status"], "successful", "{j}");
+        // the member's failure head is its own summary's
+        let (_, r) = get(c, &format!("{}/results", m["href"].as_str().unwrap())).await;
+        assert_eq!(
+            f["members"][k]["failure_head_difference_m"],
+            r["summary"]["failure_head_difference_m"]
+        );
+    }
+    let csv = c
+        .get(res["fragility_csv"]["href"].as_str().unwrap())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(csv.status().as_u16(), 200);
+    let text = csv.text().await.unwrap();
+    assert!(
+        text.starts_with("head_difference_m,upstream_level_m"),
+        "{text}"
+    );
+}
+
+/// Through the service on SQLite: three members on two workers end once each and the
+/// ensemble's results count them; a bad document is refused with every field's pointer and
+/// nothing queued; dismissing a running ensemble dismisses its members.
+#[test]
+fn an_ensemble_runs_through_the_service_and_dismisses_with_its_members() {
+    use crate::service::{Server, get, scratch, wait_status};
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let dir = scratch("ensemble");
+        let srv = Server::start(&dir, None, 2).await;
+        let c = reqwest::Client::new();
+        let b = srv.base.clone();
+
+        let (_, procs) = get(&c, &format!("{b}/processes")).await;
+        assert!(
+            procs["processes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|p| p["id"] == "levee-fragility"),
+            "{procs}"
+        );
+
+        // bad: every problem named, nothing queued
+        let mut bad = tiny_ensemble(0);
+        bad["soil"]["density_kg_m3"] = (-1.0).into();
+        bad["ensemble"]["perturb"][0]["field"] = "/no/such".into();
+        let (code, err) = submit_ensemble(&c, &b, &bad).await;
+        assert_eq!(code, 400, "{err}");
+        let text = err.to_string();
+        for p in [
+            "/inputs/ensemble/ensemble/members",
+            "/inputs/ensemble/soil/density_kg_m3",
+        ] {
+            assert!(text.contains(p), "{p} not in {err}");
+        }
+        let (_, list) = get(&c, &format!("{b}/jobs")).await;
+        assert_eq!(list["jobs"].as_array().unwrap().len(), 0, "{list}");
+
+        let (code, info) = submit_ensemble(&c, &b, &tiny_ensemble(3)).await;
+        assert_eq!(code, 201, "{info}");
+        let id = info["jobID"].as_str().unwrap().to_string();
+        let done = wait_status(&c, &b, &id, "successful", Duration::from_secs(120)).await;
+        assert_eq!(done["progress"], 100);
+        check_finished(&c, &b, &id, 3).await;
+
+        // an endless ensemble, dismissed while its first member runs
+        let mut endless = tiny_ensemble(2);
+        endless["water_levels"]["upstream"]["rise_rate_pa_s"] = 0.5.into();
+        endless["ensemble"]["perturb"] = serde_json::json!([]);
+        endless["ensemble"]["seeds"] = serde_json::json!([1, 2]);
+        let (code, info) = submit_ensemble(&c, &b, &endless).await;
+        assert_eq!(code, 201, "{info}");
+        let id = info["jobID"].as_str().unwrap().to_string();
+        wait_status(&c, &b, &id, "running", Duration::from_secs(30)).await;
+        let r = c.delete(format!("{b}/jobs/{id}")).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 200);
+        let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+        assert_eq!(j["status"], "dismissed", "{j}");
+        let members = srv
+            .svc
+            .store
+            .members(uuid::Uuid::parse_str(&id).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(members.len(), 2);
+        for m in &members {
+            wait_status(
+                &c,
+                &b,
+                &m.id.to_string(),
+                "dismissed",
+                Duration::from_secs(5),
+            )
+            .await;
+        }
+        // the dismissed ensemble is not settled again
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+        assert_eq!(j["status"], "dismissed", "{j}");
+        srv.shutdown().await;
+        std::fs::remove_dir_all(&dir).ok();
+    });
+}
+
+/// On the real PostgreSQL, one API node and three worker processes; the worker running a
+/// member is killed with SIGKILL. Every member ends successful with exactly one successful
+/// attempt, and the ensemble's fragility counts all six.
+#[test]
+fn an_ensemble_on_a_fleet_survives_a_killed_worker() {
+    use crate::common::KillOnDrop;
+    use crate::service::{get, pg_database, pg_drop, scratch, wait_status};
+    use levee::service::store::JobStore;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let Some((url, name)) = rt.block_on(pg_database()) else {
+        crate::common::skipped(
+            "ensemble::an_ensemble_on_a_fleet_survives_a_killed_worker",
+            "LEVEE_TEST_PG_URL is not set (the fleet needs PostgreSQL)",
+        );
+        return;
+    };
+    let dir = scratch("ensemble-fleet");
+    let spawn = |args: &[&str]| {
+        KillOnDrop(
+            crate::common::levee()
+                .args(args)
+                .arg("--data-dir")
+                .arg(&dir)
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let base = format!("http://127.0.0.1:{port}");
+    let bind = format!("127.0.0.1:{port}");
+    let api = spawn(&[
+        "serve",
+        "--workers",
+        "0",
+        "--database",
+        &url,
+        "--bind",
+        &bind,
+    ]);
+    let c = reqwest::Client::new();
+    rt.block_on(async {
+        let t = std::time::Instant::now();
+        while c.get(format!("{base}/readyz")).send().await.is_err() {
+            assert!(t.elapsed() < Duration::from_secs(20), "the API node starts");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    let worker_args = ["worker", "--database", &url, "--lease-s", "2"];
+    let mut workers: Vec<KillOnDrop> = (0..3).map(|_| spawn(&worker_args)).collect();
+    let (code, info) = rt.block_on(submit_ensemble(&c, &base, &tiny_ensemble(6)));
+    assert_eq!(code, 201, "{info}");
+    let id = info["jobID"].as_str().unwrap().to_string();
+    let store = rt
+        .block_on(levee::service::store::SqlStore::open(&url))
+        .unwrap();
+    let parent = uuid::Uuid::parse_str(&id).unwrap();
+    let killed = rt.block_on(async {
+        let t = std::time::Instant::now();
+        loop {
+            assert!(t.elapsed() < Duration::from_secs(60), "a member runs");
+            for m in store.members(parent).await.unwrap() {
+                let Some(w) = m.worker.filter(|_| m.status.as_str() == "running") else {
+                    continue;
+                };
+                let pid: u32 = w
+                    .split('/')
+                    .next()
+                    .and_then(|h| h.rsplit('-').next())
+                    .and_then(|p| p.parse().ok())
+                    .unwrap();
+                if let Some(k) = workers.iter().position(|c| c.id() == pid) {
+                    let mut child = workers.remove(k);
+                    child.kill().unwrap();
+                    child.wait().unwrap();
+                    return m.id;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+    rt.block_on(async {
+        wait_status(&c, &base, &id, "successful", Duration::from_secs(240)).await;
+        check_finished(&c, &base, &id, 6).await;
+        let (_, j) = get(&c, &format!("{base}/jobs/{id}")).await;
+        assert_eq!(j["progress"], 100, "{j}");
+        for m in store.members(parent).await.unwrap() {
+            let a = store.attempts(m.id).await.unwrap();
+            let wins = a
+                .iter()
+                .filter(|x| x.outcome.as_deref() == Some("successful"))
+                .count();
+            assert_eq!(wins, 1, "member {} succeeded exactly once: {a:?}", m.id);
+            if m.id == killed {
+                assert!(a.len() >= 2, "the killed member was taken over: {a:?}");
+                assert_eq!(a[0].outcome.as_deref(), Some("lease expired"));
+            }
+        }
+    });
+    drop(workers);
+    drop(api);
+    rt.block_on(pg_drop(&name));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The curves fill in as members end: with one worker and three members run one after the
+/// other, `GET /jobs/{id}/fragility` answers, while the ensemble runs, the curves of the
+/// members that have ended, each member with its job's live status.
+#[test]
+fn the_fragility_fills_in_while_the_ensemble_runs() {
+    use crate::service::{Server, get, scratch, wait_status};
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let dir = scratch("ensemble-interim");
+        let srv = Server::start(&dir, None, 1).await;
+        let c = reqwest::Client::new();
+        let b = srv.base.clone();
+        let mut doc = tiny_ensemble(3);
+        doc["ensemble"]["perturb"][0]["min"] = 250.into();
+        doc["ensemble"]["perturb"][0]["max"] = 300.into();
+        let (code, info) = submit_ensemble(&c, &b, &doc).await;
+        assert_eq!(code, 201, "{info}");
+        let id = info["jobID"].as_str().unwrap().to_string();
+        let t = std::time::Instant::now();
+        let mut seen = None;
+        loop {
+            let (_, j) = get(&c, &format!("{b}/jobs/{id}")).await;
+            if j["status"] == "successful" {
+                break;
+            }
+            let (code, f) = get(&c, &format!("{b}/jobs/{id}/fragility")).await;
+            let finished = f["members_finished"].as_u64().unwrap_or(0);
+            if j["status"] == "running" && code == 200 && (1..3).contains(&finished) {
+                seen = Some(f);
+            }
+            assert!(t.elapsed() < Duration::from_secs(180), "{j}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let f = seen.expect("the curves of the members that had ended, while it ran");
+        let members = f["members"].as_array().unwrap();
+        assert_eq!(members.len(), 3);
+        let finished = members.iter().filter(|m| m["status"] == "finished").count();
+        assert_eq!(finished as u64, f["members_finished"].as_u64().unwrap());
+        for m in members {
+            let job = m["job"]["status"].as_str().unwrap();
+            // a finished member's job is successful; the others are queued or running
+            if m["status"] == "finished" {
+                assert_eq!(job, "successful", "{m}");
+            } else {
+                assert!(["accepted", "running", "successful"].contains(&job), "{m}");
+            }
+        }
+        assert!(f["failure"]["points"].as_array().unwrap().len() > 1, "{f}");
+        wait_status(&c, &b, &id, "successful", Duration::from_secs(5)).await;
+        srv.shutdown().await;
+        std::fs::remove_dir_all(&dir).ok();
+    });
 }

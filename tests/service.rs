@@ -184,7 +184,19 @@ async fn story(database: Option<String>, tag: &str) {
         .iter()
         .map(|p| p["id"].as_str().unwrap())
         .collect();
-    assert_eq!(ids, ["levee-failure", "levee-screening", "echo"]);
+    assert_eq!(
+        ids,
+        [
+            "levee-failure",
+            "levee-fragility",
+            "levee-screening",
+            "echo"
+        ]
+    );
+    let (_, desc) = get(&c, &format!("{b}/processes/levee-fragility")).await;
+    let schema = &desc["inputs"]["ensemble"]["schema"];
+    assert!(schema["properties"]["ensemble"]["properties"]["perturb"].is_object());
+    assert!(schema["properties"]["soil"].is_object());
     let (_, desc) = get(&c, &format!("{b}/processes/levee-failure")).await;
     assert_eq!(
         desc["jobControlOptions"],

@@ -107,6 +107,10 @@ pub struct ServeArgs {
     /// Retry-After.
     #[arg(long, default_value_t = 1000)]
     max_queued: usize,
+    /// Most members of one ensemble (levee-fragility), and most ensemble members one API key
+    /// may have queued or running at once.
+    #[arg(long, default_value_t = 256)]
+    max_ensemble_members: usize,
     /// Most HTTP connections open at once (one over it is closed as it is accepted).
     #[arg(long, default_value_t = 1024)]
     max_connections: usize,
@@ -184,6 +188,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     cfg.cors_origins = a.cors_origins;
     cfg.body_limit_bytes = a.body_limit_mb.max(1) << 20;
     cfg.max_queued = (a.max_queued > 0).then_some(a.max_queued);
+    cfg.max_ensemble_members = a.max_ensemble_members.max(1);
     cfg.connections = service::listen::ConnectionLimits {
         max_connections: a.max_connections.max(1),
         header_timeout: std::time::Duration::from_secs_f64(a.header_timeout_s.max(0.1)),

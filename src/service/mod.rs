@@ -110,6 +110,9 @@ pub struct Config {
     /// Keep prepared deposits in `data_dir/deposits` and start jobs from them
     /// ([`crate::run::deposit`]): `Some(true)` reuses and stores, `Some(false)` stores only.
     pub deposits: Option<bool>,
+    /// Most members of one ensemble (`levee-fragility`), and most ensemble members one API
+    /// key may have queued or running at once.
+    pub max_ensemble_members: usize,
 }
 
 impl Config {
@@ -137,6 +140,7 @@ impl Config {
             public_url: None,
             trust_proxy: false,
             deposits: Some(true),
+            max_ensemble_members: 256,
         }
     }
 
@@ -365,6 +369,7 @@ pub async fn run_until(
 ) -> Result<()> {
     let workers = worker::start(svc.clone());
     let reaper = tokio::spawn(worker::reap_periodically(svc.clone()));
+    let ensembles = tokio::spawn(worker::settle_periodically(svc.clone()));
     let (closing_tx, closing_rx) = tokio::sync::watch::channel(false);
     let app = api::router(svc.clone(), closing_rx);
     let svc2 = svc.clone();
@@ -377,6 +382,7 @@ pub async fn run_until(
     };
     listen::serve(listener, app, svc.cfg.connections, graceful).await;
     reaper.abort();
+    ensembles.abort();
     // the workers end when their jobs have checkpointed
     let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
     for w in workers {
@@ -401,8 +407,10 @@ pub async fn work(cfg: Config) -> Result<()> {
     );
     let workers = worker::start(svc.clone());
     let reaper = tokio::spawn(worker::reap_periodically(svc.clone()));
+    let ensembles = tokio::spawn(worker::settle_periodically(svc.clone()));
     shutdown_signal().await;
     reaper.abort();
+    ensembles.abort();
     eprintln!("levee: worker shutting down: running jobs checkpoint and requeue");
     svc.shutting_down.store(true, Ordering::SeqCst);
     svc.stop_all(StopReason::Shutdown);

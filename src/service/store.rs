@@ -127,6 +127,21 @@ pub struct NewJob {
     pub done_results: Option<String>,
 }
 
+/// An ensemble's state, from its members.
+#[derive(Clone, Debug)]
+pub struct ParentUpdate {
+    /// Its status.
+    pub status: Status,
+    /// Its progress (the members' mean).
+    pub progress: i64,
+    /// What it is doing.
+    pub message: String,
+    /// Its results document, once it ends successful.
+    pub results: Option<String>,
+    /// Why it failed.
+    pub error: Option<String>,
+}
+
 /// Which jobs to list.
 #[derive(Clone, Debug, Default)]
 pub struct JobFilter {
@@ -245,6 +260,19 @@ pub trait JobStore: Send + Sync {
     async fn active_jobs(&self, api_key_id: &str) -> Result<i64>;
     /// The attempts of a job, in order.
     async fn attempts(&self, id: Uuid) -> Result<Vec<Attempt>>;
+    /// Ensemble members of an API key queued or running.
+    async fn active_members(&self, api_key_id: &str) -> Result<i64>;
+    /// Creates an ensemble's parent job (never claimed by a worker) and its members (ordinary
+    /// jobs, queued), in one transaction: all or nothing.
+    async fn create_ensemble(&self, parent: NewJob, members: Vec<NewJob>) -> Result<Job>;
+    /// An ensemble's members, in their order.
+    async fn members(&self, parent: Uuid) -> Result<Vec<Job>>;
+    /// The ensemble a job is a member of.
+    async fn parent_of(&self, member: Uuid) -> Result<Option<Uuid>>;
+    /// The ensembles not ended yet.
+    async fn open_parents(&self) -> Result<Vec<Uuid>>;
+    /// Records an ensemble's state; false when it had ended (or been dismissed) already.
+    async fn update_parent(&self, id: Uuid, update: ParentUpdate) -> Result<bool>;
     /// Records that an attempt resumed from a checkpoint at `model_time_s`.
     async fn note_resume(&self, id: Uuid, attempt: i64, model_time_s: f64) -> Result<()>;
     /// Sends a live frame to the other nodes (PostgreSQL `NOTIFY levee_frames`; nothing on
@@ -327,7 +355,7 @@ fn pool_options(dialect: Dialect) -> AnyPoolOptions {
 
 /// The schema's migrations of each dialect, `(version, description, SQL)`, embedded in the
 /// binary from `migrations/`.
-const MIGRATIONS: [(i64, &str, &str, &str); 3] = [
+const MIGRATIONS: [(i64, &str, &str, &str); 4] = [
     (
         1,
         "jobs",
@@ -345,6 +373,12 @@ const MIGRATIONS: [(i64, &str, &str, &str); 3] = [
         "admin keys",
         include_str!("../../migrations/sqlite/0003_admin_keys.sql"),
         include_str!("../../migrations/postgres/0003_admin_keys.sql"),
+    ),
+    (
+        4,
+        "ensembles",
+        include_str!("../../migrations/sqlite/0004_ensembles.sql"),
+        include_str!("../../migrations/postgres/0004_ensembles.sql"),
     ),
 ];
 
@@ -748,14 +782,15 @@ impl JobStore for SqlStore {
                  lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
                  message = 'starting' \
                  WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
-                 ORDER BY created_ms, id LIMIT 1)"
+                 AND process_id <> 'levee-fragility' ORDER BY created_ms, id LIMIT 1)"
             ),
             Dialect::Postgres => sql_job!(
                 "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker = $1, \
                  lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
                  message = 'starting' \
                  WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
-                 ORDER BY created_ms, id LIMIT 1 FOR UPDATE SKIP LOCKED)"
+                 AND process_id <> 'levee-fragility' ORDER BY created_ms, id LIMIT 1 \
+                 FOR UPDATE SKIP LOCKED)"
             ),
         };
         let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
@@ -880,6 +915,11 @@ impl JobStore for SqlStore {
             .execute(&mut *tx)
             .await
             .map_err(|e| self.fault(e))?;
+        sqlx::query("DELETE FROM ensemble_members WHERE member_id = $1 OR parent_id = $1")
+            .bind(id.to_string())
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.fault(e))?;
         let gone = sqlx::query("DELETE FROM jobs WHERE id = $1")
             .bind(id.to_string())
             .execute(&mut *tx)
@@ -997,13 +1037,143 @@ impl JobStore for SqlStore {
     async fn active_jobs(&self, api_key_id: &str) -> Result<i64> {
         Ok(sqlx::query(
             "SELECT COUNT(*) AS n FROM jobs WHERE api_key_id = $1 \
-             AND status IN ('accepted', 'running')",
+             AND status IN ('accepted', 'running') \
+             AND id NOT IN (SELECT member_id FROM ensemble_members)",
         )
         .bind(api_key_id.to_string())
         .fetch_one(&self.pool())
         .await
         .map_err(|e| self.fault(e))?
         .try_get("n")?)
+    }
+
+    async fn active_members(&self, api_key_id: &str) -> Result<i64> {
+        Ok(sqlx::query(
+            "SELECT COUNT(*) AS n FROM jobs WHERE api_key_id = $1 \
+             AND status IN ('accepted', 'running') \
+             AND id IN (SELECT member_id FROM ensemble_members)",
+        )
+        .bind(api_key_id.to_string())
+        .fetch_one(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?
+        .try_get("n")?)
+    }
+
+    async fn create_ensemble(&self, parent: NewJob, members: Vec<NewJob>) -> Result<Job> {
+        let now = now_ms();
+        let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
+        let insert = sql_job!(
+            "INSERT INTO jobs (id, process_id, status, progress, message, inputs, api_key_id, \
+             created_ms, updated_ms, max_attempts) \
+             VALUES ($1, $2, 'accepted', 0, $3, $4, $5, $6, $6, $7)"
+        );
+        let row = sqlx::query(insert)
+            .bind(parent.id.to_string())
+            .bind(parent.process_id)
+            .bind(format!("queued: {} members", members.len()))
+            .bind(parent.inputs)
+            .bind(parent.api_key_id)
+            .bind(now)
+            .bind(parent.max_attempts)
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(|e| self.fault(e))?;
+        let job = job_of(&row)?;
+        for (k, m) in members.into_iter().enumerate() {
+            let member_id = m.id.to_string();
+            sqlx::query(insert)
+                .bind(member_id.clone())
+                .bind(m.process_id)
+                .bind("queued")
+                .bind(m.inputs)
+                .bind(m.api_key_id)
+                .bind(now)
+                .bind(m.max_attempts)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(|e| self.fault(e))?;
+            sqlx::query(
+                "INSERT INTO ensemble_members (member_id, parent_id, member_index) \
+                 VALUES ($1, $2, $3)",
+            )
+            .bind(member_id)
+            .bind(parent.id.to_string())
+            .bind(k as i64)
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.fault(e))?;
+        }
+        tx.commit().await.map_err(|e| self.fault(e))?;
+        self.announce().await;
+        Ok(job)
+    }
+
+    async fn members(&self, parent: Uuid) -> Result<Vec<Job>> {
+        let rows = sqlx::query(
+            "SELECT j.id, j.process_id, j.status, j.progress, j.message, j.inputs, \
+             j.api_key_id, j.created_ms, j.started_ms, j.finished_ms, j.updated_ms, j.attempt, \
+             j.max_attempts, j.worker, j.lease_until_ms, j.dismiss_requested, j.results, \
+             j.error FROM ensemble_members e JOIN jobs j ON j.id = e.member_id \
+             WHERE e.parent_id = $1 ORDER BY e.member_index",
+        )
+        .bind(parent.to_string())
+        .fetch_all(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
+        rows.iter().map(job_of).collect()
+    }
+
+    async fn parent_of(&self, member: Uuid) -> Result<Option<Uuid>> {
+        let row = sqlx::query("SELECT parent_id FROM ensemble_members WHERE member_id = $1")
+            .bind(member.to_string())
+            .fetch_optional(&self.pool())
+            .await
+            .map_err(|e| self.fault(e))?;
+        row.map(|r| {
+            let id: String = r.try_get("parent_id")?;
+            Uuid::parse_str(&id).map_err(|e| StoreError::Corrupt(format!("parent id {id:?}: {e}")))
+        })
+        .transpose()
+    }
+
+    async fn open_parents(&self) -> Result<Vec<Uuid>> {
+        let rows = sqlx::query(
+            "SELECT id FROM jobs WHERE process_id = 'levee-fragility' \
+             AND status IN ('accepted', 'running') ORDER BY created_ms",
+        )
+        .fetch_all(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
+        rows.iter()
+            .map(|r| {
+                let id: String = r.try_get("id")?;
+                Uuid::parse_str(&id).map_err(|e| StoreError::Corrupt(format!("job id {id:?}: {e}")))
+            })
+            .collect()
+    }
+
+    async fn update_parent(&self, id: Uuid, u: ParentUpdate) -> Result<bool> {
+        let now = now_ms();
+        let ended = u.status.is_final();
+        let r = sqlx::query(
+            "UPDATE jobs SET status = $1, progress = $2, message = $3, results = $4, \
+             error = $5, updated_ms = $6, started_ms = CASE WHEN $1 = 'accepted' THEN \
+             started_ms ELSE COALESCE(started_ms, $6) END, finished_ms = CASE WHEN $7 = 1 \
+             THEN $6 ELSE finished_ms END WHERE id = $8 AND status IN ('accepted', 'running')",
+        )
+        .bind(u.status.as_str())
+        .bind(u.progress)
+        .bind(u.message)
+        .bind(u.results)
+        .bind(u.error)
+        .bind(now)
+        .bind(i64::from(ended))
+        .bind(id.to_string())
+        .execute(&self.pool())
+        .await
+        .map_err(|e| self.fault(e))?;
+        Ok(r.rows_affected() == 1)
     }
 
     async fn attempts(&self, id: Uuid) -> Result<Vec<Attempt>> {
@@ -1073,6 +1243,7 @@ mod tests {
                     "a39ffc41003f02c7187b49fb98d872ad",
                     "44e69d2c070e18528ad816890e6f0f13",
                     "2eb0e4e9901f96b75bbaa36857f210ad",
+                    "0cf9faf2710f20681c0db3252eae30a1",
                 ],
             ),
             (
@@ -1081,6 +1252,7 @@ mod tests {
                     "c1beffc4756ba4c6d37415311b3c7a86",
                     "171c0fc0705254e84f8be673e0c1095c",
                     "2eb0e4e9901f96b75bbaa36857f210ad",
+                    "0cf9faf2710f20681c0db3252eae30a1",
                 ],
             ),
         ];

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 use tokio::task::JoinHandle;
+use uuid::Uuid;
 
 use super::isolate::{self, Isolation};
 use super::store::{Job, Outcome, Status};
@@ -77,6 +78,231 @@ pub async fn reap_periodically(svc: Arc<Service>) {
             eprintln!("levee: reaping expired leases: {}", report(&e));
         }
     }
+}
+
+/// How often the ensembles are brought up to date with their members.
+const ENSEMBLE_TICK: Duration = Duration::from_secs(1);
+
+/// Runs [`settle_ensembles`] every [`ENSEMBLE_TICK`].
+pub async fn settle_periodically(svc: Arc<Service>) {
+    let mut tick = tokio::time::interval(ENSEMBLE_TICK);
+    loop {
+        tick.tick().await;
+        if let Err(e) = settle_ensembles(&svc).await {
+            eprintln!("levee: updating the ensembles: {e}");
+        }
+    }
+}
+
+/// Brings each open ensemble (`levee-fragility`) up to date with its members: running once
+/// one has started, its progress their mean; once every member has ended, its fragility from
+/// those that finished (`fragility.json`, `fragility.csv` and the figures in its folder, the
+/// results document naming the count), successful when one member finished at least, failed
+/// otherwise. Any node may do it: the store records an ensemble's end once.
+pub async fn settle_ensembles(svc: &Arc<Service>) -> Result<(), String> {
+    let parents = svc.store.open_parents().await.map_err(|e| report(&e))?;
+    for p in parents {
+        let members = svc.store.members(p).await.map_err(|e| report(&e))?;
+        let n = members.len();
+        let ended = members.iter().filter(|m| m.status.is_final()).count();
+        let progress = members
+            .iter()
+            .map(|m| if m.status.is_final() { 100 } else { m.progress })
+            .sum::<i64>()
+            / n.max(1) as i64;
+        if ended < n {
+            let started = members.iter().any(|m| m.status != Status::Accepted);
+            let running = members
+                .iter()
+                .filter(|m| m.status == Status::Running)
+                .count();
+            let update = super::store::ParentUpdate {
+                status: if started {
+                    Status::Running
+                } else {
+                    Status::Accepted
+                },
+                progress: progress.min(99),
+                message: format!("{ended} of {n} members ended, {running} running"),
+                results: None,
+                error: None,
+            };
+            let open = svc
+                .store
+                .update_parent(p, update)
+                .await
+                .map_err(|e| report(&e))?;
+            // the curves so far, whenever another member has ended
+            let settled = members
+                .iter()
+                .filter(|m| matches!(m.status, Status::Successful | Status::Failed))
+                .count();
+            if open
+                && settled > 0
+                && settled != aggregated(&svc.job_dir(p))
+                && let Err(why) = write_aggregate(svc, p, &members, false).await?
+            {
+                eprintln!("levee: ensemble {p}'s curves so far: {why}");
+            }
+            continue;
+        }
+        let made = write_aggregate(svc, p, &members, true).await?;
+        let dir = svc.job_dir(p);
+        let update = match made {
+            Ok(f) if f.members_finished > 0 => {
+                if let Some(a) = &svc.artifacts
+                    && let Err(e) = a.upload_job(p, &dir).await
+                {
+                    eprintln!("levee: uploading ensemble {p}'s files: {}", report(&e));
+                }
+                super::store::ParentUpdate {
+                    status: Status::Successful,
+                    progress: 100,
+                    message: format!(
+                        "{} of {n} members finished, {} failed, {} dismissed",
+                        f.members_finished, f.members_failed, f.members_missing
+                    ),
+                    results: Some(ensemble_results(p, &f, &members, &dir)),
+                    error: None,
+                }
+            }
+            Ok(_) => super::store::ParentUpdate {
+                status: Status::Failed,
+                progress,
+                message: "failed".into(),
+                results: None,
+                error: Some(format!(
+                    "none of the {n} members finished: {}",
+                    members
+                        .iter()
+                        .find_map(|m| m.error.clone())
+                        .unwrap_or_else(|| "they were dismissed".into())
+                )),
+            },
+            Err(why) => super::store::ParentUpdate {
+                status: Status::Failed,
+                progress,
+                message: "failed".into(),
+                results: None,
+                error: Some(format!("the fragility could not be made: {why}")),
+            },
+        };
+        svc.store
+            .update_parent(p, update)
+            .await
+            .map_err(|e| report(&e))?;
+    }
+    Ok(())
+}
+
+/// The members (finished or failed) the fragility in `dir` was made of; 0 without one.
+fn aggregated(dir: &std::path::Path) -> usize {
+    std::fs::read(dir.join("fragility.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .map_or(0, |v| {
+            (v["members_finished"].as_u64().unwrap_or(0)
+                + v["members_failed"].as_u64().unwrap_or(0)) as usize
+        })
+}
+
+/// Makes the fragility of ensemble `p` from its members' folders (fetched from the artifact
+/// store where this node lacks them) and writes it into the ensemble's folder, with the
+/// figures when `plots`. The outer error is the thread's; the inner one the aggregate's.
+async fn write_aggregate(
+    svc: &Arc<Service>,
+    p: Uuid,
+    members: &[Job],
+    plots: bool,
+) -> Result<Result<crate::tools::fragility::Fragility, String>, String> {
+    if let Some(a) = &svc.artifacts {
+        for m in members.iter().filter(|m| m.status == Status::Successful) {
+            let d = svc.job_dir(m.id);
+            for name in ["summary.json", "probes.csv"] {
+                if !d.join(name).is_file() {
+                    let _ = a.fetch(m.id, name, &d.join(name)).await;
+                }
+            }
+        }
+    }
+    let dir = svc.job_dir(p);
+    // a member's folder and, when it failed, its error; a running member's folder is not
+    // read (its summary is not there yet, and its probes are not final)
+    let member_dirs: Vec<(String, std::path::PathBuf, Option<String>)> = members
+        .iter()
+        .map(|m| {
+            let error = match m.status {
+                Status::Failed => Some(m.error.clone().unwrap_or_else(|| "failed".into())),
+                _ => None,
+            };
+            let d = if m.status == Status::Successful {
+                svc.job_dir(m.id)
+            } else {
+                dir.join("not-finished")
+            };
+            (m.id.to_string(), d, error)
+        })
+        .collect();
+    tokio::task::spawn_blocking(move || -> Result<_, String> {
+        use crate::tools::fragility;
+        let list = fragility::read_members(&dir).map_err(|e| report(&e))?;
+        let by_id: std::collections::HashMap<String, (std::path::PathBuf, Option<String>)> =
+            member_dirs
+                .into_iter()
+                .map(|(id, d, e)| (id, (d, e)))
+                .collect();
+        let entries = list
+            .members
+            .into_iter()
+            .map(|m| {
+                let (d, e) = by_id
+                    .get(&m.folder)
+                    .cloned()
+                    .unwrap_or_else(|| (dir.join("not-finished"), None));
+                (m, d, e)
+            })
+            .collect();
+        let f = fragility::aggregate_dirs(&list.ensemble, entries).map_err(|e| report(&e))?;
+        fragility::write(&dir, &f).map_err(|e| report(&e))?;
+        if plots {
+            // figures where the machine can draw them (a font); the numbers stand without
+            let _ = crate::tools::plot::plot_fragility(&dir);
+        }
+        Ok(f)
+    })
+    .await
+    .map_err(|e| format!("the aggregate's thread: {e}"))
+}
+
+/// The results document of an ensemble: the fragility inline, links to it as JSON and CSV
+/// and to its figures, and each member's job.
+fn ensemble_results(
+    id: Uuid,
+    f: &crate::tools::fragility::Fragility,
+    members: &[Job],
+    dir: &std::path::Path,
+) -> String {
+    let base = format!("/jobs/{id}");
+    let mut doc = json!({
+        "fragility": f,
+        "fragility_json": { "href": format!("{base}/fragility"), "type": "application/json", "title": "fragility curves (JSON)" },
+        "fragility_csv": { "href": format!("{base}/fragility?f=csv"), "type": "text/csv", "title": "fragility curves (CSV)" },
+        "members": members.iter().map(|m| json!({
+            "jobID": m.id,
+            "status": m.status.as_str(),
+            "href": format!("/jobs/{}", m.id),
+        })).collect::<Vec<_>>(),
+    });
+    for stem in ["fragility", "fragility_probes"] {
+        for (ext, ty) in [("png", "image/png"), ("svg", "image/svg+xml")] {
+            if dir.join("plots").join(format!("{stem}.{ext}")).is_file() {
+                doc[format!("plot_{stem}_{ext}")] = json!({
+                    "href": format!("{base}/plots/{stem}.{ext}"), "type": ty, "title": stem
+                });
+            }
+        }
+    }
+    doc.to_string()
 }
 
 /// The progress slot a simulation writes and the heartbeat reads: percent and message.

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use statrs::distribution::{Continuous, ContinuousCDF, Normal};
 
 use super::error::{Result, ToolError};
-use crate::run::ensemble::MembersFile;
+use crate::run::ensemble::{MemberEntry, MembersFile};
 use crate::run::probes::{self, ProbeSample};
 use crate::run::stage::Stage;
 use crate::scenario::ensemble::Drawn;
@@ -521,14 +521,38 @@ fn read_json(path: &Path) -> Result<serde_json::Value> {
         .map_err(|e| ToolError::invalid(format!("{}: {e}", path.display())))
 }
 
-/// The fragility of the ensemble in `dir` (its `members.json` and its members' folders).
+/// The fragility of the ensemble in `dir` (its `members.json` and its members' folders under
+/// `dir/members/`).
 pub fn aggregate(dir: &Path) -> Result<Fragility> {
-    let list: MembersFile = serde_json::from_value(read_json(&dir.join("members.json"))?)
-        .map_err(|e| ToolError::invalid(format!("{}: {e}", dir.join("members.json").display())))?;
-    let mut results = Vec::with_capacity(list.members.len());
-    let mut samples = Vec::with_capacity(list.members.len());
-    for m in list.members {
-        let d = dir.join("members").join(&m.folder);
+    let list = read_members(dir)?;
+    let members = list
+        .members
+        .into_iter()
+        .map(|m| {
+            let d = dir.join("members").join(&m.folder);
+            (m, d, None)
+        })
+        .collect();
+    aggregate_dirs(&list.ensemble, members)
+}
+
+/// An ensemble's `members.json`.
+pub fn read_members(dir: &Path) -> Result<MembersFile> {
+    let p = dir.join("members.json");
+    serde_json::from_value(read_json(&p)?)
+        .map_err(|e| ToolError::invalid(format!("{}: {e}", p.display())))
+}
+
+/// The fragility of members each with its folder and, for a member known to have failed
+/// (a service job's error), its error: a folder with `summary.json` is a finished member, one
+/// with `error.txt` (or a given error) a failed one, any other a member not run.
+pub fn aggregate_dirs(
+    ensemble: &str,
+    members: Vec<(MemberEntry, std::path::PathBuf, Option<String>)>,
+) -> Result<Fragility> {
+    let mut results = Vec::with_capacity(members.len());
+    let mut samples = Vec::with_capacity(members.len());
+    for (m, d, error) in members {
         let mut r = MemberResult {
             index: m.index,
             seed: m.seed,
@@ -560,6 +584,9 @@ pub fn aggregate(dir: &Path) -> Result<Fragility> {
                 .fold(None, |a: Option<f64>, h| Some(a.map_or(h, |a| a.max(h))));
             r.deposit_reused = s["deposit"]["reused"].as_bool();
             r.wall_time_s = s["wall_time_s"].as_f64();
+        } else if let Some(e) = error {
+            r.status = "failed".into();
+            r.error = Some(e);
         } else if d.join("error.txt").is_file() {
             r.status = "failed".into();
             r.error = Some(
@@ -572,10 +599,9 @@ pub fn aggregate(dir: &Path) -> Result<Fragility> {
         results.push(r);
         samples.push(rows);
     }
-    Ok(from_results(&list.ensemble, results, &samples))
+    Ok(from_results(ensemble, results, &samples))
 }
 
-/// A probability or a level in the CSV: six decimals (a curve editor's precision), or empty.
 fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x:.6}")).unwrap_or_default()
 }

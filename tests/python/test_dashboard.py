@@ -2,6 +2,7 @@
 figures (drawn by the server, with real axes and ticks) and the side view of the particles,
 see the job finish with its verdict and links to every result."""
 
+import json
 import shutil
 import time
 from pathlib import Path
@@ -10,6 +11,7 @@ import pytest
 from selenium import webdriver
 from selenium.webdriver.chrome.options import Options
 from selenium.webdriver.chrome.service import Service
+from selenium.common.exceptions import StaleElementReferenceException
 from selenium.webdriver.common.by import By
 
 from test_service import ROOT, server  # noqa: F401  (the server fixture)
@@ -81,5 +83,58 @@ def test_dashboard_submits_and_follows_a_job(server):  # noqa: F811
             assert time.time() - t < 5, "the job list shows the job successful"
             time.sleep(0.1)
         assert driver.find_element(By.ID, "msg").text == ""
+    finally:
+        driver.quit()
+
+
+@pytest.mark.skipif(CHROMEDRIVER is None, reason="Debian chromium-driver is not installed")
+def test_dashboard_shows_an_ensemble_filling_in(server):  # noqa: F811
+    import requests
+
+    doc = json.loads((ROOT / "tests" / "data" / "tiny-levee.json").read_text())
+    doc["failure"]["failure_tilt_deg"] = 0.5
+    doc["ensemble"] = {
+        "members": 3,
+        "perturb": [
+            {"field": "/water_levels/upstream/rise_rate_pa_s", "distribution": "uniform", "min": 800, "max": 1200}
+        ],
+    }
+    r = requests.post(server + "/processes/levee-fragility/execution", json={"inputs": {"ensemble": doc}})
+    assert r.status_code == 201, r.text
+    job = r.json()["jobID"]
+    opts = Options()
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
+        opts.add_argument(a)
+    opts.binary_location = shutil.which("chromium") or "/usr/bin/chromium"
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    try:
+        driver.get(server + "/dashboard")
+        t = time.time()
+        while not driver.find_elements(By.CSS_SELECTOR, f"#jobs tr.job[data-id='{job}']"):
+            assert time.time() - t < 10, "the ensemble is listed"
+            time.sleep(0.2)
+        # the list is redrawn every 2 s: a row may go stale between finding and clicking it
+        for _ in range(20):
+            try:
+                driver.find_element(By.CSS_SELECTOR, f"#jobs tr.job[data-id='{job}']").click()
+                break
+            except StaleElementReferenceException:
+                time.sleep(0.1)
+        # the members' table fills in and the curve is drawn from the members that ended
+        t = time.time()
+        while True:
+            rows = driver.find_elements(By.CSS_SELECTOR, "#e-members tr")
+            done = [r for r in rows if "successful" in r.text]
+            if len(rows) == 3 and len(done) == 3 and driver.execute_script(
+                "return document.querySelectorAll('#e-curve polyline').length"
+            ) == 2 and "successful" in driver.find_element(By.ID, "status").text:
+                break
+            assert time.time() - t < 120, (driver.find_element(By.ID, "status").text, [r.text for r in rows])
+            time.sleep(0.3)
+        assert driver.find_element(By.ID, "single").get_attribute("hidden") is not None
+        assert "3 of 3 finished" in driver.find_element(By.ID, "e-fit").text
+        hrefs = [a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#e-links a")]
+        assert any("/fragility?f=csv" in h for h in hrefs), hrefs
+        assert driver.execute_script("return document.querySelectorAll('#e-curve line[stroke=\"#be1e1e\"]').length") >= 1
     finally:
         driver.quit()

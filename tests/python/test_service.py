@@ -58,7 +58,7 @@ def test_owslib_sees_an_ogc_api_processes_server(server):
     p = Processes(server)
     assert "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core" in p.conformance()["conformsTo"]
     ids = [x["id"] for x in p.processes()]
-    assert ids == ["levee-failure", "levee-screening", "echo"]
+    assert ids == ["levee-failure", "levee-fragility", "levee-screening", "echo"]
     d = p.process("levee-failure")
     assert "scenario" in d["inputs"]
     assert d["jobControlOptions"] == ["async-execute", "dismiss"]

@@ -12,7 +12,7 @@ pub(super) async fn execute(
     headers: HeaderMap,
     Body_(body): Body_,
 ) -> ApiResult<Response> {
-    if id != FAILURE && id != ECHO && id != SCREENING {
+    if id != FAILURE && id != ECHO && id != SCREENING && id != FRAGILITY {
         return Err(no_process(&id));
     }
     let key = caller_key(&svc, &headers, kq.api_key.as_deref()).await?;
@@ -27,6 +27,9 @@ pub(super) async fn execute(
     let mut req = ExecuteRequest::read(&id, &body, &headers)?;
     if id == ECHO {
         return execute_echo(&svc, req, key, &headers).await;
+    }
+    if id == FRAGILITY {
+        return execute_fragility(&svc, req, key, &headers).await;
     }
     let (scenario_doc, parsed, prism_depth) = scenario_inputs(&id, &mut req, &svc.cfg.limits);
     if !req.problems.is_empty() {
@@ -87,6 +90,179 @@ pub(super) async fn execute(
         }
     };
     Ok(created(&svc, &job, &headers))
+}
+
+/// `levee-fragility`: validates the ensemble document (every problem at once, nothing
+/// queued), then creates the parent job and its members (ordinary `levee-failure` jobs) in
+/// one transaction, with a folder each and the parent's `members.json`.
+async fn execute_fragility(
+    svc: &Arc<Service>,
+    mut req: ExecuteRequest,
+    key: Option<crate::service::store::ApiKey>,
+    headers: &HeaderMap,
+) -> ApiResult<Response> {
+    for k in req.inputs.keys() {
+        if k != "ensemble" {
+            req.problems.push(json!({ "pointer": format!("/inputs/{}", crate::scenario::pointer_escape(k)), "reason": "unknown input; levee-fragility takes `ensemble`" }));
+        }
+    }
+    let doc = match req.inputs.get("ensemble") {
+        Some(Value::Object(m)) if m.contains_key("value") && m.len() <= 2 => {
+            Some(m["value"].clone())
+        }
+        Some(v) => Some(v.clone()),
+        None => {
+            if req.inputs_given {
+                req.problems.push(json!({ "pointer": "/inputs/ensemble", "reason": "missing: the ensemble document (a scenario with an `ensemble` object)" }));
+            }
+            None
+        }
+    };
+    let limits = crate::scenario::ensemble::EnsembleLimits {
+        max_members: svc.cfg.max_ensemble_members,
+    };
+    let ensemble = doc.as_ref().and_then(|d| {
+        let bytes = serde_json::to_vec(d).expect("a JSON value always serialises");
+        match crate::scenario::ensemble::Ensemble::parse(&bytes, &svc.cfg.limits, &limits) {
+            Ok(e) => Some(e),
+            Err(inv) => {
+                for p in inv.0 {
+                    req.problems.push(json!({ "pointer": format!("/inputs/ensemble{}", p.pointer), "reason": p.reason }));
+                }
+                None
+            }
+        }
+    });
+    if !req.problems.is_empty() {
+        return Err(invalid(req.problems));
+    }
+    let (Some(doc), Some(ensemble)) = (doc, ensemble) else {
+        return Err(invalid(vec![
+            json!({ "pointer": "/inputs/ensemble", "reason": "missing" }),
+        ]));
+    };
+    let n = ensemble.members.len();
+    if let Some(max) = svc.cfg.max_queued {
+        let queued = svc
+            .store
+            .counts()
+            .await?
+            .into_iter()
+            .find(|c| c.0 == Status::Accepted)
+            .map_or(0, |c| c.1);
+        if queued + n as i64 > max as i64 {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "urn:levee:error:queue-full",
+                "Queue full",
+                format!(
+                    "{queued} jobs are waiting and the ensemble adds {n}: more than this \
+                     server's limit of {max} (levee serve --max-queued); try again later"
+                ),
+            )
+            .retry_after(QUEUE_FULL_RETRY_S));
+        }
+    }
+    if let Some(k) = &key {
+        let active = svc.store.active_jobs(&k.id).await?;
+        if active >= k.max_concurrent_jobs {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "urn:levee:error:too-many-jobs",
+                "Too many jobs",
+                format!(
+                    "the key {:?} has {active} queued or running jobs, its limit",
+                    k.name
+                ),
+            ));
+        }
+        let members = svc.store.active_members(&k.id).await?;
+        let max = svc.cfg.max_ensemble_members as i64;
+        if members + n as i64 > max {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "urn:levee:error:too-many-members",
+                "Too many ensemble members",
+                format!(
+                    "the key {:?} has {members} ensemble members queued or running and this \
+                     ensemble adds {n}: more than the {max} a key may have \
+                     (levee serve --max-ensemble-members)",
+                    k.name
+                ),
+            ));
+        }
+    }
+    let parent_id = Uuid::now_v7();
+    let ids: Vec<Uuid> = (0..n).map(|_| Uuid::now_v7()).collect();
+    let list = crate::run::ensemble::MembersFile {
+        ensemble: ensemble.name.clone(),
+        members: ensemble
+            .members
+            .iter()
+            .zip(&ids)
+            .map(|(m, id)| crate::run::ensemble::MemberEntry {
+                index: m.index,
+                seed: m.seed,
+                folder: id.to_string(),
+                drawn: m.drawn.clone(),
+            })
+            .collect(),
+    };
+    let dirs: Vec<std::path::PathBuf> = std::iter::once(parent_id)
+        .chain(ids.iter().copied())
+        .map(|id| svc.job_dir(id))
+        .collect();
+    let made = async {
+        for d in &dirs {
+            tokio::fs::create_dir_all(d).await?;
+        }
+        let bytes = serde_json::to_vec_pretty(&list).expect("the list serialises");
+        tokio::fs::write(dirs[0].join("members.json"), bytes).await
+    }
+    .await;
+    let remove_all = || async {
+        for d in &dirs {
+            let _ = tokio::fs::remove_dir_all(d).await;
+        }
+    };
+    if let Err(e) = made {
+        remove_all().await;
+        return Err(storage_unavailable(format!(
+            "the ensemble's folders cannot be made in the data directory ({e})"
+        )));
+    }
+    let key_id = key.map(|k| k.id);
+    let parent = NewJob {
+        id: parent_id,
+        process_id: FRAGILITY.into(),
+        inputs: json!({ "ensemble": doc }).to_string(),
+        api_key_id: key_id.clone(),
+        max_attempts: 1,
+        done_results: None,
+    };
+    let members = ensemble
+        .members
+        .iter()
+        .zip(&ids)
+        .map(|(m, id)| NewJob {
+            id: *id,
+            process_id: FAILURE.into(),
+            inputs: json!({ "scenario": m.document }).to_string(),
+            api_key_id: key_id.clone(),
+            max_attempts: svc.cfg.max_attempts,
+            done_results: None,
+        })
+        .collect();
+    match svc.store.create_ensemble(parent, members).await {
+        Ok(job) => Ok(created(svc, &job, headers)),
+        Err(e) => {
+            remove_all().await;
+            Err(storage_unavailable(format!(
+                "the ensemble cannot be recorded in the database ({})",
+                crate::tools::error::report(&e)
+            )))
+        }
+    }
 }
 
 /// 503 for a submission the server cannot store: nothing was queued.
@@ -529,8 +705,12 @@ pub(super) async fn dismiss(
             },
         ));
     }
-    // a finished job is removed with its files and results (the standard's dismiss): its id
-    // answers 404 from then on; a queued or running one stays, dismissed
+    // an ensemble's members go with it
+    if before.process_id == FRAGILITY {
+        for m in svc.store.members(uid).await? {
+            dismiss_one(&svc, &m).await?;
+        }
+    }
     if before.status.is_final() {
         let mut j = before.clone();
         j.status = Status::Dismissed;
@@ -539,11 +719,26 @@ pub(super) async fn dismiss(
         let _ = std::fs::remove_dir_all(svc.job_dir(uid));
         return Ok(Json(status_info(&j, &base(&svc, &headers))));
     }
-    let j = svc
-        .store
-        .dismiss(uid)
+    let j = dismiss_one(&svc, &before)
         .await?
         .ok_or_else(|| ApiError::no_job(&id))?;
+    Ok(Json(status_info(&j, &base(&svc, &headers))))
+}
+
+/// Dismisses one job: a finished one is removed with its files and results (the standard's
+/// dismiss: its id answers 404 from then on, and `None` comes back); a queued or running one
+/// stays, dismissed, and a running one here is asked to stop (one on another node sees the
+/// dismissal at its next heartbeat).
+async fn dismiss_one(svc: &Service, before: &Job) -> ApiResult<Option<Job>> {
+    let uid = before.id;
+    if before.status.is_final() {
+        svc.store.forget(uid).await?;
+        let _ = std::fs::remove_dir_all(svc.job_dir(uid));
+        return Ok(None);
+    }
+    let Some(j) = svc.store.dismiss(uid).await? else {
+        return Ok(None);
+    };
     if let Some(rj) = svc
         .running
         .lock()
@@ -562,7 +757,57 @@ pub(super) async fn dismiss(
             "dismissed",
         ));
     }
-    Ok(Json(status_info(&j, &base(&svc, &headers))))
+    Ok(Some(j))
+}
+
+#[derive(serde::Deserialize)]
+pub(super) struct FragilityQuery {
+    /// `json` (default) or `csv`.
+    f: Option<String>,
+}
+
+/// An ensemble's fragility: `fragility.json` with each member's job as it is now (`job`:
+/// status, progress), or with `?f=csv` `fragility.csv`. The curves are those of the members
+/// that had ended when it was last made (again each time another member ends, and once all
+/// have).
+pub(super) async fn fragility_file(
+    State((svc, _)): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<FragilityQuery>,
+    req: Request,
+) -> ApiResult<Response> {
+    let (name, ty) = match q.f.as_deref() {
+        None | Some("json") => ("fragility.json", "application/json"),
+        Some("csv") => ("fragility.csv", "text/csv"),
+        Some(other) => {
+            return Err(invalid(vec![json!({
+                "pointer": "f",
+                "reason": format!("{:?} is not a format of the fragility: json or csv", other.chars().take(40).collect::<String>()),
+            })]));
+        }
+    };
+    let who = asker(&req);
+    let p = job_file(&svc, &who, &id, name).await?;
+    if name == "fragility.csv" {
+        return serve_file(p, ty, req).await;
+    }
+    // the curves as made last, with each member's job as it is now
+    let bytes = tokio::fs::read(&p)
+        .await
+        .map_err(|e| ApiError::internal_msg(format!("reading {}: {e}", p.display())))?;
+    let mut doc: Value = serde_json::from_slice(&bytes)?;
+    let jobs = svc.store.members(parse_id(&id)?).await?;
+    if let Some(Value::Array(members)) = doc.get_mut("members") {
+        for (m, j) in members.iter_mut().zip(&jobs) {
+            m["job"] = json!({
+                "jobID": j.id.to_string(),
+                "status": j.status.as_str(),
+                "progress": j.progress.clamp(0, 100),
+                "message": j.message,
+            });
+        }
+    }
+    Ok(Json(doc).into_response())
 }
 
 pub(super) async fn results(
@@ -577,11 +822,18 @@ pub(super) async fn results(
             let mut doc: Value = serde_json::from_str(j.results.as_deref().unwrap_or("{}"))?;
             let b = base(&svc, &headers);
             if let Value::Object(m) = &mut doc {
+                // the links of the document's entries and of its lists' (an ensemble's members)
                 for v in m.values_mut() {
-                    if let Some(h) = v.get("href").and_then(|h| h.as_str())
-                        && h.starts_with('/')
-                    {
-                        v["href"] = Value::String(format!("{b}{h}"));
+                    let items: Vec<&mut Value> = match v {
+                        Value::Array(a) => a.iter_mut().collect(),
+                        v => vec![v],
+                    };
+                    for v in items {
+                        if let Some(h) = v.get("href").and_then(|h| h.as_str())
+                            && h.starts_with('/')
+                        {
+                            v["href"] = Value::String(format!("{b}{h}"));
+                        }
                     }
                 }
             }

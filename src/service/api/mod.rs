@@ -56,6 +56,8 @@ pub const FAILURE: &str = "levee-failure";
 pub const ECHO: &str = "echo";
 /// The screening process: the classical design checks, synchronous.
 pub const SCREENING: &str = "levee-screening";
+/// The ensemble process: members as levee-failure jobs, fragility curves from them.
+pub const FRAGILITY: &str = "levee-fragility";
 
 type AppState = (Arc<Service>, watch::Receiver<bool>);
 
@@ -78,7 +80,7 @@ use stream::*;
 
 /// Every route (method, path), in the order of `api/openapi.yaml`; the router is built from
 /// this list, and a test checks it against the document both ways.
-pub const ROUTES: [(&str, &str); 19] = [
+pub const ROUTES: [(&str, &str); 20] = [
     ("get", "/"),
     ("get", "/dashboard"),
     ("get", "/conformance"),
@@ -95,6 +97,7 @@ pub const ROUTES: [(&str, &str); 19] = [
     ("get", "/jobs/{jobID}/trajectory.mcap"),
     ("get", "/jobs/{jobID}/probes"),
     ("get", "/jobs/{jobID}/plots/{file}"),
+    ("get", "/jobs/{jobID}/fragility"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
@@ -118,6 +121,7 @@ fn handler(method: &str, path: &str) -> MethodRouter<AppState> {
         ("get", "/jobs/{jobID}/trajectory.mcap") => get(trajectory),
         ("get", "/jobs/{jobID}/probes") => get(probes),
         ("get", "/jobs/{jobID}/plots/{file}") => get(plot_file),
+        ("get", "/jobs/{jobID}/fragility") => get(fragility_file),
         ("get", "/healthz") => get(healthz),
         ("get", "/readyz") => get(readyz),
         ("get", "/metrics") => get(metrics),

@@ -92,7 +92,7 @@ fn landing_html(b: &str) -> String {
         (
             "processes",
             "/processes",
-            "what the service runs: levee-failure (the simulation, asynchronous), levee-screening (the classical design checks, synchronous) and echo",
+            "what the service runs: levee-failure (the simulation, asynchronous), levee-fragility (an ensemble and its fragility curves, asynchronous), levee-screening (the classical design checks, synchronous) and echo",
         ),
         (
             "jobs",
@@ -189,6 +189,12 @@ pub(super) fn process_summary(id: &str, b: &str) -> Value {
             "Runs a scenario document (api/schemas/scenario.schema.json) through settling, seepage and the rising flood until the structure fails; results: the summary inline and links to the trajectory (MCAP), the probe series and the plots.",
             json!(["async-execute", "dismiss"]),
         )
+    } else if id == FRAGILITY {
+        (
+            "Fragility curves from an ensemble of simulations",
+            "Runs an ensemble document (a scenario with an `ensemble` object, api/schemas/ensemble.schema.json: members, seeds, perturbed fields) as member jobs of levee-failure on the worker pool and the fleet; once every member has ended, the fragility from those that finished: P(failure by H) and P(first settlement by H) with Wilson bands, a log-normal fragility fitted with censoring (median and beta with intervals), the probes' spread against H, and the figures. Dismissing it dismisses its members.",
+            json!(["async-execute", "dismiss"]),
+        )
     } else if id == SCREENING {
         (
             "Screening: classical design checks of a structure",
@@ -216,7 +222,7 @@ pub(super) fn process_summary(id: &str, b: &str) -> Value {
 pub(super) async fn processes(State((svc, _)): State<AppState>, headers: HeaderMap) -> Json<Value> {
     let b = base(&svc, &headers);
     Json(json!({
-        "processes": [process_summary(FAILURE, &b), process_summary(SCREENING, &b), process_summary(ECHO, &b)],
+        "processes": [process_summary(FAILURE, &b), process_summary(FRAGILITY, &b), process_summary(SCREENING, &b), process_summary(ECHO, &b)],
         "links": [ link(format!("{b}/processes"), "self", "application/json", "processes") ],
     }))
 }
@@ -226,7 +232,10 @@ pub(super) fn no_process(id: &str) -> ApiError {
         StatusCode::NOT_FOUND,
         "no-such-process",
         "No such process",
-        format!("there is no process {id:?}; the processes are {FAILURE}, {SCREENING} and {ECHO}"),
+        format!(
+            "there is no process {id:?}; the processes are {FAILURE}, {FRAGILITY}, {SCREENING} \
+             and {ECHO}"
+        ),
     )
 }
 
@@ -237,7 +246,7 @@ pub(super) async fn process(
 ) -> ApiResult<Json<Value>> {
     let b = base(&svc, &headers);
     let mut d = match id.as_str() {
-        FAILURE | SCREENING | ECHO => process_summary(&id, &b),
+        FAILURE | FRAGILITY | SCREENING | ECHO => process_summary(&id, &b),
         _ => return Err(no_process(&id)),
     };
     if id == SCREENING {
@@ -252,6 +261,25 @@ pub(super) async fn process(
         });
         d["outputs"] = json!({
             "screening": { "title": "The checks, their assumptions and the uplift profile", "schema": { "type": "object" } },
+        });
+    } else if id == FRAGILITY {
+        let mut schema: Value = serde_json::from_str(crate::scenario::SCHEMA)?;
+        schema["properties"]["ensemble"] = serde_json::from_str(crate::scenario::ensemble::SCHEMA)?;
+        if let Some(Value::Array(req)) = schema.get_mut("required") {
+            req.push(json!("ensemble"));
+        }
+        d["inputs"] = json!({
+            "ensemble": {
+                "title": "Ensemble document",
+                "description": "A scenario document with an `ensemble` object beside its fields.",
+                "minOccurs": 1, "maxOccurs": 1,
+                "schema": schema,
+            }
+        });
+        d["outputs"] = json!({
+            "fragility": { "title": "The fragility curves, the fit and the members (fragility.json)", "schema": { "type": "object" } },
+            "fragility_csv": { "title": "The curves (CSV)", "schema": { "type": "string", "contentMediaType": "text/csv" } },
+            "members": { "title": "The member jobs", "schema": { "type": "array" } },
         });
     } else if id == FAILURE {
         d["inputs"] = json!({
