@@ -83,7 +83,7 @@ pub async fn reap_periodically(svc: Arc<Service>) {
 /// How often the ensembles are brought up to date with their members.
 const ENSEMBLE_TICK: Duration = Duration::from_secs(1);
 
-/// Runs [`settle_ensembles`] every [`ENSEMBLE_TICK`].
+/// Runs [`settle_ensembles`] every second.
 pub async fn settle_periodically(svc: Arc<Service>) {
     let mut tick = tokio::time::interval(ENSEMBLE_TICK);
     loop {
