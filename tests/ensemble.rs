@@ -204,8 +204,12 @@ fn quantiles_and_grid() {
     assert_eq!(fragility::quantile(&v, 0.5), 2.5);
     let g = fragility::grid(0.23);
     assert!((g[1] - 0.005).abs() < 1e-15, "{g:?}");
-    assert!(*g.last().unwrap() >= 0.23 && g.len() == 47, "{g:?}");
+    assert!(*g.last().unwrap() == 0.23 && g.len() == 47, "{g:?}");
     assert_eq!(fragility::grid(6.0)[1], 0.2);
+    // the top where it falls between two steps
+    let g = fragility::grid(5.55);
+    assert_eq!(g.len(), 29, "{g:?}");
+    assert!((g[27] - 5.4).abs() < 1e-12 && g[28] == 5.55, "{g:?}");
     assert!(fragility::grid(0.0).is_empty());
 }
 
@@ -403,6 +407,30 @@ fn a_small_ensemble_runs_end_to_end_sharing_deposits() {
     let csv = std::fs::read_to_string(dir.join("out/fragility.csv")).unwrap();
     assert_eq!(csv.lines().count(), f.failure.points.len() + 1);
     assert!(csv.starts_with("head_difference_m,upstream_level_m,members,failures,p_failure"));
+    // the reliability index column is Φ⁻¹(1 − P) of the fitted failure probability
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    let (ip, ib) = (
+        col("p_failure_lognormal"),
+        col("reliability_index_lognormal"),
+    );
+    let normal = statrs::distribution::Normal::new(0.0, 1.0).unwrap();
+    let mut checked = 0;
+    for l in lines {
+        let cells: Vec<&str> = l.split(',').collect();
+        if let (Ok(p), Ok(b)) = (cells[ip].parse::<f64>(), cells[ib].parse::<f64>()) {
+            use statrs::distribution::ContinuousCDF;
+            assert!((normal.cdf(-b) - p).abs() < 3e-6, "{l}");
+            checked += 1;
+        }
+    }
+    assert_eq!(
+        checked > 0,
+        f.failure.lognormal.is_some(),
+        "{:?}",
+        f.failure.lognormal_problem
+    );
 
     let again = run_ensemble(&e, &dir.join("out"), &opts, &|_| {}).unwrap();
     assert!(
@@ -789,4 +817,44 @@ fn the_fragility_fills_in_while_the_ensemble_runs() {
         srv.shutdown().await;
         std::fs::remove_dir_all(&dir).ok();
     });
+}
+
+/// A probe's band counts a member only where its rise has a sample: from the H its rise
+/// started at to the H it reached; between those, its first sample at or above H.
+#[test]
+fn probe_bands_cover_each_members_rise_only() {
+    use levee::run::{ProbeSample, Stage};
+    let rise = |h: f64, settlement: f64| {
+        let mut p = ProbeSample::new(Stage::Rise, h);
+        p.head_difference_m = h;
+        p.settlement_m = settlement;
+        p
+    };
+    let mut seepage = ProbeSample::new(Stage::Seepage, 0.0);
+    seepage.head_difference_m = 0.0;
+    let a = vec![
+        seepage.clone(),
+        rise(0.5, 0.1),
+        rise(1.0, 0.2),
+        rise(1.5, 0.3),
+    ];
+    let b = vec![seepage, rise(1.0, 1.0), rise(2.0, 2.0)];
+    let band = fragility::band(&[&a, &b], &[0.0, 0.75, 1.0, 1.75, 3.0], |p| {
+        Some(p.settlement_m)
+    });
+    let want = [
+        (0, None),
+        (1, Some(0.2)),
+        (2, Some(0.6)),
+        (1, Some(2.0)),
+        (0, None),
+    ];
+    for (p, (n, median)) in band.iter().zip(want) {
+        assert_eq!(p.members, n, "{p:?}");
+        match (p.p50, median) {
+            (Some(a), Some(b)) => assert!((a - b).abs() < 1e-12, "{p:?}"),
+            (a, b) => assert_eq!(a, b, "{p:?}"),
+        }
+    }
+    assert!((band[2].p10.unwrap() - 0.28).abs() < 1e-12, "{:?}", band[2]);
 }

@@ -24,7 +24,7 @@ fn pointers(bytes: &[u8]) -> Vec<String> {
     err.0.into_iter().map(|p| p.pointer).collect()
 }
 
-/// Every example in `api/examples` is valid; el-shamy's generated deposit matches the paper's
+/// Every example in `api/examples` is valid (a scenario, or an ensemble with valid members); el-shamy's generated deposit matches the paper's
 /// 22,303 grains, and its automatic DEM step is 0.15 of the damped limit of two 1.7 mm grains
 /// (2 √(m*/k) (√(1+ζ²) − ζ), ζ = 0.2155 for e = 0.5), within 1e-9.
 #[test]
@@ -33,7 +33,17 @@ fn examples_are_valid() {
     {
         let path = entry.unwrap().path();
         let bytes = std::fs::read(&path).unwrap();
-        if let Err(e) = Scenario::parse(&bytes, &Limits::default()) {
+        let parsed = if levee::scenario::ensemble::is_ensemble(&bytes) {
+            levee::scenario::ensemble::Ensemble::parse(
+                &bytes,
+                &Limits::default(),
+                &Default::default(),
+            )
+            .map(|_| ())
+        } else {
+            Scenario::parse(&bytes, &Limits::default()).map(|_| ())
+        };
+        if let Err(e) = parsed {
             panic!("{}: {e}", path.display());
         }
     }

@@ -295,8 +295,9 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
 }
 
-/// A grid of H from 0 to `top` or just above it, with a round step (1, 2, 2.5 or 5 times a
-/// power of ten) of about `top / 50`.
+/// A grid of H from 0 to `top` with a round step (1, 2, 2.5 or 5 times a power of ten) of
+/// about `top / 50`, and `top` itself last (above the highest H a member reached only
+/// failures would be known, and the curve would read 1 there).
 pub fn grid(top: f64) -> Vec<f64> {
     if top <= 0.0 || !top.is_finite() {
         return Vec::new();
@@ -308,8 +309,13 @@ pub fn grid(top: f64) -> Vec<f64> {
         .map(|m| m * p)
         .find(|s| *s >= raw)
         .unwrap_or(10.0 * p);
-    let n = (top / step - 1e-9).ceil() as usize;
-    (0..=n).map(|i| i as f64 * step).collect()
+    let n = (top / step + 1e-9).floor() as usize;
+    let mut g: Vec<f64> = (0..=n).map(|i| i as f64 * step).collect();
+    match g.last_mut() {
+        Some(last) if (top - *last).abs() <= 1e-9 * top => *last = top,
+        _ => g.push(top),
+    }
+    g
 }
 
 /// One point of a probe's band.
@@ -345,9 +351,12 @@ pub fn band(members: &[&[ProbeSample]], grid: &[f64], value: ProbeValue) -> Vec<
             let mut v: Vec<f64> = members
                 .iter()
                 .filter_map(|samples| {
-                    samples
-                        .iter()
-                        .find(|p| p.stage == Stage::Rise && p.head_difference_m >= h)
+                    let mut rise = samples.iter().filter(|p| p.stage == Stage::Rise);
+                    // a member whose rise starts above H has no value there
+                    if rise.clone().next()?.head_difference_m > h {
+                        return None;
+                    }
+                    rise.find(|p| p.head_difference_m >= h)
                         .and_then(value)
                         .filter(|x| x.is_finite())
                 })
@@ -608,17 +617,27 @@ fn opt(v: Option<f64>) -> String {
 
 /// The curves as CSV, one row a grid point: H, the upstream level (H plus the downstream
 /// level), and for failure and first settlement the members, events, probability, Wilson band
-/// and log-normal probability.
+/// and log-normal probability; last the fitted failure's reliability index β = Φ⁻¹(1 − P)
+/// (empty at H = 0 and without a fit).
 pub fn csv(f: &Fragility) -> String {
     let mut out = String::from(
         "head_difference_m,upstream_level_m,members,failures,p_failure,p_failure_lower,\
          p_failure_upper,p_failure_lognormal,first_settlements,p_first_settlement,\
-         p_first_settlement_lower,p_first_settlement_upper,p_first_settlement_lognormal\n",
+         p_first_settlement_lower,p_first_settlement_upper,p_first_settlement_lognormal,\
+         reliability_index_lognormal\n",
     );
     for (a, b) in f.failure.points.iter().zip(&f.first_settlement.points) {
         let level = f.downstream_level_m.map(|d| d + a.head_difference_m);
+        // the fitted failure's reliability index β = Φ⁻¹(1 − P), as fragility points are given
+        // in Dutch assessments: (ln θ − ln H) / β_ln
+        let index = f
+            .failure
+            .lognormal
+            .as_ref()
+            .filter(|_| a.head_difference_m > 0.0)
+            .map(|l| (l.median_m.ln() - a.head_difference_m.ln()) / l.beta);
         out += &format!(
-            "{:.6},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{:.6},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             a.head_difference_m,
             opt(level),
             a.members,
@@ -632,6 +651,7 @@ pub fn csv(f: &Fragility) -> String {
             opt(b.lower),
             opt(b.upper),
             opt(b.lognormal),
+            opt(index),
         );
     }
     out
