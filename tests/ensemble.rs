@@ -674,17 +674,7 @@ fn an_ensemble_on_a_fleet_survives_a_killed_worker() {
         return;
     };
     let dir = scratch("ensemble-fleet");
-    let spawn = |args: &[&str]| {
-        KillOnDrop(
-            crate::common::levee()
-                .args(args)
-                .arg("--data-dir")
-                .arg(&dir)
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .unwrap(),
-        )
-    };
+    let spawn = |args: &[&str]| crate::fleet::levee(args, &dir);
     let port = {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap().port()

@@ -11,7 +11,8 @@ use serde_json::{Value, json};
 use crate::common::KillOnDrop;
 use crate::service::{get, pg_database, pg_drop, scratch, submit, tiny, wait_status};
 
-fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
+/// A `levee` process with its data directory in `dir`, killed when dropped.
+pub(crate) fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
     KillOnDrop(
         crate::common::levee()
             .args(args)

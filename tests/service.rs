@@ -305,6 +305,10 @@ async fn story(database: Option<String>, tag: &str) {
     assert!(xml.contains("date=\"2026-12-13\""));
     let (code, e) = get(&c, &format!("{b}/jobs/{id}/probes?format=pi-xml&t0=soon")).await;
     assert_eq!(code, 400, "{e}");
+    // `f` is json or csv, also beside a `format` that wins
+    let (code, e) = get(&c, &format!("{b}/jobs/{id}/probes?format=csv&f=")).await;
+    assert_eq!(code, 400, "{e}");
+    assert_eq!(e["problems"][0]["pointer"], "f", "{e}");
 
     let traj = res["trajectory"]["href"].as_str().unwrap();
     let full = c.get(traj).send().await.unwrap().bytes().await.unwrap();

@@ -44,21 +44,8 @@ pub(super) async fn execute(
             ])),
         };
     }
-    queue_room(&svc).await?;
-    if let Some(k) = &key {
-        let active = svc.store.active_jobs(&k.id).await?;
-        if active >= k.max_concurrent_jobs {
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "urn:levee:error:too-many-jobs",
-                "Too many jobs",
-                format!(
-                    "the key {:?} has {active} queued or running jobs, its limit",
-                    k.name
-                ),
-            ));
-        }
-    }
+    queue_room(&svc, 1).await?;
+    key_room(&svc, key.as_ref()).await?;
     // the job's folder first: a data directory that cannot be written fails the request with
     // nothing queued (a queued job would fail for good when its worker met it)
     let id = Uuid::now_v7();
@@ -142,40 +129,9 @@ async fn execute_fragility(
         ]));
     };
     let n = ensemble.members.len();
-    if let Some(max) = svc.cfg.max_queued {
-        let queued = svc
-            .store
-            .counts()
-            .await?
-            .into_iter()
-            .find(|c| c.0 == Status::Accepted)
-            .map_or(0, |c| c.1);
-        if queued + n as i64 > max as i64 {
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "urn:levee:error:queue-full",
-                "Queue full",
-                format!(
-                    "{queued} jobs are waiting and the ensemble adds {n}: more than this \
-                     server's limit of {max} (levee serve --max-queued); try again later"
-                ),
-            )
-            .retry_after(QUEUE_FULL_RETRY_S));
-        }
-    }
+    queue_room(svc, n).await?;
+    key_room(svc, key.as_ref()).await?;
     if let Some(k) = &key {
-        let active = svc.store.active_jobs(&k.id).await?;
-        if active >= k.max_concurrent_jobs {
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "urn:levee:error:too-many-jobs",
-                "Too many jobs",
-                format!(
-                    "the key {:?} has {active} queued or running jobs, its limit",
-                    k.name
-                ),
-            ));
-        }
         let members = svc.store.active_members(&k.id).await?;
         let max = svc.cfg.max_ensemble_members as i64;
         if members + n as i64 > max {
@@ -280,8 +236,9 @@ fn storage_unavailable(cause: String) -> ApiError {
 /// Seconds a client is told to wait when the queue is full.
 const QUEUE_FULL_RETRY_S: u64 = 30;
 
-/// Refuses a new job (429 with `Retry-After`) when the queue holds the server's most.
-async fn queue_room(svc: &Service) -> ApiResult<()> {
+/// Refuses `adding` new jobs (429 with `Retry-After`) when the queue would hold more than the
+/// server's most.
+async fn queue_room(svc: &Service, adding: usize) -> ApiResult<()> {
     let Some(max) = svc.cfg.max_queued else {
         return Ok(());
     };
@@ -292,17 +249,40 @@ async fn queue_room(svc: &Service) -> ApiResult<()> {
         .into_iter()
         .find(|c| c.0 == Status::Accepted)
         .map_or(0, |c| c.1);
-    if queued >= max as i64 {
+    if queued + adding as i64 > max as i64 {
+        let what = if adding == 1 {
+            format!("{queued} jobs are waiting, this server's limit")
+        } else {
+            format!(
+                "{queued} jobs are waiting and the ensemble adds {adding}: more than this server's limit of {max}"
+            )
+        };
         return Err(ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
             "urn:levee:error:queue-full",
             "Queue full",
-            format!(
-                "{queued} jobs are waiting, this server's limit (levee serve --max-queued); try \
-                 again later"
-            ),
+            format!("{what} (levee serve --max-queued); try again later"),
         )
         .retry_after(QUEUE_FULL_RETRY_S));
+    }
+    Ok(())
+}
+
+/// Refuses a new job (429) of a key that has its most queued or running.
+async fn key_room(svc: &Service, key: Option<&crate::service::store::ApiKey>) -> ApiResult<()> {
+    if let Some(k) = key {
+        let active = svc.store.active_jobs(&k.id).await?;
+        if active >= k.max_concurrent_jobs {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "urn:levee:error:too-many-jobs",
+                "Too many jobs",
+                format!(
+                    "the key {:?} has {active} queued or running jobs, its limit",
+                    k.name
+                ),
+            ));
+        }
     }
     Ok(())
 }
@@ -397,7 +377,7 @@ async fn execute_echo(
     if !req.prefer_async {
         return Ok((StatusCode::OK, Json(outputs)).into_response());
     }
-    queue_room(svc).await?;
+    queue_room(svc, 1).await?;
     let job = svc
         .store
         .create(NewJob {

@@ -20,7 +20,16 @@ pub(super) async fn probes(
 ) -> ApiResult<Response> {
     let p = job_file(&svc, &asker(&req), &id, "probes.csv").await?;
     let text = tokio::fs::read_to_string(&p).await?;
-    // `format` (the exports' name) says more than `f` and wins where both are given
+    // `f` is json or csv wherever it is given; `format` (the exports' name) says more and
+    // wins where both are given
+    if let Some(f) = fq.f.as_deref()
+        && f != "json"
+        && f != "csv"
+    {
+        return Err(invalid(vec![
+            json!({ "pointer": "f", "reason": format!("{:?}: f is json or csv (format names the exports)", f.chars().take(40).collect::<String>()) }),
+        ]));
+    }
     let name = fq.format.as_deref().or(fq.f.as_deref());
     // a T0 is checked wherever it is given, even for a format that does not use it
     let t0 = match fq.t0.as_deref() {
