@@ -675,29 +675,8 @@ fn an_ensemble_on_a_fleet_survives_a_killed_worker() {
     };
     let dir = scratch("ensemble-fleet");
     let spawn = |args: &[&str]| crate::fleet::levee(args, &dir);
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        l.local_addr().unwrap().port()
-    };
-    let base = format!("http://127.0.0.1:{port}");
-    let bind = format!("127.0.0.1:{port}");
-    let api = spawn(&[
-        "serve",
-        "--workers",
-        "0",
-        "--database",
-        &url,
-        "--bind",
-        &bind,
-    ]);
+    let (api, base, _) = crate::fleet::api_node(&rt, &url, &dir);
     let c = reqwest::Client::new();
-    rt.block_on(async {
-        let t = std::time::Instant::now();
-        while c.get(format!("{base}/readyz")).send().await.is_err() {
-            assert!(t.elapsed() < Duration::from_secs(20), "the API node starts");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    });
     let worker_args = ["worker", "--database", &url, "--lease-s", "2"];
     let mut workers: Vec<KillOnDrop> = (0..3).map(|_| spawn(&worker_args)).collect();
     let (code, info) = rt.block_on(submit_ensemble(&c, &base, &tiny_ensemble(6)));

@@ -24,6 +24,42 @@ pub(crate) fn levee(args: &[&str], dir: &std::path::Path) -> KillOnDrop {
     )
 }
 
+/// An API node without workers (`levee serve --workers 0`) on `url`'s database and a free
+/// port, once it answers: the process, its base URL and its address.
+pub(crate) fn api_node(
+    rt: &tokio::runtime::Runtime,
+    url: &str,
+    dir: &std::path::Path,
+) -> (KillOnDrop, String, String) {
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let base = format!("http://127.0.0.1:{port}");
+    let bind = format!("127.0.0.1:{port}");
+    let api = levee(
+        &[
+            "serve",
+            "--workers",
+            "0",
+            "--database",
+            url,
+            "--bind",
+            &bind,
+        ],
+        dir,
+    );
+    let c = reqwest::Client::new();
+    rt.block_on(async {
+        let t = Instant::now();
+        while c.get(format!("{base}/readyz")).send().await.is_err() {
+            assert!(t.elapsed() < Duration::from_secs(20), "the API node starts");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    (api, base, bind)
+}
+
 /// Twelve jobs through one API node and three workers; one worker is SIGKILLed while its job
 /// runs, after the job saved a checkpoint. Every job ends `successful` with exactly one
 /// successful attempt; no job has two attempts whose times overlap (each ended, by its worker
@@ -42,32 +78,8 @@ fn twelve_jobs_on_three_workers_survive_a_sigkill() {
         return;
     };
     let dir = scratch("fleet");
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        l.local_addr().unwrap().port()
-    };
-    let base = format!("http://127.0.0.1:{port}");
-    let bind = format!("127.0.0.1:{port}");
-    let api = levee(
-        &[
-            "serve",
-            "--workers",
-            "0",
-            "--database",
-            &url,
-            "--bind",
-            &bind,
-        ],
-        &dir,
-    );
+    let (api, base, bind) = api_node(&rt, &url, &dir);
     let c = reqwest::Client::new();
-    rt.block_on(async {
-        let t = Instant::now();
-        while c.get(format!("{base}/readyz")).send().await.is_err() {
-            assert!(t.elapsed() < Duration::from_secs(20), "the API node starts");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    });
     let worker_args = [
         "worker",
         "--database",

@@ -75,67 +75,70 @@ impl Perturbation {
     /// The value for a uniform number `u` in [0, 1): the inverse distribution function at
     /// `u`, between the bounds' probabilities for a bounded normal or log-normal.
     pub fn quantile(&self, u: f64) -> f64 {
-        let (min, max) = (self.min, self.max);
-        match self.distribution.as_str() {
-            "uniform" => {
-                let (a, b) = (min.unwrap_or(0.0), max.unwrap_or(1.0));
+        match self.normal() {
+            None => {
+                let (a, b) = (self.min.unwrap_or(0.0), self.max.unwrap_or(1.0));
                 a + u * (b - a)
             }
-            "lognormal" => {
-                let mu = self.median.unwrap_or(1.0).ln();
-                let beta = self.beta.unwrap_or(1.0);
-                let lo = min.filter(|m| *m > 0.0).map(f64::ln);
-                truncated_normal(mu, beta, lo, max.map(f64::ln), u).exp()
+            Some((mu, sigma, lo, hi)) => {
+                let (fa, fb) = bound_probabilities(mu, sigma, lo, hi);
+                let p = (fa + u * (fb - fa)).clamp(1e-300, 1.0 - 1e-16);
+                // the quantile's last bits may step past a bound
+                let x = (mu + sigma * std_normal().inverse_cdf(p))
+                    .clamp(lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY));
+                if self.distribution == "lognormal" {
+                    x.exp()
+                } else {
+                    x
+                }
             }
-            _ => truncated_normal(
+        }
+    }
+
+    /// The normal behind a normal or log-normal draw (of the value, or of its logarithm):
+    /// mean, standard deviation and the bounds on the same scale; none for a uniform draw.
+    fn normal(&self) -> Option<(f64, f64, Option<f64>, Option<f64>)> {
+        match self.distribution.as_str() {
+            "uniform" => None,
+            "lognormal" => {
+                let ln = |m: f64| if m > 0.0 { m.ln() } else { f64::NEG_INFINITY };
+                Some((
+                    self.median.unwrap_or(1.0).ln(),
+                    self.beta.unwrap_or(1.0),
+                    self.min.filter(|m| *m > 0.0).map(f64::ln),
+                    self.max.map(ln),
+                ))
+            }
+            _ => Some((
                 self.mean.unwrap_or(0.0),
                 self.sd.unwrap_or(1.0),
-                min,
-                max,
-                u,
-            ),
+                self.min,
+                self.max,
+            )),
         }
     }
 
     /// The probability the bounds hold (1 without bounds).
     fn bounded_probability(&self) -> f64 {
-        let (mu, sigma, lo, hi) = match self.distribution.as_str() {
-            "uniform" => return 1.0,
-            "lognormal" => (
-                self.median.unwrap_or(1.0).ln(),
-                self.beta.unwrap_or(1.0),
-                self.min
-                    .map(|m| if m > 0.0 { m.ln() } else { f64::NEG_INFINITY }),
-                self.max
-                    .map(|m| if m > 0.0 { m.ln() } else { f64::NEG_INFINITY }),
-            ),
-            _ => (
-                self.mean.unwrap_or(0.0),
-                self.sd.unwrap_or(1.0),
-                self.min,
-                self.max,
-            ),
-        };
-        let n = std_normal();
-        let fa = lo.map_or(0.0, |a| n.cdf((a - mu) / sigma));
-        let fb = hi.map_or(1.0, |b| n.cdf((b - mu) / sigma));
-        fb - fa
+        self.normal().map_or(1.0, |(mu, sigma, lo, hi)| {
+            let (fa, fb) = bound_probabilities(mu, sigma, lo, hi);
+            fb - fa
+        })
     }
+}
+
+/// The normal (`mu`, `sigma`) distribution function at the bounds `lo` and `hi` (0 and 1
+/// where there is none).
+fn bound_probabilities(mu: f64, sigma: f64, lo: Option<f64>, hi: Option<f64>) -> (f64, f64) {
+    let n = std_normal();
+    (
+        lo.map_or(0.0, |a| n.cdf((a - mu) / sigma)),
+        hi.map_or(1.0, |b| n.cdf((b - mu) / sigma)),
+    )
 }
 
 fn std_normal() -> Normal {
     Normal::new(0.0, 1.0).expect("the standard normal exists")
-}
-
-/// The `u`-quantile of a normal (`mu`, `sigma`) truncated to [`lo`, `hi`].
-fn truncated_normal(mu: f64, sigma: f64, lo: Option<f64>, hi: Option<f64>, u: f64) -> f64 {
-    let n = std_normal();
-    let fa = lo.map_or(0.0, |a| n.cdf((a - mu) / sigma));
-    let fb = hi.map_or(1.0, |b| n.cdf((b - mu) / sigma));
-    let p = (fa + u * (fb - fa)).clamp(1e-300, 1.0 - 1e-16);
-    let x = mu + sigma * n.inverse_cdf(p);
-    // the quantile's last bits may step past a bound
-    x.clamp(lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY))
 }
 
 /// A uniform number in [0, 1) for member `k`'s draw of perturbation `j`.

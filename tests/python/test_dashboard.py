@@ -19,13 +19,18 @@ from test_service import ROOT, server  # noqa: F401  (the server fixture)
 CHROMEDRIVER = shutil.which("chromedriver")
 
 
-@pytest.mark.skipif(CHROMEDRIVER is None, reason="Debian chromium-driver is not installed")
-def test_dashboard_submits_and_follows_a_job(server):  # noqa: F811
+def chromium():
+    """Debian's Chromium, headless, driven by its chromedriver."""
     opts = Options()
     for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
         opts.add_argument(a)
     opts.binary_location = shutil.which("chromium") or "/usr/bin/chromium"
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+
+
+@pytest.mark.skipif(CHROMEDRIVER is None, reason="Debian chromium-driver is not installed")
+def test_dashboard_submits_and_follows_a_job(server):  # noqa: F811
+    driver = chromium()
     try:
         driver.get(server + "/dashboard")
         presets = [o.get_attribute("value") for o in driver.find_elements(By.CSS_SELECTOR, "#preset option")]
@@ -102,11 +107,7 @@ def test_dashboard_shows_an_ensemble_filling_in(server):  # noqa: F811
     r = requests.post(server + "/processes/levee-fragility/execution", json={"inputs": {"ensemble": doc}})
     assert r.status_code == 201, r.text
     job = r.json()["jobID"]
-    opts = Options()
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
-        opts.add_argument(a)
-    opts.binary_location = shutil.which("chromium") or "/usr/bin/chromium"
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    driver = chromium()
     try:
         driver.get(server + "/dashboard")
         t = time.time()

@@ -329,8 +329,13 @@ impl ExecuteRequest {
             }
             None if id == ECHO => serde_json::Map::new(),
             None => {
+                let give = if id == FRAGILITY {
+                    "ensemble"
+                } else {
+                    "scenario"
+                };
                 problems.push(
-                    json!({ "pointer": "/inputs", "reason": "missing; give inputs.scenario" }),
+                    json!({ "pointer": "/inputs", "reason": format!("missing; give inputs.{give}") }),
                 );
                 serde_json::Map::new()
             }
@@ -691,17 +696,17 @@ pub(super) async fn dismiss(
             dismiss_one(&svc, &m).await?;
         }
     }
-    if before.status.is_final() {
-        let mut j = before.clone();
-        j.status = Status::Dismissed;
-        j.message = "dismissed".into();
-        svc.store.forget(uid).await?;
-        let _ = std::fs::remove_dir_all(svc.job_dir(uid));
-        return Ok(Json(status_info(&j, &base(&svc, &headers))));
-    }
-    let j = dismiss_one(&svc, &before)
-        .await?
-        .ok_or_else(|| ApiError::no_job(&id))?;
+    let j = match dismiss_one(&svc, &before).await? {
+        Some(j) => j,
+        // a finished job was removed: its last status, dismissed
+        None if before.status.is_final() => {
+            let mut j = before.clone();
+            j.status = Status::Dismissed;
+            j.message = "dismissed".into();
+            j
+        }
+        None => return Err(ApiError::no_job(&id)),
+    };
     Ok(Json(status_info(&j, &base(&svc, &headers))))
 }
 
