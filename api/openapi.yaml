@@ -586,6 +586,7 @@ components:
         started: { type: string, format: date-time }
         finished: { type: string, format: date-time }
         updated: { type: string, format: date-time }
+        backend: { type: string, enum: [cpu, gpu], description: "The DEM backend the job asks for (its scenario's dem.backend): only a worker of that backend claims it. Absent: any worker." }
         links: { type: array, items: { $ref: '#/components/schemas/link' } }
     jobList:
       type: object

@@ -763,6 +763,46 @@ fn gpu_bench_without_an_adapter_names_the_reason() {
 }
 
 #[test]
+fn levee_run_takes_the_backend_the_scenario_asks_for() {
+    // a scenario that asks for the GPU (dem.backend) runs on it without --backend: with no
+    // Vulkan driver the run fails naming the reason, never on the CPU; --backend cpu against
+    // the scenario's ask is refused before anything runs
+    let root = std::env::temp_dir().join(format!("levee-gpu-ask-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let tiny = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&tiny).unwrap()).unwrap();
+    doc["dem"]["backend"] = "gpu".into();
+    let input = root.join("asks-gpu.json");
+    std::fs::write(&input, doc.to_string()).unwrap();
+    let run = |extra: &[&str]| {
+        let out = crate::common::levee()
+            .args(["run", input.to_str().unwrap(), "--threads", "1", "--out"])
+            .arg(root.join("out"))
+            .args(extra)
+            .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+            .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let err = run(&[]);
+    assert!(err.contains("no usable GPU adapter"), "{err}");
+    let err = run(&["--backend", "cpu"]);
+    assert!(
+        err.contains("asks for the gpu backend (/dem/backend)") && err.contains("--backend"),
+        "{err}"
+    );
+    assert!(
+        !root.join("out").join("summary.json").exists(),
+        "nothing ran"
+    );
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
 fn gpu_hands_its_state_back_to_the_cpu_with_every_contact() {
     // 1000 grains settle on the device, then the state goes back to the CPU world (positions,
     // velocities, loads and every tangential spring, by particle id): one more step on each
@@ -801,7 +841,7 @@ fn gpu_hands_its_state_back_to_the_cpu_with_every_contact() {
 }
 
 /// The `/log` lines of a run's trajectory.
-fn log_lines(run: &std::path::Path) -> Vec<String> {
+pub(crate) fn log_lines(run: &std::path::Path) -> Vec<String> {
     let bytes = std::fs::read(run.join("trajectory.mcap")).unwrap();
     mcap::MessageStream::new(&bytes)
         .unwrap()

@@ -278,7 +278,7 @@ async fn queue_limit_and_periodic_reaper() {
     let claimed = srv
         .svc
         .store
-        .claim("ghost/0", Duration::from_secs(1))
+        .claim("ghost/0", "cpu", Duration::from_secs(1))
         .await
         .unwrap()
         .expect("a queued job");

@@ -1301,3 +1301,153 @@ async fn artifacts_in_object_storage_reach_an_api_node_without_the_data_director
         assert!(format!("{e:#}").contains("--features s3"), "{e:#}");
     }
 }
+
+/// A scenario may ask for a DEM backend (`dem.backend`): its job's status says so ("queued for
+/// a gpu worker") and a worker claims, oldest first, only the jobs that ask for its own
+/// backend or for none; a backend that does not exist is refused with its pointer.
+async fn jobs_wait_for_a_worker_of_their_backend(database: Option<String>, tag: &str) {
+    let dir = scratch(tag);
+    let srv = Server::start(&dir, database, 0).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let mut ids = Vec::new();
+    for asked in [Some("gpu"), Some("cpu"), None, Some("gpu")] {
+        let mut s = tiny();
+        if let Some(a) = asked {
+            s["dem"]["backend"] = json!(a);
+        }
+        let (code, j) = submit(&c, b, &s).await;
+        assert_eq!(code, 201, "{j}");
+        match asked {
+            Some(a) => {
+                assert_eq!(j["backend"], a, "{j}");
+                assert_eq!(j["message"], format!("queued for a {a} worker"), "{j}");
+            }
+            None => {
+                assert!(j.get("backend").is_none(), "{j}");
+                assert_eq!(j["message"], "queued", "{j}");
+            }
+        }
+        ids.push(j["jobID"].as_str().unwrap().to_string());
+    }
+    let mut bad = tiny();
+    bad["dem"]["backend"] = json!("tpu");
+    let (code, j) = submit(&c, b, &bad).await;
+    assert_eq!(code, 400, "{j}");
+    assert!(
+        j["problems"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p["pointer"] == "/inputs/scenario/dem/backend"),
+        "{j}"
+    );
+    let (_, list) = get(&c, &format!("{b}/jobs")).await;
+    let listed = list["jobs"].as_array().unwrap();
+    assert_eq!(listed.len(), 4, "nothing more was queued: {list}");
+    assert!(
+        listed
+            .iter()
+            .any(|j| j["jobID"] == ids[0].as_str() && j["backend"] == "gpu"),
+        "{list}"
+    );
+    let store = &srv.svc.store;
+    let lease = Duration::from_secs(60);
+    let claim = async |worker: &str, backend: &str| {
+        store
+            .claim(worker, backend, lease)
+            .await
+            .unwrap()
+            .map(|j| j.id.to_string())
+    };
+    // the CPU worker passes over the older job that asks for the GPU
+    assert_eq!(
+        claim("cpu/0", "cpu").await.as_deref(),
+        Some(ids[1].as_str())
+    );
+    assert_eq!(
+        claim("cpu/0", "cpu").await.as_deref(),
+        Some(ids[2].as_str())
+    );
+    assert_eq!(claim("cpu/1", "cpu").await, None, "the GPU's jobs are left");
+    assert_eq!(
+        claim("gpu/0", "gpu").await.as_deref(),
+        Some(ids[0].as_str())
+    );
+    assert_eq!(
+        claim("gpu/0", "gpu").await.as_deref(),
+        Some(ids[3].as_str())
+    );
+    assert_eq!(claim("gpu/1", "gpu").await, None);
+    srv.shutdown().await;
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_wait_for_a_worker_of_their_backend_on_sqlite() {
+    jobs_wait_for_a_worker_of_their_backend(None, "backend-sqlite").await;
+}
+
+/// The same on the real PostgreSQL (skipped without `LEVEE_TEST_PG_URL`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_wait_for_a_worker_of_their_backend_on_postgres() {
+    let Some((url, name)) = pg_database().await else {
+        crate::common::skipped(
+            "service::jobs_wait_for_a_worker_of_their_backend_on_postgres",
+            "LEVEE_TEST_PG_URL is not set",
+        );
+        return;
+    };
+    jobs_wait_for_a_worker_of_their_backend(Some(url), "backend-pg").await;
+    pg_drop(&name).await;
+}
+
+/// A worker with `--backend gpu` (lavapipe in CI): it leaves a job that asks for the CPU
+/// queued and runs one that asks for the GPU on the device (its trajectory's log says the dry
+/// stages ran there) to the end.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu() {
+    let test = "service::a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu";
+    match levee::gpu::preferred_adapter() {
+        Ok(_) => {}
+        Err(levee::gpu::GpuError::NoAdapter(why)) => {
+            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
+                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
+            }
+            crate::common::skipped(test, &why);
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    }
+    let dir = scratch("gpu-worker");
+    let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());
+    cfg.workers = 1;
+    cfg.backend = levee::gpu::Backend::Gpu;
+    let srv = Server::with(cfg).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let mut on_cpu = tiny();
+    on_cpu["dem"]["backend"] = json!("cpu");
+    let (_, cpu_job) = submit(&c, b, &on_cpu).await;
+    let mut on_gpu = tiny();
+    on_gpu["dem"]["backend"] = json!("gpu");
+    let (_, gpu_job) = submit(&c, b, &on_gpu).await;
+    let gpu_id = gpu_job["jobID"].as_str().unwrap();
+    wait_status(&c, b, gpu_id, "successful", Duration::from_secs(120)).await;
+    let job_dir = srv.svc.job_dir(uuid::Uuid::parse_str(gpu_id).unwrap());
+    let log = crate::gpu::log_lines(&job_dir);
+    assert!(
+        log.iter()
+            .any(|l| l.starts_with("stage settle_1g: on the GPU")),
+        "{log:?}"
+    );
+    let (_, j) = get(
+        &c,
+        &format!("{b}/jobs/{}", cpu_job["jobID"].as_str().unwrap()),
+    )
+    .await;
+    assert_eq!(j["status"], "accepted", "{j}");
+    assert_eq!(j["message"], "queued for a cpu worker", "{j}");
+    srv.shutdown().await;
+    std::fs::remove_dir_all(&dir).ok();
+}

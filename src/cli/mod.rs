@@ -81,9 +81,9 @@ enum Command {
         /// Where the DEM steps: cpu, or gpu for the dry preparation (a GPU through wgpu with
         /// f64 shaders: the settling stages and a clump structure's seating; the coupled
         /// stages stay on the CPU). An error naming the reason when no adapter can run it,
-        /// never a fallback.
-        #[arg(long, default_value = "cpu")]
-        backend: levee::gpu::Backend,
+        /// never a fallback [default: the scenario's dem.backend, else cpu].
+        #[arg(long)]
+        backend: Option<levee::gpu::Backend>,
     },
     /// Runs an ensemble's members locally and writes its fragility curves: fragility.json,
     /// fragility.csv and the figures.
@@ -166,6 +166,9 @@ enum Command {
         /// Prepare the deposit even when one is stored.
         #[arg(long)]
         no_reuse: bool,
+        /// The worker's DEM backend.
+        #[arg(long, default_value = "cpu")]
+        backend: levee::gpu::Backend,
     },
     /// Prints a preset scenario, or lists them.
     Preset {
@@ -242,7 +245,6 @@ pub fn main() -> ExitCode {
                 .ok(),
                 threads,
                 deposits,
-                backend,
                 ..Default::default()
             };
             return run::run(
@@ -250,6 +252,7 @@ pub fn main() -> ExitCode {
                 &out,
                 threads,
                 &run::local_limits(max_memory_mb),
+                backend,
                 opts,
             );
         }
@@ -262,6 +265,7 @@ pub fn main() -> ExitCode {
             memory_limit_bytes,
             deposits,
             no_reuse,
+            backend,
         } => {
             let mut limits = levee::scenario::Limits::default();
             if let Some(mb) = max_memory_mb {
@@ -277,6 +281,7 @@ pub fn main() -> ExitCode {
                     dir,
                     reuse: !no_reuse,
                 }),
+                backend,
             });
         }
         Command::Verify { quick, json } => {

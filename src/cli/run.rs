@@ -121,11 +121,23 @@ pub fn run(
     out: &Path,
     threads: usize,
     limits: &Limits,
+    backend: Option<levee::gpu::Backend>,
     mut opts: levee::run::RunOptions,
 ) -> ExitCode {
     let s = match load(path, limits) {
         Ok(s) => s,
         Err(code) => return code,
+    };
+    opts.backend = match (backend, s.spec.dem.backend) {
+        (Some(b), Some(asked)) if b != asked => {
+            eprintln!(
+                "error: the scenario asks for the {asked} backend (/dem/backend) and --backend \
+                 says {b}: change one of them"
+            );
+            return ExitCode::FAILURE;
+        }
+        (Some(b), _) | (None, Some(b)) => b,
+        (None, None) => levee::gpu::Backend::Cpu,
     };
     for w in s.warnings() {
         eprintln!("warning: {w}");

@@ -40,6 +40,11 @@ pub struct JobArgs {
     /// (prepare every job, and store) or `off`.
     #[arg(long, default_value = "reuse", value_parser = ["reuse", "store", "off"])]
     deposits: String,
+    /// The workers' DEM backend: cpu, or gpu (a GPU with f64 shaders, checked at the start).
+    /// A worker claims the jobs whose scenario asks for its backend (dem.backend) or for
+    /// none, and runs them on it.
+    #[arg(long, default_value = "cpu")]
+    backend: levee::gpu::Backend,
 }
 
 impl JobArgs {
@@ -56,6 +61,15 @@ impl JobArgs {
             _ => Some(true),
         };
         cfg.limits.max_memory_bytes = self.max_job_memory_mb.max(1.0) * 1024.0 * 1024.0;
+        cfg.backend = self.backend;
+        if self.backend == levee::gpu::Backend::Gpu && cfg.workers > 0 {
+            let a = levee::gpu::preferred_adapter()
+                .map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?;
+            eprintln!(
+                "levee: the workers run the DEM on the GPU: {} ({}, {})",
+                a.name, a.backend, a.driver
+            );
+        }
         cfg.isolation = match self.isolation.as_str() {
             "thread" => service::isolate::Isolation::Thread,
             _ => service::isolate::Isolation::current_exe(Some(

@@ -605,6 +605,11 @@ pub struct Dem {
     /// DEM steps per fluid step (also taken from there on by a run started from a checkpoint).
     #[serde(default = "substeps")]
     pub fluid_substeps: u32,
+    /// Where the DEM must step (`cpu`, `gpu`): the service gives the job only to a worker of
+    /// that backend, and `levee run` takes it unless `--backend` says otherwise. None: the
+    /// runner's own (a worker's `--backend`, `levee run`'s, the CPU by default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backend: Option<crate::gpu::Backend>,
 }
 
 impl Default for Dem {
@@ -614,6 +619,7 @@ impl Default for Dem {
             step_fraction: None,
             inertia_scaling: None,
             fluid_substeps: substeps(),
+            backend: None,
         }
     }
 }

@@ -161,6 +161,8 @@ pub struct ChildOptions {
     pub memory_limit_bytes: Option<u64>,
     /// Prepared deposits to reuse and store.
     pub deposits: Option<crate::run::Deposits>,
+    /// The worker's DEM backend.
+    pub backend: crate::gpu::Backend,
 }
 
 /// `levee job-exec`: runs the job whose inputs come on standard input's first line; exit 0
@@ -219,6 +221,7 @@ pub fn child_main(o: ChildOptions) -> std::process::ExitCode {
         o.threads,
         o.checkpoint_interval_s,
         o.deposits.clone(),
+        o.backend,
         Stop::abandoning(stop, abandon),
         tap,
         &mut on_progress,

@@ -113,6 +113,9 @@ pub struct Config {
     /// Most members of one ensemble (`levee-fragility`), and most ensemble members one API
     /// key may have queued or running at once.
     pub max_ensemble_members: usize,
+    /// The DEM backend of this process's workers: they claim the jobs that ask for it or for
+    /// none, and run them on it.
+    pub backend: crate::gpu::Backend,
 }
 
 impl Config {
@@ -141,6 +144,7 @@ impl Config {
             trust_proxy: false,
             deposits: Some(true),
             max_ensemble_members: 256,
+            backend: crate::gpu::Backend::Cpu,
         }
     }
 

@@ -107,6 +107,8 @@ pub struct Job {
     pub results: Option<String>,
     /// Why it failed.
     pub error: Option<String>,
+    /// The DEM backend it asks for (`cpu`, `gpu`); none: any worker's.
+    pub backend: Option<String>,
 }
 
 /// A job to create.
@@ -125,6 +127,9 @@ pub struct NewJob {
     /// For a process that ran at once (synchronous `echo` submitted asynchronously): the job
     /// is stored already successful with these results.
     pub done_results: Option<String>,
+    /// The DEM backend it asks for (its scenario's `dem.backend`): only a worker of that
+    /// backend claims it; none: any worker.
+    pub backend: Option<String>,
 }
 
 /// An ensemble's state, from its members.
@@ -221,8 +226,10 @@ pub trait JobStore: Send + Sync {
     async fn get(&self, id: Uuid) -> Result<Option<Job>>;
     /// A page of jobs, newest first, and the number matching.
     async fn list(&self, filter: &JobFilter) -> Result<(Vec<Job>, i64)>;
-    /// Claims the oldest accepted job for `worker` with a lease of `lease`.
-    async fn claim(&self, worker: &str, lease: Duration) -> Result<Option<Job>>;
+    /// Claims the oldest accepted job for `worker`, whose DEM backend is `backend` (`cpu`,
+    /// `gpu`), with a lease of `lease`: a job that asks for another backend is left for a
+    /// worker of that one.
+    async fn claim(&self, worker: &str, backend: &str, lease: Duration) -> Result<Option<Job>>;
     /// Renews the lease and records progress, fenced by `attempt`.
     async fn heartbeat(
         &self,
@@ -319,7 +326,7 @@ pub struct SqlStore {
 /// listed deposit) are left out.
 const LIST_COLUMNS: &str = "id, process_id, status, progress, message, '' AS inputs, \
      api_key_id, created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, \
-     worker, lease_until_ms, dismiss_requested, NULL AS results, error";
+     worker, lease_until_ms, dismiss_requested, NULL AS results, error, backend";
 
 /// The PostgreSQL notification channel that wakes workers.
 const CHANNEL: &str = "levee_jobs";
@@ -355,7 +362,7 @@ fn pool_options(dialect: Dialect) -> AnyPoolOptions {
 
 /// The schema's migrations of each dialect, `(version, description, SQL)`, embedded in the
 /// binary from `migrations/`.
-const MIGRATIONS: [(i64, &str, &str, &str); 4] = [
+const MIGRATIONS: [(i64, &str, &str, &str); 5] = [
     (
         1,
         "jobs",
@@ -379,6 +386,12 @@ const MIGRATIONS: [(i64, &str, &str, &str); 4] = [
         "ensembles",
         include_str!("../../migrations/sqlite/0004_ensembles.sql"),
         include_str!("../../migrations/postgres/0004_ensembles.sql"),
+    ),
+    (
+        5,
+        "backends",
+        include_str!("../../migrations/sqlite/0005_backends.sql"),
+        include_str!("../../migrations/postgres/0005_backends.sql"),
     ),
 ];
 
@@ -645,6 +658,7 @@ fn job_of(r: &AnyRow) -> Result<Job> {
         dismiss_requested: r.try_get::<i64, _>("dismiss_requested")? != 0,
         results: r.try_get("results")?,
         error: r.try_get("error")?,
+        backend: r.try_get("backend")?,
     })
 }
 
@@ -654,7 +668,7 @@ macro_rules! sql_job {
             $head,
             " RETURNING id, process_id, status, progress, message, inputs, api_key_id, \
              created_ms, started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, \
-             lease_until_ms, dismiss_requested, results, error"
+             lease_until_ms, dismiss_requested, results, error, backend"
         )
     };
 }
@@ -667,20 +681,25 @@ impl SqlStore {
         let done = new.done_results.is_some();
         let row = sqlx::query(sql_job!(
             "INSERT INTO jobs (id, process_id, status, progress, message, inputs, api_key_id, \
-             created_ms, started_ms, finished_ms, updated_ms, max_attempts, results) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9, $8, $10, $11)"
+             created_ms, started_ms, finished_ms, updated_ms, max_attempts, results, backend) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9, $8, $10, $11, $12)"
         ))
         .bind(id.to_string())
         .bind(new.process_id)
         .bind(if done { "successful" } else { "accepted" })
         .bind(if done { 100i64 } else { 0 })
-        .bind(if done { "done" } else { "queued" })
+        .bind(match (&new.backend, done) {
+            (_, true) => "done".to_string(),
+            (Some(b), false) => format!("queued for a {b} worker"),
+            (None, false) => "queued".to_string(),
+        })
         .bind(new.inputs)
         .bind(new.api_key_id)
         .bind(now)
         .bind(done.then_some(now))
         .bind(new.max_attempts)
         .bind(new.done_results)
+        .bind(new.backend)
         .fetch_one(&self.pool())
         .await
         .map_err(|e| self.fault(e))?;
@@ -725,7 +744,7 @@ impl JobStore for SqlStore {
         self.one(
             "SELECT id, process_id, status, progress, message, inputs, api_key_id, created_ms, \
              started_ms, finished_ms, updated_ms, attempt, max_attempts, worker, lease_until_ms, \
-             dismiss_requested, results, error FROM jobs WHERE id = $1",
+             dismiss_requested, results, error, backend FROM jobs WHERE id = $1",
             id,
         )
         .await
@@ -774,7 +793,7 @@ impl JobStore for SqlStore {
         Ok((jobs, n))
     }
 
-    async fn claim(&self, worker: &str, lease: Duration) -> Result<Option<Job>> {
+    async fn claim(&self, worker: &str, backend: &str, lease: Duration) -> Result<Option<Job>> {
         let now = now_ms();
         let sql = match self.dialect {
             Dialect::Sqlite => sql_job!(
@@ -782,15 +801,16 @@ impl JobStore for SqlStore {
                  lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
                  message = 'starting' \
                  WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
-                 AND process_id <> 'levee-fragility' ORDER BY created_ms, id LIMIT 1)"
+                 AND process_id <> 'levee-fragility' AND (backend IS NULL OR backend = $4) \
+                 ORDER BY created_ms, id LIMIT 1)"
             ),
             Dialect::Postgres => sql_job!(
                 "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker = $1, \
                  lease_until_ms = $2, started_ms = COALESCE(started_ms, $3), updated_ms = $3, \
                  message = 'starting' \
                  WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' \
-                 AND process_id <> 'levee-fragility' ORDER BY created_ms, id LIMIT 1 \
-                 FOR UPDATE SKIP LOCKED)"
+                 AND process_id <> 'levee-fragility' AND (backend IS NULL OR backend = $4) \
+                 ORDER BY created_ms, id LIMIT 1 FOR UPDATE SKIP LOCKED)"
             ),
         };
         let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
@@ -798,6 +818,7 @@ impl JobStore for SqlStore {
             .bind(worker.to_string())
             .bind(now + lease.as_millis() as i64)
             .bind(now)
+            .bind(backend.to_string())
             .fetch_optional(&mut *tx)
             .await
             .map_err(|e| self.fault(e))?;
@@ -1065,8 +1086,8 @@ impl JobStore for SqlStore {
         let mut tx = self.pool().begin().await.map_err(|e| self.fault(e))?;
         let insert = sql_job!(
             "INSERT INTO jobs (id, process_id, status, progress, message, inputs, api_key_id, \
-             created_ms, updated_ms, max_attempts) \
-             VALUES ($1, $2, 'accepted', 0, $3, $4, $5, $6, $6, $7)"
+             created_ms, updated_ms, max_attempts, backend) \
+             VALUES ($1, $2, 'accepted', 0, $3, $4, $5, $6, $6, $7, $8)"
         );
         let row = sqlx::query(insert)
             .bind(parent.id.to_string())
@@ -1076,6 +1097,7 @@ impl JobStore for SqlStore {
             .bind(parent.api_key_id)
             .bind(now)
             .bind(parent.max_attempts)
+            .bind(parent.backend)
             .fetch_one(&mut *tx)
             .await
             .map_err(|e| self.fault(e))?;
@@ -1085,11 +1107,15 @@ impl JobStore for SqlStore {
             sqlx::query(insert)
                 .bind(member_id.clone())
                 .bind(m.process_id)
-                .bind("queued")
+                .bind(match &m.backend {
+                    Some(b) => format!("queued for a {b} worker"),
+                    None => "queued".to_string(),
+                })
                 .bind(m.inputs)
                 .bind(m.api_key_id)
                 .bind(now)
                 .bind(m.max_attempts)
+                .bind(m.backend)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(|e| self.fault(e))?;
@@ -1114,7 +1140,7 @@ impl JobStore for SqlStore {
             "SELECT j.id, j.process_id, j.status, j.progress, j.message, j.inputs, \
              j.api_key_id, j.created_ms, j.started_ms, j.finished_ms, j.updated_ms, j.attempt, \
              j.max_attempts, j.worker, j.lease_until_ms, j.dismiss_requested, j.results, \
-             j.error FROM ensemble_members e JOIN jobs j ON j.id = e.member_id \
+             j.error, j.backend FROM ensemble_members e JOIN jobs j ON j.id = e.member_id \
              WHERE e.parent_id = $1 ORDER BY e.member_index",
         )
         .bind(parent.to_string())
@@ -1244,6 +1270,7 @@ mod tests {
                     "44e69d2c070e18528ad816890e6f0f13",
                     "2eb0e4e9901f96b75bbaa36857f210ad",
                     "0cf9faf2710f20681c0db3252eae30a1",
+                    "892ab48d820b01537cbfb0cf7958c066",
                 ],
             ),
             (
@@ -1253,6 +1280,7 @@ mod tests {
                     "171c0fc0705254e84f8be673e0c1095c",
                     "2eb0e4e9901f96b75bbaa36857f210ad",
                     "0cf9faf2710f20681c0db3252eae30a1",
+                    "892ab48d820b01537cbfb0cf7958c066",
                 ],
             ),
         ];

@@ -50,7 +50,8 @@ async fn worker_loop(svc: &Arc<Service>, k: usize) {
                 report(&e)
             );
         }
-        match svc.store.claim(&name, svc.cfg.lease).await {
+        let backend = svc.cfg.backend.to_string();
+        match svc.store.claim(&name, &backend, svc.cfg.lease).await {
             Ok(Some(job)) => {
                 let wait = (job.started_ms.unwrap_or(job.created_ms) - job.created_ms).max(0);
                 if job.attempt == 1 {
@@ -508,6 +509,7 @@ async fn on_thread(mut b: Beat<'_>) -> Result<run::Summary, Failure> {
     let interval = svc.cfg.checkpoint_interval_s;
     let inputs = job.inputs.clone();
     let deposits = svc.deposits();
+    let backend = svc.cfg.backend;
     let stop = Stop::abandoning(rj.stop.clone(), rj.abandon.clone());
     let out2 = out.clone();
     let tap = LiveTap(Arc::new(move |f: &Frame| out2.send(f)));
@@ -526,6 +528,7 @@ async fn on_thread(mut b: Beat<'_>) -> Result<run::Summary, Failure> {
                     threads,
                     interval,
                     deposits,
+                    backend,
                     stop,
                     tap,
                     &mut progress,
@@ -583,6 +586,8 @@ async fn in_child(
         .arg(svc.cfg.checkpoint_interval_s.to_string())
         .arg("--max-memory-mb")
         .arg((svc.cfg.limits.max_memory_bytes / (1024.0 * 1024.0)).to_string())
+        .arg("--backend")
+        .arg(svc.cfg.backend.to_string())
         .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -898,6 +903,7 @@ pub(super) fn simulate(
     threads: usize,
     checkpoint_interval_s: f64,
     deposits: Option<run::Deposits>,
+    backend: crate::gpu::Backend,
     stop: Stop,
     live: LiveTap,
     on_progress: &mut (dyn FnMut(i64, String) + Send),
@@ -906,6 +912,14 @@ pub(super) fn simulate(
         .map_err(|e| Failure::Other(format!("the stored inputs: {e}")))?;
     let bytes = serde_json::to_vec_pretty(&doc["scenario"]).expect("a JSON value serialises");
     let s = Scenario::parse(&bytes, limits).map_err(|e| Failure::Other(e.to_string()))?;
+    if let Some(asked) = s.spec.dem.backend
+        && asked != backend
+    {
+        // the claim gives a job only to a worker of the backend it asks for
+        return Err(Failure::Other(format!(
+            "the scenario asks for the {asked} backend (/dem/backend) and this worker runs {backend}"
+        )));
+    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|k| format!("levee-sim-{k}"))
@@ -920,6 +934,7 @@ pub(super) fn simulate(
         stop,
         live: Some(live),
         deposits,
+        backend,
         ..RunOptions::default()
     };
     let mut report_progress = |p: &Progress| on_progress(percent(p), message(p));

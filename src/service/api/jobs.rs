@@ -64,6 +64,10 @@ pub(super) async fn execute(
             api_key_id: key.map(|k| k.id),
             max_attempts: svc.cfg.max_attempts,
             done_results: None,
+            backend: parsed
+                .as_ref()
+                .and_then(|p| p.spec.dem.backend)
+                .map(|b| b.to_string()),
         })
         .await;
     let job = match job {
@@ -195,6 +199,7 @@ async fn execute_fragility(
         api_key_id: key_id.clone(),
         max_attempts: 1,
         done_results: None,
+        backend: None,
     };
     let members = ensemble
         .members
@@ -207,6 +212,7 @@ async fn execute_fragility(
             api_key_id: key_id.clone(),
             max_attempts: svc.cfg.max_attempts,
             done_results: None,
+            backend: m.scenario.spec.dem.backend.map(|b| b.to_string()),
         })
         .collect();
     match svc.store.create_ensemble(parent, members).await {
@@ -392,6 +398,7 @@ async fn execute_echo(
             api_key_id: key.map(|k| k.id),
             max_attempts: 1,
             done_results: Some(outputs.to_string()),
+            backend: None,
         })
         .await?;
     Ok(created(svc, &job, headers))
@@ -509,6 +516,9 @@ pub fn status_info(j: &Job, b: &str) -> Value {
     }
     if let Some(f) = j.finished_ms {
         v["finished"] = rfc3339(f);
+    }
+    if let Some(b) = &j.backend {
+        v["backend"] = json!(b);
     }
     v
 }
