@@ -44,7 +44,7 @@ fn lattice(d: f64, s: f64, m: [usize; 3]) -> Vec<SphereSpec> {
 
 /// A coupled world of the given spheres in the box `[0, hi]`, gravity `g` along −z, with a
 /// fluid grid of `dims` cells over the same box.
-fn coupled(
+pub(crate) fn coupled(
     spheres: &[SphereSpec],
     hi: [f64; 3],
     dims: [usize; 3],

@@ -856,9 +856,11 @@ pub(crate) fn log_lines(run: &std::path::Path) -> Vec<String> {
 
 #[test]
 fn gpu_settles_the_tiny_levee_in_a_run_like_the_cpu() {
-    // `levee run --backend gpu`: the dry stages, the structure's seating included, on the
-    // device (their log says so), the coupled ones on the CPU, the run complete; the packing it leaves (porosity, contacts per
-    // grain) within the CPU engine's spread over three seeds, widened by 0.03 and 0.3
+    // `levee run --backend gpu`: every stage on the device (the log says so; the coupled
+    // ones with the fluid on the CPU, and their hand-over logged), the run complete; the
+    // packing the dry stages leave (porosity, contacts per grain) within the CPU engine's
+    // spread over three seeds, widened by 0.03 and 0.3. The coupled steps themselves are
+    // checked against the CPU's in `gpu_coupled_steps_follow_the_cpu`
     let test = "gpu_settles_the_tiny_levee_in_a_run_like_the_cpu";
     match levee::gpu::preferred_adapter() {
         Ok(_) => {}
@@ -879,6 +881,10 @@ fn gpu_settles_the_tiny_levee_in_a_run_like_the_cpu() {
         let mut doc: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&tiny).unwrap()).unwrap();
         doc["seed"] = seed.into();
+        // a shorter seepage and rise: on lavapipe each fluid step's hand-over costs a
+        // millisecond or so
+        doc["stages"]["seepage_time_s"] = 0.2.into();
+        doc["water_levels"]["upstream"]["max_m"] = 0.8.into();
         let input = root.join(format!("tiny-{seed}.json"));
         std::fs::write(&input, doc.to_string()).unwrap();
         let out = root.join(format!("{backend}-{seed}"));
@@ -902,10 +908,24 @@ fn gpu_settles_the_tiny_levee_in_a_run_like_the_cpu() {
         );
         if backend == "gpu" {
             let log = log_lines(&out);
-            for stage in ["settle_1g", "settle_ng", "place_structure"] {
+            for stage in [
+                "settle_1g",
+                "settle_ng",
+                "place_structure",
+                "seepage",
+                "rise",
+            ] {
                 assert!(
                     log.iter()
                         .any(|l| l.starts_with(&format!("stage {stage}: on the GPU"))),
+                    "{log:?}"
+                );
+            }
+            for stage in ["seepage", "rise"] {
+                assert!(
+                    log.iter()
+                        .any(|l| l.starts_with(&format!("stage {stage}: "))
+                            && l.contains("fluid steps with the grains on the GPU")),
                     "{log:?}"
                 );
             }
@@ -990,4 +1010,118 @@ fn gpu_list_overflow_is_an_error_and_a_larger_list_runs() {
     assert_eq!(g.capacity(), found);
     let t = g.state().unwrap().touching_pairs;
     assert!(t >= n, "{t} touching pairs: the whole ring on the sphere");
+}
+
+/// The largest difference in position (m) and velocity (m/s) of any particle between two
+/// coupled worlds, by particle id.
+fn coupled_diff(
+    a: &levee::physics::coupling::CoupledWorld,
+    b: &levee::physics::coupling::CoupledWorld,
+) -> (f64, f64) {
+    use levee::physics::dem::particles::ParticleId;
+    let (mut dx, mut dv) = (0.0f64, 0.0f64);
+    for i in 0..a.dem.particles.len() {
+        let id = ParticleId(i as u32);
+        let (pa, pb) = (a.dem.particles.position(id), b.dem.particles.position(id));
+        let (va, vb) = (a.dem.particles.velocity(id), b.dem.particles.velocity(id));
+        for k in 0..3 {
+            dx = dx.max((pa[k] - pb[k]).abs());
+            dv = dv.max((va[k] - vb[k]).abs());
+        }
+    }
+    (dx, dv)
+}
+
+#[test]
+fn gpu_coupled_steps_follow_the_cpu() {
+    // the coupled stages with the grains on the device (the fluid on the CPU, the particles'
+    // forces down and their motion up at every fluid step) follow the CPU engine's coupled
+    // steps: one sphere settling in a viscous fluid to its terminal velocity (1,200 DEM steps,
+    // Di Felice drag) and a loose bed of 3,000 grains falling into water (400 DEM steps), to
+    // 1e-12 m and 1e-9 m/s, with the same pressure field to 1e-9 of its range; the step's
+    // time goes to the DEM's counter. A hand-over that dropped the fluid's forces leaves the
+    // sphere falling freely: 0.04 m/s off the CPU's by the end
+    use levee::physics::coupling::drag::DragLaw;
+    use levee::physics::fluid::{Face, FluidParams, Patch};
+    let test = "gpu_coupled_steps_follow_the_cpu";
+    let d = 4e-3;
+    let h = 0.04;
+    let mut sp = SphereSpec::new([1.5 * h, 1.5 * h, 5.5 * h], 0.5 * d, 2650.0);
+    sp.rotation_locked = true;
+    let fluid = FluidParams {
+        viscosity: 0.1,
+        drag: DragLaw::DiFelice,
+        ..FluidParams::default()
+    };
+    let hi = [3.0 * h, 3.0 * h, 6.0 * h];
+    let mut cpu = crate::fluid::coupled(&[sp], hi, [3, 3, 6], fluid, vec![], 10);
+    let mut dev_w = cpu.clone();
+    let Some(mut g) = on_device(&dev_w.dem, test) else {
+        return;
+    };
+    for _ in 0..120 {
+        cpu.step().unwrap();
+        g.coupled_step(&mut dev_w).unwrap();
+    }
+    let (dx, dv) = coupled_diff(&cpu, &dev_w);
+    let v = cpu
+        .dem
+        .particles
+        .velocity(levee::physics::dem::particles::ParticleId(0))[2];
+    assert!(v < -0.01, "the sphere sinks ({v} m/s)");
+    assert!(dx < 1e-12 && dv < 1e-9, "sphere: {dx:.2e} m, {dv:.2e} m/s");
+    assert!((dev_w.time() - cpu.time()).abs() < 1e-12);
+    assert!(dev_w.counters.dem_time > std::time::Duration::ZERO);
+
+    let d = 3e-3;
+    let mut spheres = Vec::new();
+    for k in 0..30 {
+        for j in 0..10 {
+            for i in 0..10 {
+                let jitter = ((i * 7 + j * 13 + k * 29) % 17) as f64 / 17.0;
+                let p = [
+                    (i as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
+                    (j as f64 + 0.5) * 1.2 * d,
+                    (k as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
+                ];
+                spheres.push(SphereSpec::new(p, 0.5 * d * (0.9 + 0.2 * jitter), 2650.0));
+            }
+        }
+    }
+    let fluid = FluidParams {
+        viscosity: 0.01,
+        ..FluidParams::default()
+    };
+    let hi = [12.0 * d, 12.0 * d, 48.0 * d];
+    let mut cpu = crate::fluid::coupled(
+        &spheres,
+        hi,
+        [3, 3, 8],
+        fluid,
+        vec![Patch::whole(Face::ZMax, 0)],
+        10,
+    );
+    cpu.fluid.set_level(0, 0.2);
+    let mut dev_w = cpu.clone();
+    let mut g = on_device(&dev_w.dem, test).unwrap();
+    for _ in 0..40 {
+        cpu.step().unwrap();
+        g.coupled_step(&mut dev_w).unwrap();
+    }
+    let (dx, dv) = coupled_diff(&cpu, &dev_w);
+    assert!(cpu.dem.kinetic_energy() > 0.0, "the grains move");
+    assert!(dx < 1e-12 && dv < 1e-9, "bed: {dx:.2e} m, {dv:.2e} m/s");
+    let range = cpu
+        .fluid
+        .pressure
+        .iter()
+        .fold(0.0f64, |m, p| m.max(p.abs()));
+    let dp = cpu
+        .fluid
+        .pressure
+        .iter()
+        .zip(&dev_w.fluid.pressure)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    assert!(dp < 1e-9 * range, "pressure {dp:.2e} of {range:.2e} Pa");
+    assert_eq!(dev_w.dem.touching_pairs(), cpu.dem.touching_pairs());
 }

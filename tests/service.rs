@@ -1403,7 +1403,7 @@ async fn jobs_wait_for_a_worker_of_their_backend_on_postgres() {
 }
 
 /// A worker with `--backend gpu` (lavapipe in CI): it leaves a job that asks for the CPU
-/// queued and runs one that asks for the GPU on the device (its trajectory's log says the dry
+/// queued and runs one that asks for the GPU on the device (its trajectory's log says the
 /// stages ran there) to the end.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu() {
@@ -1431,16 +1431,21 @@ async fn a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu() {
     let (_, cpu_job) = submit(&c, b, &on_cpu).await;
     let mut on_gpu = tiny();
     on_gpu["dem"]["backend"] = json!("gpu");
+    // a shorter seepage and rise: on lavapipe each fluid step's hand-over costs a millisecond
+    on_gpu["stages"]["seepage_time_s"] = json!(0.2);
+    on_gpu["water_levels"]["upstream"]["max_m"] = json!(0.8);
     let (_, gpu_job) = submit(&c, b, &on_gpu).await;
     let gpu_id = gpu_job["jobID"].as_str().unwrap();
     wait_status(&c, b, gpu_id, "successful", Duration::from_secs(120)).await;
     let job_dir = srv.svc.job_dir(uuid::Uuid::parse_str(gpu_id).unwrap());
     let log = crate::gpu::log_lines(&job_dir);
-    assert!(
-        log.iter()
-            .any(|l| l.starts_with("stage settle_1g: on the GPU")),
-        "{log:?}"
-    );
+    for stage in ["settle_1g", "rise"] {
+        assert!(
+            log.iter()
+                .any(|l| l.starts_with(&format!("stage {stage}: on the GPU"))),
+            "{log:?}"
+        );
+    }
     let (_, j) = get(
         &c,
         &format!("{b}/jobs/{}", cpu_job["jobID"].as_str().unwrap()),

@@ -58,6 +58,10 @@ pub struct CoupledArgs {
     /// DEM time step (s).
     #[arg(long, default_value_t = 2e-5)]
     dt: f64,
+    /// Where the grains step: cpu, or gpu (the fluid on the CPU, the forces down and the
+    /// motion up at every fluid step; the hand-over's time is reported on its own).
+    #[arg(long, default_value = "cpu")]
+    backend: Backend,
     /// Print one JSON line.
     #[arg(long)]
     json: bool,
@@ -470,13 +474,24 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         .num_threads(a.threads)
         .build()
         .context("starting the thread pool")?;
-    let (w, wall_s) = pool.install(|| -> Result<_> {
+    let (w, wall_s, handover_s, adapter) = pool.install(|| -> Result<_> {
         let mut w = coupled_world(&init, a.gravity, a.dt, 1e-3, dims, a.substeps, a.viscosity)?;
+        let mut gpu = match a.backend {
+            Backend::Cpu => None,
+            Backend::Gpu => Some(levee::gpu::GpuWorld::new(&w.dem).context("--backend gpu")?),
+        };
+        let mut handover = 0.0;
         let t = Instant::now();
         for _ in 0..a.fluid_steps {
-            w.step()?;
+            match gpu.as_mut() {
+                Some(g) => handover += g.coupled_step(&mut w)?.handover.as_secs_f64(),
+                None => {
+                    w.step()?;
+                }
+            }
         }
-        Ok((w, t.elapsed().as_secs_f64()))
+        let adapter = gpu.map(|g| g.adapter().clone());
+        Ok((w, t.elapsed().as_secs_f64(), handover, adapter))
     })?;
     let c = &w.counters;
     let n = w.dem.particles.len();
@@ -506,6 +521,9 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         "state_hash": format!("{:016x}", w.dem.state_hash()),
         "kinetic_energy_j": w.dem.kinetic_energy(),
         "last_courant": w.last_report().courant,
+        "backend": a.backend,
+        "handover_s": handover_s,
+        "adapter": adapter,
     });
     if a.json {
         println!("{out}");
@@ -516,6 +534,12 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         );
         println!("  wall                  {wall_s:.3} s");
         println!("  DEM / fluid / coupling {dem_s:.3} / {fluid_s:.3} / {coupling_s:.3} s");
+        if let Some(ad) = &adapter {
+            println!(
+                "  on the GPU            {} ({}); hand-over {handover_s:.3} s",
+                ad.name, ad.driver
+            );
+        }
         println!(
             "  fluid + coupling      {:.1} % of the coupled step",
             100.0 * share

@@ -78,10 +78,11 @@ enum Command {
         /// Prepare the deposit even when one is stored (and store it in its place).
         #[arg(long)]
         no_reuse: bool,
-        /// Where the DEM steps: cpu, or gpu for the dry preparation (a GPU through wgpu with
-        /// f64 shaders: the settling stages and a clump structure's seating; the coupled
-        /// stages stay on the CPU). An error naming the reason when no adapter can run it,
-        /// never a fallback [default: the scenario's dem.backend, else cpu].
+        /// Where the DEM steps: cpu, or gpu (a GPU through wgpu with f64 shaders: every stage's
+        /// grains, the fluid of the coupled stages on the CPU; a box structure or inertia
+        /// scaling keeps its stages on the CPU, as the log says). An error naming the reason
+        /// when no adapter can run it, never a fallback [default: the scenario's dem.backend,
+        /// else cpu].
         #[arg(long)]
         backend: Option<levee::gpu::Backend>,
     },

@@ -31,11 +31,13 @@
 //! is refused with the reason.
 
 use std::sync::mpsc;
+use std::time::{Duration, Instant};
 
 use wgpu::util::DeviceExt;
 
+use crate::physics::coupling::CoupledWorld;
 use crate::physics::math::V3;
-use crate::physics::world::{AdoptedClump, AdoptedState, World};
+use crate::physics::world::{AdoptedClump, AdoptedMotion, AdoptedState, World};
 
 /// Where a run's DEM steps: the CPU engine, or a GPU for what the device runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -44,8 +46,9 @@ pub enum Backend {
     /// The CPU engine (rayon threads), for everything.
     #[default]
     Cpu,
-    /// A GPU through wgpu for the stages the device runs (the dry preparation: the grains'
-    /// settling and a clump structure's seating), the CPU engine for the rest.
+    /// A GPU through wgpu for the grains and clumps of every stage it runs (the settling, a
+    /// clump structure's seating, the coupled stages with their fluid on the CPU), the CPU
+    /// engine for the rest (box bodies, inertia scaling).
     Gpu,
 }
 
@@ -96,6 +99,18 @@ pub enum GpuError {
     /// A position or velocity became NaN or infinite.
     #[error("non-finite particle state by step {0}: the motion is unstable")]
     NonFinite(u64),
+    /// The fluid's half of a coupled step failed.
+    #[error("the coupled step: {0}")]
+    Coupling(#[from] crate::physics::PhysicsError),
+}
+
+/// The wall time of a coupled step on the device ([`GpuWorld::coupled_step`]).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CoupledTimes {
+    /// Writing the fluid's forces down and reading the motion back.
+    pub handover: Duration,
+    /// The substeps on the device.
+    pub device: Duration,
 }
 
 /// The adapter a [`GpuWorld`] runs on, as found.
@@ -264,6 +279,7 @@ struct Buffers {
     hist: wgpu::Buffer,
     hist_wall: wgpu::Buffer,
     clump: wgpu::Buffer,
+    ext: wgpu::Buffer,
     flags: wgpu::Buffer,
     indirect: wgpu::Buffer,
     touching: wgpu::Buffer,
@@ -702,6 +718,7 @@ impl GpuWorld {
                 hist: histb.clone(),
                 hist_wall: hist_wallb.clone(),
                 clump: clumpb.clone(),
+                ext: extb.clone(),
                 flags: flagsb,
                 indirect,
                 touching,
@@ -764,6 +781,163 @@ impl GpuWorld {
         }
     }
 
+    /// Sets clump `c`'s external force (N) and torque (N·m, world frame) for the steps to
+    /// come, as [`crate::physics::clump::Clump::ext_force`] and `ext_torque`.
+    pub fn set_clump_load(&mut self, c: usize, f: V3, t: V3) {
+        if c < self.nclumps {
+            let at = (8 * (c * CLUMP_WORDS + 17)) as u64;
+            let load = [f[0], f[1], f[2], t[0], t[1], t[2]];
+            self.queue
+                .write_buffer(&self.buffers.clump, at, bytemuck::cast_slice(&load));
+        }
+    }
+
+    /// Sets each particle's external force (N) for the steps to come, by persistent id as
+    /// [`World::set_particle_forces`] takes them (empty: none).
+    pub fn set_particle_forces(&mut self, by_id: &[V3]) {
+        let ext: Vec<[f64; 4]> = self
+            .ids
+            .iter()
+            .map(|&id| by_id.get(id as usize).map_or([0.0; 4], |f| v4(*f, 0.0)))
+            .collect();
+        self.queue
+            .write_buffer(&self.buffers.ext, 0, bytemuck::cast_slice(&ext));
+    }
+
+    /// Hands the device's motion to `world`, the world it was made from (read, not stepped,
+    /// since): each particle's position, velocity and angular velocity, each clump's pose,
+    /// velocity and angular momentum, the time, the step count and the contact counts, in one
+    /// read-back. What a coupled step's fluid half and the probes read; the springs stay on
+    /// the device ([`GpuWorld::download`] hands them over).
+    pub fn sync_motion(&self, world: &mut World) -> Result<(), GpuError> {
+        let n = self.n as u64;
+        let nc = (8 * CLUMP_WORDS * self.nclumps) as u64;
+        let b = &self.buffers;
+        let parts = self.read_many(&[
+            (&b.pos, 32 * n),
+            (&b.vel, 32 * n),
+            (&b.angvel, 32 * n),
+            (&b.touching, 8 * n),
+            (&b.clump, nc),
+        ])?;
+        let xyz = |bytes: &[u8]| -> Vec<V3> {
+            bytemuck::pod_collect_to_vec::<u8, [f64; 4]>(bytes)
+                .iter()
+                .map(|a| [a[0], a[1], a[2]])
+                .collect()
+        };
+        let (pos, vel, angvel) = (xyz(&parts[0]), xyz(&parts[1]), xyz(&parts[2]));
+        let finite = pos
+            .iter()
+            .chain(&vel)
+            .chain(&angvel)
+            .all(|v| v.iter().all(|x| x.is_finite()));
+        if !finite {
+            return Err(GpuError::NonFinite(self.steps));
+        }
+        let touching = bytemuck::pod_collect_to_vec::<u8, [u32; 2]>(&parts[3]);
+        let pair_entries: usize = touching.iter().map(|t| t[0] as usize).sum();
+        let clumps = bytemuck::pod_collect_to_vec::<u8, f64>(&parts[4])
+            .chunks_exact(CLUMP_WORDS)
+            .map(|c| AdoptedClump {
+                pos: [c[0], c[1], c[2]],
+                vel: [c[3], c[4], c[5]],
+                orientation: [c[6], c[7], c[8], c[9]],
+                ang_mom_body: [c[10], c[11], c[12]],
+                force: [c[23], c[24], c[25]],
+                torque: [c[26], c[27], c[28]],
+            })
+            .collect();
+        world
+            .adopt_motion(AdoptedMotion {
+                ids: &self.ids,
+                pos,
+                vel,
+                angvel,
+                time: self.time,
+                steps: self.steps,
+                touching_pairs: pair_entries / 2,
+                wall_contacts: touching.iter().map(|t| t[1] as usize).sum(),
+                clumps,
+            })
+            .map_err(|e| GpuError::Unsupported(e.to_string()))
+    }
+
+    /// One coupled step of `cw`, whose DEM world is the one this device world was made from
+    /// (handed its motion back since, not stepped): the fluid's half on the CPU from the motion
+    /// as it is ([`CoupledWorld::step_fluid`]: the averages, the fluid step, the forces), the
+    /// forces on the particles by id and each clump's load written down, the substeps run
+    /// here, and the motion read back into `cw.dem` ([`GpuWorld::sync_motion`]). The fluid
+    /// stays on the CPU: its grid is small, and what crosses is the particles' forces down and
+    /// their motion up. The substeps' time is added to `cw`'s DEM time.
+    pub fn coupled_step(&mut self, cw: &mut CoupledWorld) -> Result<CoupledTimes, GpuError> {
+        cw.step_fluid()?;
+        let t = Instant::now();
+        self.set_particle_forces(cw.dem.particle_forces());
+        for (k, c) in cw.dem.clumps.iter().enumerate() {
+            self.set_clump_load(k, c.ext_force.into(), c.ext_torque.into());
+        }
+        let mut times = CoupledTimes {
+            handover: t.elapsed(),
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let ran = self.run(cw.substeps() as u64);
+        times.device = t.elapsed();
+        cw.counters.dem_time += times.device;
+        ran?;
+        let t = Instant::now();
+        self.sync_motion(&mut cw.dem)?;
+        times.handover += t.elapsed();
+        Ok(times)
+    }
+
+    /// Copies the first bytes of several buffers back in one submission and waits once.
+    fn read_many(&self, parts: &[(&wgpu::Buffer, u64)]) -> Result<Vec<Vec<u8>>, GpuError> {
+        let total: u64 = parts.iter().map(|p| p.1).sum();
+        if total == 0 {
+            return Ok(vec![Vec::new(); parts.len()]);
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: total,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        let mut at = 0;
+        for &(buf, size) in parts {
+            if size > 0 {
+                enc.copy_buffer_to_buffer(buf, 0, &staging, at, size);
+            }
+            at += size;
+        }
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = mpsc::channel();
+        staging
+            .slice(..)
+            .map_async(wgpu::MapMode::Read, move |r| drop(tx.send(r)));
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Device(e.to_string()))?
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        let view = staging
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        let mut out = Vec::with_capacity(parts.len());
+        let mut at = 0usize;
+        for &(_, size) in parts {
+            out.push(view[at..at + size as usize].to_vec());
+            at += size as usize;
+        }
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+
     /// Runs `n` steps, 256 to a submission, and waits for them.
     pub fn run(&mut self, n: u64) -> Result<(), GpuError> {
         let grains = (self.n as u32).div_ceil(WG);
@@ -824,33 +998,8 @@ impl GpuWorld {
 
     /// Copies `size` bytes of `buf` back and waits for them.
     fn read<T: bytemuck::Pod>(&self, buf: &wgpu::Buffer, size: u64) -> Result<Vec<T>, GpuError> {
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut enc = self.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(buf, 0, &staging, 0, size);
-        self.queue.submit([enc.finish()]);
-        let (tx, rx) = mpsc::channel();
-        staging
-            .slice(..)
-            .map_async(wgpu::MapMode::Read, move |r| drop(tx.send(r)));
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Device(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| GpuError::Device(e.to_string()))?
-            .map_err(|e| GpuError::Device(e.to_string()))?;
-        let view = staging
-            .slice(..)
-            .get_mapped_range()
-            .map_err(|e| GpuError::Device(e.to_string()))?;
-        let out = bytemuck::cast_slice(&view).to_vec();
-        drop(view);
-        staging.unmap();
-        Ok(out)
+        let bytes = self.read_many(&[(buf, size)])?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes[0]))
     }
 
     /// Reads the grains' state back (and checks that it is finite).

@@ -728,6 +728,22 @@ pub(crate) struct AdoptedState {
     pub clumps: Vec<AdoptedClump>,
 }
 
+/// The motion computed elsewhere for [`World::adopt_motion`], each vector in the order of
+/// `ids`: what the coupling reads between two fluid steps, without the contacts.
+pub(crate) struct AdoptedMotion<'a> {
+    /// Persistent id of each row.
+    pub ids: &'a [u32],
+    pub pos: Vec<V3>,
+    pub vel: Vec<V3>,
+    pub angvel: Vec<V3>,
+    pub time: f64,
+    pub steps: u64,
+    pub touching_pairs: usize,
+    pub wall_contacts: usize,
+    /// Each clump's state, in the world's order.
+    pub clumps: Vec<AdoptedClump>,
+}
+
 /// A clump's state for [`World::adopt_state`].
 pub(crate) struct AdoptedClump {
     pub pos: V3,
@@ -1345,6 +1361,45 @@ impl World {
         self.touching = s.touching_pairs;
         self.ext_row_fresh = false;
         self.counters.neighbor_rebuilds += 1;
+        Ok(())
+    }
+
+    /// Takes over the motion of a device run of this world between two hand-overs: each
+    /// particle's position, velocity and angular velocity by persistent id, each clump's
+    /// pose, velocity and angular momentum, the time, the step count and the contact counts.
+    /// The lists and springs are left as they were: the world is read (by the coupling, the
+    /// probes, the outputs), not stepped, until [`World::adopt_state`] hands it everything.
+    pub(crate) fn adopt_motion(&mut self, m: AdoptedMotion<'_>) -> Result<(), PhysicsError> {
+        let n = self.particles.len();
+        if m.ids.len() != n || m.clumps.len() != self.clumps.len() {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "a device state of {} particles and {} clumps for a world of {n} and {}",
+                m.ids.len(),
+                m.clumps.len(),
+                self.clumps.len()
+            )));
+        }
+        for (c, a) in self.clumps.iter_mut().zip(&m.clumps) {
+            let q = a.orientation;
+            c.pos = Vector3::from(a.pos);
+            c.vel = Vector3::from(a.vel);
+            c.orientation = nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                q[3], q[0], q[1], q[2],
+            ));
+            c.ang_mom_body = Vector3::from(a.ang_mom_body);
+        }
+        let ps = &mut self.particles;
+        for (r, &id) in m.ids.iter().enumerate() {
+            let k = ps.index_of[id as usize] as usize;
+            ps.shape[k].pos = m.pos[r];
+            ps.motion[k].vel = m.vel[r];
+            ps.motion[k].angvel = m.angvel[r];
+        }
+        self.time = m.time;
+        self.steps = m.steps;
+        self.pre_drifted = None;
+        self.touching = m.touching_pairs;
+        self.wall_list.touching = m.wall_contacts;
         Ok(())
     }
 

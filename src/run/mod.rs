@@ -32,6 +32,7 @@
 pub mod checkpoint;
 pub mod control;
 pub mod deposit;
+mod device;
 pub mod ensemble;
 pub mod error;
 pub mod frame;
@@ -96,9 +97,9 @@ pub struct RunOptions {
     pub writer_delay: Duration,
     /// Prepared deposits to start from and to store ([`deposit`]); none by default.
     pub deposits: Option<Deposits>,
-    /// Where the DEM steps: the CPU engine, or a GPU for the dry preparation (the settling
-    /// stages and a clump structure's seating; a box structure's seating and the coupled
-    /// stages stay on the CPU).
+    /// Where the DEM steps: the CPU engine, or a GPU for every stage whose world it runs (the
+    /// settling, a clump structure's seating, the coupled stages with their fluid on the CPU;
+    /// a box structure's stages and inertia scaling stay on the CPU, and the log says why).
     pub backend: crate::gpu::Backend,
 }
 
@@ -656,6 +657,68 @@ impl Runner<'_> {
         Ok(flow)
     }
 
+    /// The device a coupled stage's grains step on ([`device`]): none on the CPU backend, or
+    /// where the device does not run the world (a box body, inertia scaling; logged with the
+    /// reason); the adapter is logged. `offset`: the model time before this world's.
+    fn coupled_device(
+        &mut self,
+        stage: Stage,
+        cw: &CoupledWorld,
+        offset: f64,
+    ) -> Result<Option<device::OnDevice>, RunError> {
+        if self.opts.backend == crate::gpu::Backend::Cpu {
+            return Ok(None);
+        }
+        let at = self.s.scaling.time_to_prototype(offset + cw.time());
+        match device::OnDevice::new(cw) {
+            Ok(d) => {
+                let a = d.gpu().adapter();
+                let text = format!(
+                    "stage {stage}: on the GPU, {} ({}), the fluid on the CPU: the fluid's \
+                     forces down and the grains' motion back at every fluid step",
+                    a.name, a.driver
+                );
+                self.log(at, text)?;
+                Ok(Some(d))
+            }
+            Err(crate::gpu::GpuError::Unsupported(why)) => {
+                self.log(at, format!("stage {stage}: on the CPU ({why})"))?;
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// A coupled stage's device figures at its end: its fluid steps, the substeps' and the
+    /// hand-over's wall time, the bytes a fluid step moves, and any list overflow.
+    fn log_device(
+        &mut self,
+        stage: Stage,
+        d: &device::OnDevice,
+        cw: &CoupledWorld,
+        offset: f64,
+    ) -> Result<(), RunError> {
+        let at = self.s.scaling.time_to_prototype(offset + cw.time());
+        let bytes = device::handover_bytes(cw.dem.particles.len(), cw.dem.clumps.len());
+        let mut text = format!(
+            "stage {stage}: {} fluid steps with the grains on the GPU: substeps {:.2} s, \
+             hand-over {:.2} s ({:.2} MB a fluid step)",
+            d.fluid_steps,
+            d.device.as_secs_f64(),
+            d.handover.as_secs_f64(),
+            bytes as f64 / 1e6
+        );
+        if let Some(most) = d.overflows.iter().max() {
+            text += &format!(
+                "; a neighbour list overflowed {} time(s) (at most {most} neighbours): the \
+                 device world was made again with room, the overflowing step missing those \
+                 contacts",
+                d.overflows.len()
+            );
+        }
+        self.log(at, text)
+    }
+
     /// Brings the pore water into the dry world: the coupled world is made, the water's load
     /// ramped in and the whole settled submerged; the structure's reference pose becomes
     /// the submerged equilibrium. `None` for a dry scenario.
@@ -674,8 +737,14 @@ impl Runner<'_> {
         };
         let mut cw = CoupledWorld::new(*w, fluid, s.spec.dem.fluid_substeps)?;
         if !s.spec.soil.frozen {
+            let mut device = self.coupled_device(stage, &cw, st.time_offset)?;
             let how = self.settling(stage, st.time_offset);
-            if wet_in(&mut cw, &how, progress)? == Flow::Stopped {
+            let flow = wet_in(&mut cw, &how, progress, device.as_mut())?;
+            if let Some(d) = device.as_mut() {
+                d.hand_back(&mut cw)?;
+                self.log_device(stage, d, &cw, st.time_offset)?;
+            }
+            if flow == Flow::Stopped {
                 st.phase = Phase::Wet(Box::new(cw));
                 return Ok(Some(Flow::Stopped));
             }

@@ -204,7 +204,8 @@ pub(crate) fn wet_in(
     cw: &mut CoupledWorld,
     how: &Settling,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Flow, PhysicsError> {
+    mut device: Option<&mut super::device::OnDevice>,
+) -> Result<Flow, RunError> {
     let Settling {
         v,
         t_max,
@@ -223,7 +224,12 @@ pub(crate) fn wet_in(
                 return Ok(Flow::Stopped);
             }
             cw.set_load_scale((cw.time() - t0) / ramp);
-            cw.step()?;
+            match device.as_mut() {
+                Some(d) => d.step(cw)?,
+                None => {
+                    cw.step()?;
+                }
+            }
         }
         let t = cw.time() - t0;
         let clump_v = cw

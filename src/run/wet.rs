@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::control::{Flow, Progress};
+use super::device::OnDevice;
 use super::error::{OutputError, RunError};
 use super::measure::{Sampling, probe};
 use super::sink::{FluidSection, Particles, Record, StructurePose};
@@ -24,6 +25,28 @@ impl Runner<'_> {
         st: &mut RunState,
         stage: Stage,
         progress: &mut dyn FnMut(&Progress),
+    ) -> Result<Flow, RunError> {
+        let Phase::Wet(cw) = &st.phase else {
+            return Err(RunError::Setup(format!(
+                "the {stage} stage needs the water"
+            )));
+        };
+        let mut device = self.coupled_device(stage, cw, st.time_offset)?;
+        let flow = self.wet_loop(st, stage, progress, device.as_mut())?;
+        if let (Some(d), Phase::Wet(cw)) = (device.as_mut(), &mut st.phase) {
+            d.hand_back(cw)?;
+            self.log_device(stage, d, cw, st.time_offset)?;
+        }
+        Ok(flow)
+    }
+
+    /// The wet stage's steps, samples and checkpoints (the grains on `device` when given).
+    fn wet_loop(
+        &mut self,
+        st: &mut RunState,
+        stage: Stage,
+        progress: &mut dyn FnMut(&Progress),
+        mut device: Option<&mut OnDevice>,
     ) -> Result<Flow, RunError> {
         let s = self.s;
         let m = &s.model;
@@ -60,6 +83,9 @@ impl Runner<'_> {
                     && self.last_checkpoint.elapsed().as_secs_f64() >= interval
                 {
                     self.last_checkpoint = Instant::now();
+                    if let (Some(d), Phase::Wet(cw)) = (device.as_mut(), &mut st.phase) {
+                        d.hand_back(cw)?;
+                    }
                     self.save(st, LATEST)?;
                 }
             }
@@ -69,7 +95,12 @@ impl Runner<'_> {
             let Phase::Wet(cw) = &mut st.phase else {
                 unreachable!()
             };
-            cw.step()?;
+            match device.as_mut() {
+                Some(d) => d.step(cw)?,
+                None => {
+                    cw.step()?;
+                }
+            }
         }
     }
 

@@ -2,9 +2,9 @@
 # The DEM on a GPU beside the CPU engine on the same machine (a GPU host with many cores):
 # the adapters first (and a stop when none can run the DEM), then the settle benchmark at
 # 22k, 100k, 400k and 1.6M grains on the GPU and on the CPU engine with THREADS threads, one
-# JSON line each, side by side. Usage:
+# JSON line each, side by side, and the coupled step at el-shamy's size on both. Usage:
 #   bash tests/bench/gpu_device.sh [OUT_DIR] [THREADS] [STEPS]
-# OUT_DIR gets adapters.json and one bench_<backend>_<n>.json per run.
+# OUT_DIR gets adapters.json, one bench_<backend>_<n>.json per run and coupled_<backend>.json.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 out="${1:-${OUT:-/tmp/levee-gpu}}"
@@ -28,4 +28,13 @@ for n in 22303 100000 400000 1600000; do
       > "$out/bench_${backend}_${n}.json" 2> "$out/bench_${backend}_${n}.err"
     echo "$backend $n: $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('%.3e particle-steps/s, %.4f contacts/grain' % (d['particle_steps_per_s'], d['contacts_per_particle']))" "$out/bench_${backend}_${n}.json" 2>/dev/null || tail -2 "$out/bench_${backend}_${n}.err")"
   done
+done
+# the coupled step at el-shamy's size (22,303 grains, its 44 x 3 x 8 grid, 20 DEM steps a
+# fluid step): the grains on the GPU with the fluid on the CPU, against the CPU engine
+for backend in gpu cpu; do
+  extra=""
+  [ "$backend" = cpu ] && extra="--threads $threads"
+  timeout 300 "$bin" bench coupled --backend "$backend" --fluid-steps 500 $extra --json \
+    > "$out/coupled_${backend}.json" 2> "$out/coupled_${backend}.err"
+  echo "coupled $backend: $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('wall %.2f s, DEM %.2f s, fluid %.2f s, coupling %.2f s, hand-over %.2f s' % (d['wall_s'], d['dem_s'], d['fluid_s'], d['coupling_s'], d['handover_s']))" "$out/coupled_${backend}.json" 2>/dev/null || tail -2 "$out/coupled_${backend}.err")"
 done

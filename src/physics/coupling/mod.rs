@@ -207,15 +207,24 @@ impl CoupledWorld {
 
     /// One fluid step followed by its DEM substeps.
     pub fn step(&mut self) -> Result<StepReport, PhysicsError> {
+        let report = self.step_fluid()?;
+        let t = Instant::now();
+        self.dem.run(self.substeps as u64)?;
+        lap(&mut self.counters.dem_time, t);
+        Ok(report)
+    }
+
+    /// The fluid's half of [`CoupledWorld::step`]: the averages from the particles as they
+    /// are, one fluid step, and the fluid's forces on the particles and clumps set for the
+    /// substeps to come (their DEM is left to the caller: a device that steps the grains).
+    pub fn step_fluid(&mut self) -> Result<StepReport, PhysicsError> {
         let t = Instant::now();
         self.average();
         let t = lap(&mut self.counters.coupling_time, t);
         let report = self.fluid.step(self.fluid_dt())?;
         let t = lap(&mut self.counters.fluid_time, t);
         self.apply_forces()?;
-        let t = lap(&mut self.counters.coupling_time, t);
-        self.dem.run(self.substeps as u64)?;
-        lap(&mut self.counters.dem_time, t);
+        lap(&mut self.counters.coupling_time, t);
         self.counters.fluid_steps += 1;
         self.counters.solver_iterations += report.solve.iterations as u64;
         self.counters.max_solver_iterations = self
