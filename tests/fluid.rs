@@ -799,9 +799,9 @@ fn structure_buoyancy_from_face_pressure() {
 /// The coupled step keeps the DEM engine's determinism: a settling column of 3,000 grains in
 /// water (three rayon chunks), run at 1, 2 and 3 threads, ends in bitwise identical particle
 /// states and pressure fields.
-#[test]
-fn coupled_determinism_across_threads() {
-    let d = 3e-3;
+/// A loose jittered lattice of 3,000 grains of about `d` (0.9–1.1 d), 10 × 10 × 30 at
+/// 1.2 d, for a box of 12 d × 12 d × 48 d.
+pub(crate) fn loose_bed(d: f64) -> Vec<SphereSpec> {
     let mut spheres = Vec::new();
     for k in 0..30 {
         for j in 0..10 {
@@ -816,6 +816,13 @@ fn coupled_determinism_across_threads() {
             }
         }
     }
+    spheres
+}
+
+#[test]
+fn coupled_determinism_across_threads() {
+    let d = 3e-3;
+    let spheres = loose_bed(d);
     let hi = [12.0 * d, 12.0 * d, 48.0 * d];
     let run = |threads: usize| {
         crate::common::with_threads(threads, || {

@@ -1074,20 +1074,7 @@ fn gpu_coupled_steps_follow_the_cpu() {
     assert!(dev_w.counters.dem_time > std::time::Duration::ZERO);
 
     let d = 3e-3;
-    let mut spheres = Vec::new();
-    for k in 0..30 {
-        for j in 0..10 {
-            for i in 0..10 {
-                let jitter = ((i * 7 + j * 13 + k * 29) % 17) as f64 / 17.0;
-                let p = [
-                    (i as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
-                    (j as f64 + 0.5) * 1.2 * d,
-                    (k as f64 + 0.5) * 1.2 * d + 0.1 * d * jitter,
-                ];
-                spheres.push(SphereSpec::new(p, 0.5 * d * (0.9 + 0.2 * jitter), 2650.0));
-            }
-        }
-    }
+    let spheres = crate::fluid::loose_bed(d);
     let fluid = FluidParams {
         viscosity: 0.01,
         ..FluidParams::default()

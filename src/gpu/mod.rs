@@ -222,6 +222,27 @@ pub struct ClumpState {
     pub ang_mom_body: V3,
 }
 
+/// The particles' motion and contact counts as read back, in the device's row order.
+struct Motion {
+    pos: Vec<V3>,
+    vel: Vec<V3>,
+    angvel: Vec<V3>,
+    touching_pairs: usize,
+    wall_contacts: usize,
+}
+
+/// A clump's state from its words in the clump buffer (dem.wgsl's layout).
+fn clump_of(c: &[f64]) -> AdoptedClump {
+    AdoptedClump {
+        pos: [c[0], c[1], c[2]],
+        vel: [c[3], c[4], c[5]],
+        orientation: [c[6], c[7], c[8], c[9]],
+        ang_mom_body: [c[10], c[11], c[12]],
+        force: [c[23], c[24], c[25]],
+        torque: [c[26], c[27], c[28]],
+    }
+}
+
 // Indices into the parameter buffers (dem.wgsl's P_* and Q_*).
 const P_HEADER: usize = 32;
 const PAIR_WORDS: usize = 9;
@@ -810,54 +831,17 @@ impl GpuWorld {
     /// read-back. What a coupled step's fluid half and the probes read; the springs stay on
     /// the device ([`GpuWorld::download`] hands them over).
     pub fn sync_motion(&self, world: &mut World) -> Result<(), GpuError> {
-        let n = self.n as u64;
-        let nc = (8 * CLUMP_WORDS * self.nclumps) as u64;
-        let b = &self.buffers;
-        let parts = self.read_many(&[
-            (&b.pos, 32 * n),
-            (&b.vel, 32 * n),
-            (&b.angvel, 32 * n),
-            (&b.touching, 8 * n),
-            (&b.clump, nc),
-        ])?;
-        let xyz = |bytes: &[u8]| -> Vec<V3> {
-            bytemuck::pod_collect_to_vec::<u8, [f64; 4]>(bytes)
-                .iter()
-                .map(|a| [a[0], a[1], a[2]])
-                .collect()
-        };
-        let (pos, vel, angvel) = (xyz(&parts[0]), xyz(&parts[1]), xyz(&parts[2]));
-        let finite = pos
-            .iter()
-            .chain(&vel)
-            .chain(&angvel)
-            .all(|v| v.iter().all(|x| x.is_finite()));
-        if !finite {
-            return Err(GpuError::NonFinite(self.steps));
-        }
-        let touching = bytemuck::pod_collect_to_vec::<u8, [u32; 2]>(&parts[3]);
-        let pair_entries: usize = touching.iter().map(|t| t[0] as usize).sum();
-        let clumps = bytemuck::pod_collect_to_vec::<u8, f64>(&parts[4])
-            .chunks_exact(CLUMP_WORDS)
-            .map(|c| AdoptedClump {
-                pos: [c[0], c[1], c[2]],
-                vel: [c[3], c[4], c[5]],
-                orientation: [c[6], c[7], c[8], c[9]],
-                ang_mom_body: [c[10], c[11], c[12]],
-                force: [c[23], c[24], c[25]],
-                torque: [c[26], c[27], c[28]],
-            })
-            .collect();
+        let (m, clumps) = self.read_motion(true)?;
         world
             .adopt_motion(AdoptedMotion {
                 ids: &self.ids,
-                pos,
-                vel,
-                angvel,
+                pos: m.pos,
+                vel: m.vel,
+                angvel: m.angvel,
                 time: self.time,
                 steps: self.steps,
-                touching_pairs: pair_entries / 2,
-                wall_contacts: touching.iter().map(|t| t[1] as usize).sum(),
+                touching_pairs: m.touching_pairs,
+                wall_contacts: m.wall_contacts,
                 clumps,
             })
             .map_err(|e| GpuError::Unsupported(e.to_string()))
@@ -1004,13 +988,42 @@ impl GpuWorld {
 
     /// Reads the grains' state back (and checks that it is finite).
     pub fn state(&self) -> Result<GpuState, GpuError> {
-        let n = self.n as u64;
-        let xyz = |v: Vec<[f64; 4]>| -> Vec<V3> { v.iter().map(|a| [a[0], a[1], a[2]]).collect() };
-        let pos = xyz(self.read(&self.buffers.pos, 32 * n)?);
-        let vel = xyz(self.read(&self.buffers.vel, 32 * n)?);
-        let angvel = xyz(self.read(&self.buffers.angvel, 32 * n)?);
-        let touching: Vec<[u32; 2]> = self.read(&self.buffers.touching, 8 * n)?;
+        let (m, _) = self.read_motion(false)?;
         let flags: Vec<u32> = self.read(&self.buffers.flags, 16)?;
+        Ok(GpuState {
+            pos: m.pos,
+            vel: m.vel,
+            angvel: m.angvel,
+            touching_pairs: m.touching_pairs,
+            wall_contacts: m.wall_contacts,
+            rebuilds: flags[2] as u64,
+        })
+    }
+
+    /// The particles' motion and contact counts (and, with `clumps`, the bodies' states) in
+    /// one read-back, checked to be finite.
+    fn read_motion(&self, clumps: bool) -> Result<(Motion, Vec<AdoptedClump>), GpuError> {
+        let n = self.n as u64;
+        let nc = if clumps {
+            (8 * CLUMP_WORDS * self.nclumps) as u64
+        } else {
+            0
+        };
+        let b = &self.buffers;
+        let parts = self.read_many(&[
+            (&b.pos, 32 * n),
+            (&b.vel, 32 * n),
+            (&b.angvel, 32 * n),
+            (&b.touching, 8 * n),
+            (&b.clump, nc),
+        ])?;
+        let xyz = |bytes: &[u8]| -> Vec<V3> {
+            bytemuck::pod_collect_to_vec::<u8, [f64; 4]>(bytes)
+                .iter()
+                .map(|a| [a[0], a[1], a[2]])
+                .collect()
+        };
+        let (pos, vel, angvel) = (xyz(&parts[0]), xyz(&parts[1]), xyz(&parts[2]));
         let finite = pos
             .iter()
             .chain(&vel)
@@ -1019,15 +1032,20 @@ impl GpuWorld {
         if !finite {
             return Err(GpuError::NonFinite(self.steps));
         }
+        let touching = bytemuck::pod_collect_to_vec::<u8, [u32; 2]>(&parts[3]);
         let pair_entries: usize = touching.iter().map(|t| t[0] as usize).sum();
-        Ok(GpuState {
+        let bodies = bytemuck::pod_collect_to_vec::<u8, f64>(&parts[4])
+            .chunks_exact(CLUMP_WORDS)
+            .map(clump_of)
+            .collect();
+        let m = Motion {
             pos,
             vel,
             angvel,
             touching_pairs: pair_entries / 2,
             wall_contacts: touching.iter().map(|t| t[1] as usize).sum(),
-            rebuilds: flags[2] as u64,
-        })
+        };
+        Ok((m, bodies))
     }
 
     /// Hands the device's state back to `world`, the world it was made from (or one it was
@@ -1035,7 +1053,7 @@ impl GpuWorld {
     /// contact's tangential history, so that the world's next step goes on as the device's
     /// would have (to rounding). The world's lists are rebuilt.
     pub fn download(&self, world: &mut World) -> Result<(), GpuError> {
-        let s = self.state()?;
+        let (s, clumps) = self.read_motion(true)?;
         let n = self.n as u64;
         let k = self.capacity as usize;
         let xyz = |v: Vec<[f64; 4]>| -> Vec<V3> { v.iter().map(|a| [a[0], a[1], a[2]]).collect() };
@@ -1067,22 +1085,6 @@ impl GpuWorld {
                 }
             }
         }
-        let clumps = if self.nclumps == 0 {
-            Vec::new()
-        } else {
-            let f: Vec<f64> =
-                self.read(&self.buffers.clump, (8 * CLUMP_WORDS * self.nclumps) as u64)?;
-            f.chunks_exact(CLUMP_WORDS)
-                .map(|c| AdoptedClump {
-                    pos: [c[0], c[1], c[2]],
-                    vel: [c[3], c[4], c[5]],
-                    orientation: [c[6], c[7], c[8], c[9]],
-                    ang_mom_body: [c[10], c[11], c[12]],
-                    force: [c[23], c[24], c[25]],
-                    torque: [c[26], c[27], c[28]],
-                })
-                .collect()
-        };
         world
             .adopt_state(AdoptedState {
                 ids: self.ids.clone(),
@@ -1111,11 +1113,14 @@ impl GpuWorld {
         let f: Vec<f64> =
             self.read(&self.buffers.clump, (8 * CLUMP_WORDS * self.nclumps) as u64)?;
         Ok(f.chunks_exact(CLUMP_WORDS)
-            .map(|c| ClumpState {
-                pos: [c[0], c[1], c[2]],
-                orientation: [c[6], c[7], c[8], c[9]],
-                vel: [c[3], c[4], c[5]],
-                ang_mom_body: [c[10], c[11], c[12]],
+            .map(|c| {
+                let a = clump_of(c);
+                ClumpState {
+                    pos: a.pos,
+                    orientation: a.orientation,
+                    vel: a.vel,
+                    ang_mom_body: a.ang_mom_body,
+                }
             })
             .collect())
     }

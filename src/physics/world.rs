@@ -1320,38 +1320,28 @@ impl World {
     /// neighbour and wall lists with that history, so that the next step goes on as the
     /// device's would have.
     pub(crate) fn adopt_state(&mut self, s: AdoptedState) -> Result<(), PhysicsError> {
-        let n = self.particles.len();
-        if s.ids.len() != n || s.clumps.len() != self.clumps.len() {
-            return Err(PhysicsError::InvalidParameter(format!(
-                "a device state of {} particles and {} clumps for a world of {n} and {}",
-                s.ids.len(),
-                s.clumps.len(),
-                self.clumps.len()
-            )));
-        }
-        for (c, a) in self.clumps.iter_mut().zip(&s.clumps) {
-            let q = a.orientation;
-            c.pos = Vector3::from(a.pos);
-            c.vel = Vector3::from(a.vel);
-            c.orientation = nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
-                q[3], q[0], q[1], q[2],
-            ));
-            c.ang_mom_body = Vector3::from(a.ang_mom_body);
-            c.force = Vector3::from(a.force);
-            c.torque = Vector3::from(a.torque);
+        let loads: Vec<(V3, V3)> = s.clumps.iter().map(|a| (a.force, a.torque)).collect();
+        self.adopt_motion(AdoptedMotion {
+            ids: &s.ids,
+            pos: s.pos,
+            vel: s.vel,
+            angvel: s.angvel,
+            time: s.time,
+            steps: s.steps,
+            touching_pairs: s.touching_pairs,
+            wall_contacts: s.wall_contacts,
+            clumps: s.clumps,
+        })?;
+        for (c, (f, t)) in self.clumps.iter_mut().zip(loads) {
+            c.force = Vector3::from(f);
+            c.torque = Vector3::from(t);
         }
         let ps = &mut self.particles;
         for (r, &id) in s.ids.iter().enumerate() {
             let k = ps.index_of[id as usize] as usize;
-            ps.shape[k].pos = s.pos[r];
-            ps.motion[k].vel = s.vel[r];
-            ps.motion[k].angvel = s.angvel[r];
             ps.load[k].force = s.force[r];
             ps.load[k].torque = s.torque[r];
         }
-        self.time = s.time;
-        self.steps = s.steps;
-        self.pre_drifted = None;
         let mut walls = s.walls;
         walls.sort_by_key(|a| (a.0, a.1));
         self.rebuild_pair_list();
