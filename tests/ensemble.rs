@@ -520,6 +520,35 @@ fn the_ensemble_command_refuses_a_bad_document_and_writes_nothing() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `levee ensemble` runs each member on the backend its scenario asks for: with no Vulkan
+/// driver a member that asks for the GPU fails with the adapter's reason (its `error.txt`),
+/// never on the CPU.
+#[test]
+fn an_ensemble_member_that_asks_for_the_gpu_runs_on_it_or_fails() {
+    let dir = fresh("gpu-ask");
+    let mut v = tiny();
+    v["dem"]["backend"] = "gpu".into();
+    v["ensemble"] = serde_json::json!({"members": 1});
+    let doc = dir.join("asks-gpu.json");
+    std::fs::write(&doc, v.to_string()).unwrap();
+    let out = crate::common::levee()
+        .args(["ensemble", doc.to_str().unwrap(), "--out"])
+        .arg(dir.join("out"))
+        .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let member = dir.join("out").join("members").join("m0000-s1");
+    let why = std::fs::read_to_string(member.join("error.txt")).unwrap_or_default();
+    assert!(why.contains("no usable GPU adapter"), "{why} / {err}");
+    assert!(
+        !member.join("summary.json").exists(),
+        "nothing ran on the CPU"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The tiny levee as an ensemble of `members`, each failing at a tilt of 0.5°, with its rise
 /// rate drawn.
 fn tiny_ensemble(members: usize) -> serde_json::Value {

@@ -244,6 +244,8 @@ fn run_member(
         threads: opts.threads.max(1),
         stop: opts.stop.clone(),
         deposits: opts.deposits.clone(),
+        // the member's own ask (dem.backend), the CPU without one
+        backend: m.scenario.spec.dem.backend.unwrap_or_default(),
         ..Default::default()
     };
     note(Note::Started(m));
