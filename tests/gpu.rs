@@ -585,6 +585,7 @@ fn gpu_a_tumbling_clump_follows_the_cpu_and_keeps_its_momentum() {
     ) else {
         return;
     };
+    let c0 = w.clumps[0].angular_momentum();
     let mut cpu = w;
     cpu.run(5000).unwrap();
     g.run(5000).unwrap();
@@ -611,18 +612,6 @@ fn gpu_a_tumbling_clump_follows_the_cpu_and_keeps_its_momentum() {
             q[3], q[0], q[1], q[2],
         ));
         u.transform_vector(&nalgebra::Vector3::from(lb))
-    };
-    let c0 = {
-        let w0 = clump_scene(
-            &members,
-            None,
-            [0.01, 0.0, 0.0],
-            [20.0, 7.0, -13.0],
-            &[],
-            [0.0; 3],
-            &[],
-        );
-        w0.clumps[0].angular_momentum()
     };
     let l1 = world_l(d.orientation, d.ang_mom_body);
     assert!((l1 - c0).norm() < 1e-9 * c0.norm(), "{l1:?} against {c0:?}");

@@ -847,6 +847,13 @@ impl GpuWorld {
             .map_err(|e| GpuError::Unsupported(e.to_string()))
     }
 
+    /// The bytes a coupled step moves: each particle's force down (32) and its position,
+    /// velocity, angular velocity (3 × 32) and contact counts (8) up; each clump's load down
+    /// (48) and its state up (the body's words, 256).
+    pub fn handover_bytes(&self) -> usize {
+        self.n * (32 + 3 * 32 + 8) + self.nclumps * (48 + 8 * CLUMP_WORDS)
+    }
+
     /// One coupled step of `cw`, whose DEM world is the one this device world was made from
     /// (handed its motion back since, not stepped): the fluid's half on the CPU from the motion
     /// as it is ([`CoupledWorld::step_fluid`]: the averages, the fluid step, the forces), the

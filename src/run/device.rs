@@ -23,12 +23,6 @@ pub(crate) struct OnDevice {
     pub overflows: Vec<u32>,
 }
 
-/// Bytes that cross per fluid step: the forces down (32 a particle) and the motion up (3 × 32
-/// a particle and 8 of contact counts), the clumps' 256 each way.
-pub(crate) fn handover_bytes(particles: usize, clumps: usize) -> usize {
-    particles * (32 + 3 * 32 + 8) + clumps * 2 * 256
-}
-
 impl OnDevice {
     /// Uploads `cw`'s grains; `Unsupported` when the device does not run them (box bodies,
     /// inertia scaling).

@@ -699,7 +699,7 @@ impl Runner<'_> {
         offset: f64,
     ) -> Result<(), RunError> {
         let at = self.s.scaling.time_to_prototype(offset + cw.time());
-        let bytes = device::handover_bytes(cw.dem.particles.len(), cw.dem.clumps.len());
+        let bytes = d.gpu().handover_bytes();
         let mut text = format!(
             "stage {stage}: {} fluid steps with the grains on the GPU: substeps {:.2} s, \
              hand-over {:.2} s ({:.2} MB a fluid step)",
