@@ -501,24 +501,245 @@ fn gpu_hertz_contact_lasts_as_johnson_says() {
 
 #[test]
 fn gpu_refuses_what_it_does_not_run() {
-    // a box body: refused with the reason, not run without it
-    let mut b = WorldBuilder::new(
+    // a neighbour list larger than the adapter's largest storage binding (ten grains with
+    // 2^26 slots each, 21 GB of history): refused with the reason, before anything is made
+    let w = world(
         params(Some(1e-5), [0.0, 0.0, -9.81], 0.1),
-        ContactTable::single(frictional(0.5, 0.5)),
-    );
-    b.add_sphere(SphereSpec::new([0.0, 0.0, 0.05], 0.002, RHO));
-    b.add_box(levee::physics::world::BoxSpec::new(
-        [0.0, 0.0, 0.0],
-        [0.01, 0.01, 0.005],
-        2000.0,
         frictional(0.5, 0.5),
-    ));
-    let w = b.build().unwrap();
-    match GpuWorld::new(&w) {
-        Err(GpuError::Unsupported(why)) => assert!(why.contains("box"), "{why}"),
-        Ok(_) => panic!("a world with a box body ran on the device"),
+        &(0..10)
+            .map(|k| SphereSpec::new([0.005 * k as f64 - 0.02, 0.0, 0.0], 0.002, RHO))
+            .collect::<Vec<_>>(),
+        &[],
+    );
+    match GpuWorld::with_capacity(&w, 1 << 26) {
+        Err(GpuError::Unsupported(why)) => {
+            assert!(why.contains("largest storage binding"), "{why}")
+        }
+        Err(GpuError::NoAdapter(why)) => {
+            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
+                panic!("LEVEE_TEST_GPU=require but {why}");
+            }
+            skipped("gpu_refuses_what_it_does_not_run", &why);
+        }
+        Ok(_) => panic!("a list of 21 GB was made"),
         Err(e) => panic!("{e}"),
     }
+}
+
+/// A tray of 10 × 6 free grains of 2.5 mm (a square lattice, wall to wall in x, periodic in y
+/// with the lattice spanning the period) and a steel box of 24 × 8 mm spanning the period (its
+/// `through` axis), dropped on them turning about y, with an interface of its own (friction
+/// 0.4 against the grains' 0.5) and local damping 0.5. (No rolling resistance: its torque's
+/// direction flips with the sign of a near-zero relative spin, and one grain rocking on the
+/// box parts the engines' paths by 1e-2 rad/s within a few steps.)
+fn box_tray() -> World {
+    let r = 2.5e-3;
+    let pitch = 2.0 * r * 1.0001;
+    let (nx, ny) = (10, 6);
+    let ly = ny as f64 * pitch;
+    let side = 0.5 * nx as f64 * pitch;
+    let mut p = params(None, [0.0, 0.0, -9.81], 0.05);
+    p.local_damping = 0.5;
+    p.domain.lo[1] = -0.5 * ly;
+    p.domain.hi[1] = 0.5 * ly;
+    p.domain.periodic[1] = true;
+    let mut b = WorldBuilder::new(p, ContactTable::single(frictional(0.5, 0.5)));
+    for i in 0..nx {
+        for j in 0..ny {
+            let x = (i as f64 - 0.5 * (nx - 1) as f64) * pitch;
+            let y = (j as f64 + 0.5) * pitch - 0.5 * ly;
+            b.add_sphere(SphereSpec::new([x, y, r], r, RHO));
+        }
+    }
+    let m = MaterialId(0);
+    b.add_wall(Wall::new([0.0; 3], [0.0, 0.0, 1.0], m));
+    b.add_wall(Wall::new([-side, 0.0, 0.0], [1.0, 0.0, 0.0], m));
+    b.add_wall(Wall::new([side, 0.0, 0.0], [-1.0, 0.0, 0.0], m));
+    let interface = frictional(0.5, 0.4);
+    let mut bx = levee::physics::world::BoxSpec::new(
+        [0.002, 0.0, 2.0 * r + 0.004 + 2e-4],
+        [0.012, 0.5 * ly, 0.004],
+        7800.0,
+        interface,
+    );
+    bx.vel = [0.02, 0.0, -0.05];
+    bx.angvel = [0.0, 0.5, 0.0];
+    b.add_box(bx);
+    b.build().unwrap()
+}
+
+/// The largest difference of a box body's centre (m), orientation and velocity (m/s) between
+/// a CPU world's clump and the device's.
+fn body_diff(cpu: &World, dev: &GpuWorld) -> (f64, f64, f64) {
+    let d = dev.clumps().unwrap()[0];
+    let c = &cpu.clumps[0];
+    let q = c.orientation.coords;
+    let most = |f: &dyn Fn(usize) -> f64, n: usize| (0..n).map(f).fold(0.0, f64::max);
+    (
+        most(&|k| (c.pos[k] - d.pos[k]).abs(), 3),
+        most(&|k| (q[k] - d.orientation[k]).abs(), 4),
+        most(&|k| (c.vel[k] - d.vel[k]).abs(), 3),
+    )
+}
+
+#[test]
+fn gpu_a_box_dropped_on_grains_follows_the_cpu() {
+    // the box lands on the grains (edge first, turning) and the grains' box contacts, through
+    // the body's own interface and across the periodic seam, reduce to it as on the CPU: the
+    // grains and the body agree with the CPU's to rounding after 2500 steps, with the same
+    // number of grain-box contacts and the same load on the body; handed back to a CPU world
+    // (with every grain-box spring), the next step agrees too
+    let w = box_tray();
+    assert_eq!(
+        w.clumps[0].cuboid.unwrap().through,
+        Some(1),
+        "the box spans the period"
+    );
+    let Some(mut dev) = on_device(&w, "gpu_a_box_dropped_on_grains_follows_the_cpu") else {
+        return;
+    };
+    let order = ids(&w);
+    let mut back = w.clone();
+    let mut synced = w.clone();
+    let mut cpu = w;
+    cpu.run(2500).unwrap();
+    dev.run(2500).unwrap();
+    same_path(&cpu_rows(&cpu, &order), &dev.state().unwrap());
+    let (dx, dq, dv) = body_diff(&cpu, &dev);
+    assert!(
+        dx < 1e-12 && dq < 1e-12 && dv < 1e-9,
+        "the body: centre {dx:.2e} m, orientation {dq:.2e}, velocity {dv:.2e} m/s"
+    );
+    // the device's contact count and load on the body, as the coupling and the probes read them
+    dev.sync_motion(&mut synced).unwrap();
+    let id = levee::physics::clump::ClumpId(0);
+    assert!(
+        cpu.body_contacts() >= 3,
+        "the box must rest on grains: {} contacts",
+        cpu.body_contacts()
+    );
+    assert_eq!(synced.body_contacts(), cpu.body_contacts());
+    let (fc, tc) = cpu.body_contact_load(id);
+    let (fd, td) = synced.body_contact_load(id);
+    // as the positions agree: 1e-12 m in one of its 1e5 N/m springs is 1e-7 N, at a lever
+    // of the box's 12 mm half length 1.2e-9 N m
+    assert!(
+        (fc - fd).norm() < 1e-7 && (tc - td).norm() < 1.2e-9,
+        "load on the body: CPU {fc:?} {tc:?}, device {fd:?} {td:?}"
+    );
+    assert!(
+        fc.z > 0.0,
+        "the grains carry the box: {fc:?} N (its weight {:.3} N)",
+        cpu.clumps[0].mass * 9.81
+    );
+    dev.download(&mut back).unwrap();
+    assert_eq!(back.body_contacts(), cpu.body_contacts());
+    back.run(1).unwrap();
+    dev.run(1).unwrap();
+    same_path(&cpu_rows(&back, &order), &dev.state().unwrap());
+    let (dx, _, dv) = body_diff(&back, &dev);
+    assert!(
+        dx < 1e-12 && dv < 1e-12,
+        "after the hand-over: the body's centre {dx:.2e} m, velocity {dv:.2e} m/s"
+    );
+}
+
+#[test]
+fn gpu_a_scaled_sphere_falls_with_its_own_weight() {
+    // a sphere integrated with eight times its mass falls at an eighth of g on the device, as
+    // on the CPU (tests/inertia.rs), and the device's kinetic energy is the sphere's own
+    let r = 1e-3;
+    let m = mass(r);
+    let g = 9.81;
+    let mut s = SphereSpec::new([0.0; 3], r, RHO);
+    s.angvel = [0.0, 3.0, 0.0];
+    let mut b = WorldBuilder::new(
+        params(Some(1e-5), [0.0, 0.0, -g], 1.0),
+        ContactTable::single(frictional(0.5, 0.5)),
+    );
+    b.set_inertia_floor(8.0 * m);
+    b.add_sphere(s);
+    let w = b.build().unwrap();
+    assert_eq!(w.inertia_scaled().0, 1);
+    let Some(mut dev) = on_device(&w, "gpu_a_scaled_sphere_falls_with_its_own_weight") else {
+        return;
+    };
+    dev.run(1000).unwrap();
+    let st = dev.state().unwrap();
+    let v = st.vel[0][2];
+    assert!(
+        (v - -g / 8.0 * dev.time()).abs() < 1e-12 * g * dev.time(),
+        "v {v} m/s after {} s",
+        dev.time()
+    );
+    let (tr, rot) = dev.kinetic_energy(&st);
+    let spin = 0.5 * 0.4 * m * r * r * 9.0;
+    assert!(
+        (tr - 0.5 * m * v * v).abs() < 1e-12 * tr,
+        "{tr} J against {}",
+        0.5 * m * v * v
+    );
+    assert!((rot - spin).abs() < 1e-12 * spin, "{rot} J against {spin}");
+}
+
+#[test]
+fn gpu_a_scaled_bed_follows_the_cpu() {
+    // the settle benchmark's 600 grains, lowered onto the floor, with those under the median
+    // size integrated with a median grain's mass, at 2e-5 s: the first 400 steps agree
+    // with the CPU's to rounding, and after 6000 on the device (the lattice collapsing) the
+    // state handed back to the CPU steps as the device's does, with the same kinetic energy
+    // (own masses)
+    let init = generate_init(600, 7);
+    let bench = settle_world(&init, 9.81, 1e-6, 2e-4).unwrap();
+    let mut p = bench.params().clone();
+    p.dt = Some(2e-5);
+    let mut radii: Vec<f64> = init.spheres.iter().map(|s| 0.5 * s.diameter).collect();
+    radii.sort_by(f64::total_cmp);
+    let mut b = WorldBuilder::new(
+        p,
+        ContactTable::single(levee::tools::bench::settle_contact()),
+    );
+    b.set_inertia_floor(mass(radii[radii.len() / 2]));
+    // the lattice lowered onto the floor, so that the grains meet from the first steps
+    let drop = init
+        .spheres
+        .iter()
+        .map(|s| s.pos[2] - 0.5 * s.diameter)
+        .fold(f64::INFINITY, f64::min);
+    for s in &init.spheres {
+        let p = [s.pos[0], s.pos[1], s.pos[2] - drop + 1e-6];
+        b.add_sphere(SphereSpec::new(p, 0.5 * s.diameter, RHO));
+    }
+    for wall in bench.walls() {
+        b.add_wall(*wall);
+    }
+    let w = b.build().unwrap();
+    assert!(w.inertia_scaled().0 >= 250, "{:?}", w.inertia_scaled());
+    let mut later = w.clone();
+    let Some((c, d)) = both(w, 400, "gpu_a_scaled_bed_follows_the_cpu") else {
+        return;
+    };
+    same_path(&c, &d);
+    let order = ids(&later);
+    let mut dev = GpuWorld::new(&later).unwrap();
+    dev.run(6000).unwrap();
+    dev.download(&mut later).unwrap();
+    let s = dev.state().unwrap();
+    assert!(
+        s.touching_pairs > 200,
+        "{} pairs: the bed lands",
+        s.touching_pairs
+    );
+    let (tr, rot) = dev.kinetic_energy(&s);
+    assert!(
+        (later.kinetic_energy() - (tr + rot)).abs() < 1e-12 * (tr + rot),
+        "CPU {} J, device {} J",
+        later.kinetic_energy(),
+        tr + rot
+    );
+    later.run(1).unwrap();
+    dev.run(1).unwrap();
+    same_path(&cpu_rows(&later, &order), &dev.state().unwrap());
 }
 
 /// A world of one clump of `spheres` (world-frame centres, radii) with velocity and spin, and
@@ -1100,4 +1321,63 @@ fn gpu_coupled_steps_follow_the_cpu() {
         .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
     assert!(dp < 1e-9 * range, "pressure {dp:.2e} of {range:.2e} Pa");
     assert_eq!(dev_w.dem.touching_pairs(), cpu.dem.touching_pairs());
+}
+
+#[test]
+fn gpu_runs_the_tiny_levee_with_a_box_structure() {
+    // the tiny levee with its structure a box, every stage on the device (the log says so):
+    // the run completes, no grain's centre is inside the box at the end, it seats between its
+    // placement and the ground (the device's contacts against the CPU's are
+    // `gpu_a_box_dropped_on_grains_follows_the_cpu`)
+    let test = "gpu_runs_the_tiny_levee_with_a_box_structure";
+    match levee::gpu::preferred_adapter() {
+        Ok(_) => {}
+        Err(GpuError::NoAdapter(why)) => {
+            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
+                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
+            }
+            skipped(test, &why);
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    }
+    let tiny = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
+    let mut doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&tiny).unwrap()).unwrap();
+    doc["structures"][0]["representation"] = "box".into();
+    doc["stages"]["seepage_time_s"] = 0.2.into();
+    doc["water_levels"]["upstream"]["max_m"] = 0.8.into();
+    let s = levee::scenario::Scenario::parse(
+        doc.to_string().as_bytes(),
+        &levee::scenario::Limits::default(),
+    )
+    .unwrap();
+    let root = std::env::temp_dir().join(format!("levee-gpu-box-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let opts = levee::run::RunOptions {
+        backend: levee::gpu::Backend::Gpu,
+        threads: 1,
+        ..Default::default()
+    };
+    let a = levee::run::run(&s, &root.join("a"), &opts, &mut |_| {}).unwrap();
+    assert!(a.completed);
+    assert_eq!(a.grains_inside_structures, Some(0));
+    let p = &a.placement[0];
+    assert!(p.base_seated_m < p.base_placed_m, "{p:?}");
+    assert!(p.base_seated_m > p.ground_level_m - 0.008, "{p:?}");
+    let log = log_lines(&root.join("a"));
+    for stage in [
+        "settle_1g",
+        "settle_ng",
+        "place_structure",
+        "seepage",
+        "rise",
+    ] {
+        assert!(
+            log.iter()
+                .any(|l| l.starts_with(&format!("stage {stage}: on the GPU"))),
+            "{stage}: {log:?}"
+        );
+    }
+    std::fs::remove_dir_all(&root).ok();
 }

@@ -4,8 +4,8 @@
 // One step is: `kick_drift` (first half kick and drift, flags a rebuild when a grain has moved
 // half the skin), `decide` (turns the flag into the indirect dispatch sizes of the rebuild),
 // the rebuild (`bin`, `scan`, `scatter`, `sort_cells`, `build_list`; zero workgroups when no
-// rebuild is due), `forces` (a rebuilt list moved in, contact and wall forces gathered per
-// grain in list order, the external force and local damping) and `kick` (the second half
+// rebuild is due), `forces` (a rebuilt list moved in, contact, wall and box-body forces
+// gathered per grain in list order, the external force and local damping) and `kick` (the second half
 // kick). With clumps, `clump_first` (each body's half kick and drift) comes first, and
 // `kick_drift` places the members from their body's pose; `clump_second` (one workgroup a
 // body: the members' loads reduced to it in a fixed tree, its second half kick, the members'
@@ -20,7 +20,7 @@ enable wgpu_f64;
 
 // ---- parameters ------------------------------------------------------------------------------
 
-// P (f64): the header, then the contact table, then the walls.
+// P (f64): the header, then the contact table, then the walls, then the box bodies.
 const P_DT: u32 = 0u;
 const P_HALF: u32 = 1u;
 const P_G: u32 = 2u;          // 2, 3, 4
@@ -33,6 +33,8 @@ const P_CELL: u32 = 14u;      // 14, 15, 16: cell edge per axis
 const P_TABLE: u32 = 32u;     // 9 per material pair
 const PAIR_WORDS: u32 = 9u;
 const WALL_WORDS: u32 = 8u;   // normal (3), offset, velocity (3), material
+// the interface (PAIR_WORDS), half edges (3), the axis it spans a period along or -1, its clump
+const BOX_WORDS: u32 = 14u;
 
 // Q (u32)
 const Q_N: u32 = 0u;
@@ -47,8 +49,10 @@ const Q_ROLL: u32 = 10u;
 const Q_WALLS: u32 = 11u;     // index of the first wall word in P
 const Q_NCELLS: u32 = 12u;
 const Q_NCLUMPS: u32 = 13u;
+const Q_NBOXES: u32 = 14u;
+const Q_BOXES: u32 = 15u;     // index of the first box word in P
 const NO_CLUMP: u32 = 0xffffffffu;
-const CLUMP_WORDS: u32 = 32u;
+const CLUMP_WORDS: u32 = 40u;
 
 // flags
 const F_REBUILD: u32 = 0u;
@@ -93,7 +97,8 @@ const F_REBUILT: u32 = 3u;    // whether this step rebuilt (set by `decide`)
 // (3-5), orientation body to world as a quaternion x, y, z, w (6-9), angular momentum in the
 // body frame (10-12), principal moments (13-15), mass (16), external force (17-19) and torque
 // (20-22), total force (23-25) and torque (26-28) of the last evaluation, the world axis of a
-// planar clump or -1 (29)
+// planar clump or -1 (29); a box body's index among the boxes or -1 (30), and its grain
+// contacts' force (31-33), torque about its centre (34-36) and count (37) at the last evaluation
 @group(0) @binding(23) var<storage, read_write> clump: array<f64>;
 // per grain: its clump, or NO_CLUMP
 @group(0) @binding(24) var<storage, read> member_of: array<u32>;
@@ -102,6 +107,9 @@ const F_REBUILT: u32 = 3u;    // whether this step rebuilt (set by `decide`)
 // the members of each clump in order (CSR: clump_start[c] .. clump_start[c + 1])
 @group(0) @binding(26) var<storage, read> clump_members: array<u32>;
 @group(0) @binding(27) var<storage, read> clump_start: array<u32>;
+// per grain and box body, three words: the contact's tangential history (xyz), its force on
+// the body (xyz; w: 1 where it touches) and its torque about the body's centre (xyz)
+@group(0) @binding(28) var<storage, read_write> box_contact: array<vec4<f64>>;
 // indirect sizes: grains (3), cells (3), one workgroup (3); a group of its own, bound only
 // with `decide`, since a dispatch may not read as storage the buffer it takes its size from
 @group(1) @binding(0) var<storage, read_write> indirect: array<u32>;
@@ -191,6 +199,58 @@ fn contact(p: Pair, n: vec3<f64>, delta: f64, v_rel: vec3<f64>, r_eff: f64, m_ef
         }
     }
     return Out(ft - n * fn_mag, cross(n, ft), roll, h);
+}
+
+// ---- box bodies (src/physics/clump/cuboid.rs) --------------------------------------------------
+
+struct BoxHit {
+    point: vec3<f64>,
+    normal: vec3<f64>,
+    overlap: f64,
+    touching: bool,
+}
+
+// The contact of a sphere of radius r centred at p with the box of half edges `half` at the
+// origin (the box frame): the closest point of the box gives the normal; a centre inside is
+// pushed out through its nearest face, never through those of axis `through` (-1: none).
+fn sphere_box(p: vec3<f64>, half: vec3<f64>, r: f64, through: f64) -> BoxHit {
+    var q = p;
+    for (var k = 0u; k < 3u; k++) {
+        q[k] = clamp(p[k], -half[k], half[k]);
+    }
+    let d = q - p;
+    let dist2 = dot(d, d);
+    if (dist2 > 0.0lf) {
+        if (dist2 >= r * r) {
+            return BoxHit(q, vec3<f64>(0.0lf), 0.0lf, false);
+        }
+        let dist = sqrt(dist2);
+        return BoxHit(q, d / dist, r - dist, true);
+    }
+    var axis = 0u;
+    var depth = 1e300lf;
+    var found = false;
+    for (var k = 0u; k < 3u; k++) {
+        if (f64(k) == through) { continue; }
+        let dk = half[k] - abs(p[k]);
+        if (!found || dk < depth) {
+            depth = dk;
+            axis = k;
+            found = true;
+        }
+    }
+    var side = -1.0lf;
+    if (p[axis] >= 0.0lf) { side = 1.0lf; }
+    var point = p;
+    point[axis] = side * half[axis];
+    var normal = vec3<f64>(0.0lf);
+    normal[axis] = -side;
+    return BoxHit(point, normal, r + depth, true);
+}
+
+fn box_pair(b: u32) -> Pair {
+    return Pair(P[b], P[b + 1u], P[b + 2u], P[b + 3u], P[b + 4u], P[b + 5u], P[b + 6u],
+        P[b + 7u], P[b + 8u]);
 }
 
 // PFC's local damping: each component reduced by alpha |F_k| against the velocity component.
@@ -506,6 +566,39 @@ fn forces(@builtin(global_invocation_id) gid: vec3<u32>) {
         f += out.force;
         t += out.roll + out.n_cross_ft * ri;
     }
+    // the box bodies, every grain against every box (there are few): the body is the partner
+    // of infinite radius, with its own interface; frozen grains too, members never
+    let nb = Q[Q_NBOXES];
+    for (var bx = 0u; bx < nb; bx++) {
+        let slot = 3u * (i * nb + bx);
+        let bb = Q[Q_BOXES] + BOX_WORDS * bx;
+        let c = u32(P[bb + 13u]);
+        let q = orientation(c);
+        let half = vec3<f64>(P[bb + 9u], P[bb + 10u], P[bb + 11u]);
+        var hit = BoxHit(vec3<f64>(0.0lf), vec3<f64>(0.0lf), 0.0lf, false);
+        if (member_of[i] == NO_CLUMP) {
+            hit = sphere_box(rotate_back(q, separation(cq(c, 0u), p4.xyz)), half, ri, P[bb + 12u]);
+        }
+        if (!hit.touching) {
+            box_contact[slot] = vec4<f64>(0.0lf);
+            box_contact[slot + 1u] = vec4<f64>(0.0lf);
+            box_contact[slot + 2u] = vec4<f64>(0.0lf);
+            continue;
+        }
+        let n = rotate(q, hit.normal);
+        let arm = rotate(q, hit.point);
+        let wb = angular_velocity(c);
+        let v_rel = ((cq(c, 3u) + cross(wb, arm)) - v4.xyz) - cross(w4.xyz * ri, n);
+        let inv = v4.w + 1.0lf / clump[c * CLUMP_WORDS + 16u];
+        let out = contact(box_pair(bb), n, hit.overlap, v_rel, ri, 1.0lf / inv, w4.xyz - wb,
+            box_contact[slot].xyz);
+        box_contact[slot] = vec4<f64>(out.hist, 0.0lf);
+        f += out.force;
+        t += out.roll + out.n_cross_ft * ri;
+        let fb = -out.force;
+        box_contact[slot + 1u] = vec4<f64>(fb, 1.0lf);
+        box_contact[slot + 2u] = vec4<f64>(cross(arm, fb) - out.roll, 0.0lf);
+    }
     touching[i] = vec2<u32>(pairs, walls);
     if (v4.w == 0.0lf || member_of[i] != NO_CLUMP) {
         force[i] = vec4<f64>(f, 0.0lf);
@@ -655,12 +748,13 @@ fn clump_first(@builtin(global_invocation_id) gid: vec3<u32>) {
     rotate_about_principal(c, 0u, 0.5lf * dt);
 }
 
-// One workgroup a body: its members' loads summed by each invocation over a fixed stride of the
-// member order, then in a fixed tree; gravity, the external load and local damping, the second
+// One workgroup a body: its members' loads (a box body's: its grain contacts') summed by each
+// invocation over a fixed stride of the member (grain) order, then in a fixed tree; gravity, the external load and local damping, the second
 // half kick, and the members' velocities from the body's.
 const RW: u32 = 128u;
 var<workgroup> red_f: array<vec3<f64>, RW>;
 var<workgroup> red_t: array<vec3<f64>, RW>;
+var<workgroup> red_c: array<f64, RW>;
 
 @compute @workgroup_size(RW)
 fn clump_second(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -678,17 +772,36 @@ fn clump_second(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         f += fm;
         tq += cross(r, fm) + torque[k].xyz;
     }
+    let bx = clump[b + 30u];
+    var touch = 0.0lf;
+    if (bx >= 0.0lf) {
+        let nb = Q[Q_NBOXES];
+        for (var i = t; i < n_grains(); i += RW) {
+            let s = 3u * (i * nb + u32(bx));
+            let fb = box_contact[s + 1u];
+            f += fb.xyz;
+            touch += fb.w;
+            tq += box_contact[s + 2u].xyz;
+        }
+    }
     red_f[t] = f;
     red_t[t] = tq;
+    red_c[t] = touch;
     workgroupBarrier();
     for (var w = RW / 2u; w > 0u; w /= 2u) {
         if (t < w) {
             red_f[t] += red_f[t + w];
             red_t[t] += red_t[t + w];
+            red_c[t] += red_c[t + w];
         }
         workgroupBarrier();
     }
     if (t == 0u) {
+        if (bx >= 0.0lf) {
+            set_cq(c, 31u, red_f[0]);
+            set_cq(c, 34u, red_t[0]);
+            clump[b + 37u] = red_c[0];
+        }
         var ft = red_f[0] + gravity() * clump[b + 16u] + cq(c, 17u);
         var tt = red_t[0] + cq(c, 20u);
         let alpha = P[P_ALPHA];

@@ -27,8 +27,16 @@
 //!   of the member order, then a tree) and the second half kick; members placed from their
 //!   body's pose, never paired with each other.
 //!
-//! Not on the device yet: box bodies, inertia scaling, wall reactions; a world with any of them
-//! is refused with the reason.
+//! * **Box bodies:** every grain tested against every box in `forces` (a world has a few; no
+//!   list to keep), the closest point of the box giving the normal as on the CPU, each
+//!   contact's spring kept per grain and box; the body's share of each contact reduced with
+//!   its clump's loads, in the grains' order.
+//! * **Inertia scaling:** the scaled spheres integrate with their integration mass, and
+//!   their weight correction rides on their external force, as on the CPU; the energies use
+//!   their own masses.
+//!
+//! Not on the device: the walls' reactions ([`World::wall_reactions`] of a world handed back
+//! is that of its last CPU step).
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -240,14 +248,34 @@ fn clump_of(c: &[f64]) -> AdoptedClump {
         ang_mom_body: [c[10], c[11], c[12]],
         force: [c[23], c[24], c[25]],
         torque: [c[26], c[27], c[28]],
+        contact_force: [c[31], c[32], c[33]],
+        contact_torque: [c[34], c[35], c[36]],
+        contacts: c[37] as usize,
     }
+}
+
+/// The external force of each row as the device reads it (`n` rows): `forces` by row (empty:
+/// none) plus inertia scaling's weight correction, the shortfall times gravity.
+fn external_rows(forces: &[V3], shortfall: &[f64], g: V3, n: usize) -> Vec<[f64; 4]> {
+    (0..n)
+        .map(|k| {
+            let f = forces.get(k).copied().unwrap_or([0.0; 3]);
+            match shortfall.get(k) {
+                Some(&s) if s != 0.0 => {
+                    v4([f[0] + s * g[0], f[1] + s * g[1], f[2] + s * g[2]], 0.0)
+                }
+                _ => v4(f, 0.0),
+            }
+        })
+        .collect()
 }
 
 // Indices into the parameter buffers (dem.wgsl's P_* and Q_*).
 const P_HEADER: usize = 32;
 const PAIR_WORDS: usize = 9;
 const WALL_WORDS: usize = 8;
-const CLUMP_WORDS: usize = 32;
+const CLUMP_WORDS: usize = 40;
+const BOX_WORDS: usize = 14;
 const WG: u32 = 64;
 /// Steps recorded in one submission.
 const STEPS_PER_SUBMIT: u64 = 256;
@@ -279,6 +307,13 @@ pub struct GpuWorld {
     capacity: u32,
     nwalls: usize,
     nclumps: usize,
+    /// Box bodies, and the clump each one is.
+    nboxes: usize,
+    box_clumps: Vec<usize>,
+    /// Inertia scaling's mass shortfall of each row (kg, ≤ 0; empty when nothing is scaled)
+    /// and the gravity its weight correction is for.
+    shortfall: Vec<f64>,
+    gravity: V3,
     dt: f64,
     steps: u64,
     time: f64,
@@ -300,6 +335,7 @@ struct Buffers {
     hist: wgpu::Buffer,
     hist_wall: wgpu::Buffer,
     clump: wgpu::Buffer,
+    box_contact: wgpu::Buffer,
     ext: wgpu::Buffer,
     flags: wgpu::Buffer,
     indirect: wgpu::Buffer,
@@ -320,16 +356,6 @@ impl GpuWorld {
     /// [`GpuWorld::new`] with at least `slots` neighbour slots a grain (a world that overflowed
     /// the estimate, made again from its last state read back).
     pub fn with_capacity(world: &World, slots: u32) -> Result<GpuWorld, GpuError> {
-        if world.clumps.iter().any(|c| c.cuboid.is_some()) {
-            return Err(GpuError::Unsupported(
-                "box bodies are not on the device yet".into(),
-            ));
-        }
-        if world.inertia_scaled().0 > 0 {
-            return Err(GpuError::Unsupported(
-                "inertia scaling is not on the device yet".into(),
-            ));
-        }
         let adapter = pick_adapter()?;
         let info = info_of(&adapter.get_info());
         let limits = adapter.limits();
@@ -438,6 +464,35 @@ impl GpuWorld {
             ]);
         }
         debug_assert_eq!(pf.len(), wall_base + WALL_WORDS * walls.len());
+        // The box bodies: each one's interface (a contact-table row), half edges, the axis it
+        // spans a period along (or -1) and its clump.
+        let box_base = pf.len();
+        let mut box_of = vec![-1.0f64; world.clumps.len()];
+        let mut box_clumps = Vec::new();
+        for (c, cl) in world.clumps.iter().enumerate() {
+            let Some(cub) = &cl.cuboid else { continue };
+            let p = &cub.contact;
+            box_of[c] = box_clumps.len() as f64;
+            box_clumps.push(c);
+            pf.extend_from_slice(&[
+                p.kn,
+                p.kt,
+                p.cn_abs,
+                p.ct_abs,
+                p.cn_ratio,
+                p.ct_ratio,
+                p.mu,
+                p.mu_roll,
+                p.inv_kt,
+                cub.half.x,
+                cub.half.y,
+                cub.half.z,
+                cub.through.map_or(-1.0, |a| a as f64),
+                c as f64,
+            ]);
+        }
+        let nboxes = box_clumps.len();
+        debug_assert_eq!(pf.len(), box_base + BOX_WORDS * nboxes);
         let periodic = (0..3).fold(0u32, |b, a| b | ((dom.periodic[a] as u32) << a));
         let q: Vec<u32> = vec![
             n as u32,
@@ -454,6 +509,8 @@ impl GpuWorld {
             wall_base as u32,
             ncells as u32,
             world.clumps.len() as u32,
+            nboxes as u32,
+            box_base as u32,
         ];
         // The clumps: their state (dem.wgsl's CLUMP_WORDS a clump), each grain's clump and
         // body-frame offset, each clump's members in order.
@@ -480,6 +537,11 @@ impl GpuWorld {
             put(&mut clump_f, 23, &cl.force);
             put(&mut clump_f, 26, &cl.torque);
             clump_f[b + 29] = cl.planar.map_or(-1.0, |a| a as f64);
+            clump_f[b + 30] = box_of[c];
+            if let Some((f, t)) = world.body_loads().get(c) {
+                put(&mut clump_f, 31, f);
+                put(&mut clump_f, 34, t);
+            }
             for m in &cl.members {
                 let k = ps.index_of[m.id.0 as usize] as usize;
                 member_of[k] = c as u32;
@@ -517,6 +579,15 @@ impl GpuWorld {
         for (i, w, h) in world.wall_histories() {
             hist_wall[i * nw + w] = v4(h, 0.0);
         }
+        // per grain and box body: the contact's tangential history, and its force and torque
+        // on the body (w: 1 where it touches) for the body's reduction
+        let mut box_contact = vec![[0.0f64; 4]; (3 * n * nboxes).max(1)];
+        for (i, c, h) in world.body_histories() {
+            let b = box_of[c];
+            if b >= 0.0 {
+                box_contact[3 * (i * nboxes + b as usize)] = v4(h, 0.0);
+            }
+        }
         let pos: Vec<[f64; 4]> = ps.shape.iter().map(|s| v4(s.pos, s.radius)).collect();
         let vel: Vec<[f64; 4]> = ps.motion.iter().map(|m| v4(m.vel, m.inv_mass)).collect();
         let angvel: Vec<[f64; 4]> = ps
@@ -526,12 +597,15 @@ impl GpuWorld {
             .collect();
         let force: Vec<[f64; 4]> = ps.load.iter().map(|l| v4(l.force, 0.0)).collect();
         let torque: Vec<[f64; 4]> = ps.load.iter().map(|l| v4(l.torque, 0.0)).collect();
-        let ext_rows = world.external_forces_by_row();
-        let ext: Vec<[f64; 4]> = if ext_rows.is_empty() {
-            vec![[0.0; 4]; n]
-        } else {
-            ext_rows.iter().map(|f| v4(*f, 0.0)).collect()
-        };
+        // inertia scaling: a scaled sphere's weight correction rides on its external force,
+        // as on the CPU
+        let shortfall = world.weight_shortfall_by_row();
+        let ext = external_rows(
+            &world.external_forces_by_row(),
+            &shortfall,
+            params.gravity,
+            n,
+        );
         let material: Vec<u32> = ps.material.iter().map(|m| m.0 as u32).collect();
         // The first step rebuilds: the list above is the CPU's, carried over by partner.
         let built = pos.clone();
@@ -590,6 +664,7 @@ impl GpuWorld {
         let member_offb = init("member_off", &b(&member_off), rw);
         let clump_membersb = init("clump_members", bytemuck::cast_slice(&clump_members), rw);
         let clump_startb = init("clump_start", bytemuck::cast_slice(&clump_start), rw);
+        let box_contactb = init("box_contact", &b(&box_contact), rw);
         let all = [
             &p,
             &qb,
@@ -619,6 +694,7 @@ impl GpuWorld {
             &member_offb,
             &clump_membersb,
             &clump_startb,
+            &box_contactb,
         ];
         let read_only = [0usize, 1, 7, 9, 24, 25, 26, 27];
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -699,23 +775,26 @@ impl GpuWorld {
                 })
             })
             .collect();
-        let mass = ps
-            .motion
-            .iter()
-            .map(|m| {
+        // every sphere's own mass and moment of inertia (not a scaled integration mass's)
+        let own = |k: usize| {
+            let m = &ps.motion[k];
+            shortfall.get(k).map_or(1.0, |s| 1.0 + s * m.inv_mass)
+        };
+        let mass = (0..n)
+            .map(|k| {
+                let m = &ps.motion[k];
                 if m.inv_mass > 0.0 {
-                    1.0 / m.inv_mass
+                    own(k) / m.inv_mass
                 } else {
                     0.0
                 }
             })
             .collect();
-        let inertia = ps
-            .motion
-            .iter()
-            .map(|m| {
+        let inertia = (0..n)
+            .map(|k| {
+                let m = &ps.motion[k];
                 if m.inv_inertia > 0.0 {
-                    1.0 / m.inv_inertia
+                    own(k) / m.inv_inertia
                 } else {
                     0.0
                 }
@@ -739,6 +818,7 @@ impl GpuWorld {
                 hist: histb.clone(),
                 hist_wall: hist_wallb.clone(),
                 clump: clumpb.clone(),
+                box_contact: box_contactb.clone(),
                 ext: extb.clone(),
                 flags: flagsb,
                 indirect,
@@ -748,6 +828,10 @@ impl GpuWorld {
             capacity,
             nwalls: nw,
             nclumps,
+            nboxes,
+            box_clumps,
+            shortfall,
+            gravity: params.gravity,
             dt: world.dt(),
             steps: world.steps(),
             time: world.time(),
@@ -816,11 +900,15 @@ impl GpuWorld {
     /// Sets each particle's external force (N) for the steps to come, by persistent id as
     /// [`World::set_particle_forces`] takes them (empty: none).
     pub fn set_particle_forces(&mut self, by_id: &[V3]) {
-        let ext: Vec<[f64; 4]> = self
-            .ids
-            .iter()
-            .map(|&id| by_id.get(id as usize).map_or([0.0; 4], |f| v4(*f, 0.0)))
-            .collect();
+        let rows: Vec<V3> = if by_id.is_empty() {
+            Vec::new()
+        } else {
+            self.ids
+                .iter()
+                .map(|&id| by_id.get(id as usize).copied().unwrap_or([0.0; 3]))
+                .collect()
+        };
+        let ext = external_rows(&rows, &self.shortfall, self.gravity, self.n);
         self.queue
             .write_buffer(&self.buffers.ext, 0, bytemuck::cast_slice(&ext));
     }
@@ -1092,6 +1180,19 @@ impl GpuWorld {
                 }
             }
         }
+        let mut bodies = Vec::new();
+        if self.nboxes > 0 {
+            let nb = self.nboxes;
+            let bc: Vec<[f64; 4]> = self.read(&self.buffers.box_contact, 96 * n * nb as u64)?;
+            for i in 0..self.n {
+                for (b, &c) in self.box_clumps.iter().enumerate() {
+                    let h = bc[3 * (i * nb + b)];
+                    if h[0] != 0.0 || h[1] != 0.0 || h[2] != 0.0 {
+                        bodies.push((self.ids[i], c as u32, [h[0], h[1], h[2]]));
+                    }
+                }
+            }
+        }
         world
             .adopt_state(AdoptedState {
                 ids: self.ids.clone(),
@@ -1104,6 +1205,7 @@ impl GpuWorld {
                 steps: self.steps,
                 pairs,
                 walls,
+                bodies,
                 touching_pairs: s.touching_pairs,
                 wall_contacts: s.wall_contacts,
                 clumps,

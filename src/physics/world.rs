@@ -722,6 +722,8 @@ pub(crate) struct AdoptedState {
     pub pairs: std::collections::HashMap<(u32, u32), V3>,
     /// Tangential history by (id, wall).
     pub walls: Vec<(u32, u32, V3)>,
+    /// Tangential history of grain–box-body contacts by (id, clump).
+    pub bodies: Vec<(u32, u32, V3)>,
     pub touching_pairs: usize,
     pub wall_contacts: usize,
     /// Each clump's state, in the world's order.
@@ -753,6 +755,11 @@ pub(crate) struct AdoptedClump {
     pub ang_mom_body: V3,
     pub force: V3,
     pub torque: V3,
+    /// A box body's contacts with grains at the last evaluation: their force and torque
+    /// about its centre, and how many touch (zero for a clump of spheres).
+    pub contact_force: V3,
+    pub contact_torque: V3,
+    pub contacts: usize,
 }
 
 /// A DEM world.
@@ -1344,9 +1351,23 @@ impl World {
         }
         let mut walls = s.walls;
         walls.sort_by_key(|a| (a.0, a.1));
+        let mut bodies = s.bodies;
+        bodies.sort_by_key(|a| (a.0, a.1));
+        let body_contacts = self.body_list.touching;
         self.rebuild_pair_list();
         self.list.install_history(&self.particles.id, &s.pairs);
         self.rebuild_wall_list(&walls);
+        let ps = &self.particles;
+        self.body_list.rebuild(
+            &ps.shape,
+            &ps.clump,
+            &ps.id,
+            &self.clumps,
+            &self.params.domain,
+            self.skin,
+            &bodies,
+        );
+        self.body_list.touching = body_contacts;
         self.wall_list.touching = s.wall_contacts;
         self.touching = s.touching_pairs;
         self.ext_row_fresh = false;
@@ -1377,6 +1398,19 @@ impl World {
                 q[3], q[0], q[1], q[2],
             ));
             c.ang_mom_body = Vector3::from(a.ang_mom_body);
+        }
+        if self.clumps.iter().any(|c| c.cuboid.is_some()) {
+            self.body_load = m
+                .clumps
+                .iter()
+                .map(|a| {
+                    (
+                        Vector3::from(a.contact_force),
+                        Vector3::from(a.contact_torque),
+                    )
+                })
+                .collect();
+            self.body_list.touching = m.clumps.iter().map(|a| a.contacts).sum();
         }
         let ps = &mut self.particles;
         for (r, &id) in m.ids.iter().enumerate() {
@@ -1424,6 +1458,35 @@ impl World {
             .id
             .iter()
             .map(|id| self.ext_force[id.0 as usize])
+            .collect()
+    }
+
+    /// Per storage row, a sphere's own mass minus the mass it integrates with (kg, ≤ 0: see
+    /// [`WorldBuilder::set_inertia_floor`]); empty when no sphere is scaled.
+    pub(crate) fn weight_shortfall_by_row(&self) -> Vec<f64> {
+        if self.weight_shortfall.is_empty() {
+            return Vec::new();
+        }
+        self.particles
+            .id
+            .iter()
+            .map(|id| self.weight_shortfall[id.0 as usize])
+            .collect()
+    }
+
+    /// Each clump's load from its box contacts at the last evaluation (force, torque about its
+    /// centre; empty without box bodies).
+    pub(crate) fn body_loads(&self) -> &[(Vector3<f64>, Vector3<f64>)] {
+        &self.body_load
+    }
+
+    /// Every grain–box-body entry by (storage index, clump) with its tangential history.
+    pub(crate) fn body_histories(&self) -> Vec<(usize, usize, V3)> {
+        self.body_list
+            .entries
+            .iter()
+            .zip(&self.body_list.hist)
+            .map(|(&(i, k), &h)| (i as usize, k as usize, h))
             .collect()
     }
 

@@ -24,8 +24,8 @@ pub(crate) struct OnDevice {
 }
 
 impl OnDevice {
-    /// Uploads `cw`'s grains; `Unsupported` when the device does not run them (box bodies,
-    /// inertia scaling).
+    /// Uploads `cw`'s grains; `Unsupported` when the device does not run them (more than one
+    /// dispatch reaches).
     pub(crate) fn new(cw: &CoupledWorld) -> Result<OnDevice, GpuError> {
         Ok(OnDevice {
             gpu: GpuWorld::new(&cw.dem)?,

@@ -600,7 +600,8 @@ impl Runner<'_> {
             crate::gpu::Backend::Cpu => None,
             crate::gpu::Backend::Gpu => match crate::gpu::GpuWorld::new(&nw) {
                 Ok(d) => Some(d),
-                // a structure the device does not run (a box body) is seated on the CPU
+                // a world the device does not run (more grains than a dispatch reaches) is
+                // seated on the CPU
                 Err(crate::gpu::GpuError::Unsupported(why)) => {
                     let at = s.scaling.time_to_prototype(st.time_offset + nw.time());
                     self.log(at, format!("stage place_structure: on the CPU ({why})"))?;
@@ -658,8 +659,8 @@ impl Runner<'_> {
     }
 
     /// The device a coupled stage's grains step on ([`device`]): none on the CPU backend, or
-    /// where the device does not run the world (a box body, inertia scaling; logged with the
-    /// reason); the adapter is logged. `offset`: the model time before this world's.
+    /// where the device does not run the world (more grains than a dispatch reaches; logged
+    /// with the reason); the adapter is logged. `offset`: the model time before this world's.
     fn coupled_device(
         &mut self,
         stage: Stage,
