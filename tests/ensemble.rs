@@ -520,6 +520,70 @@ fn the_ensemble_command_refuses_a_bad_document_and_writes_nothing() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `levee ensemble --aggregate-only` runs no member: of three, the one a one-member ensemble of
+/// the same document ran before counts as finished and the two others as not run (no folder of
+/// theirs gets a summary); a member folder whose scenario is not the document's is refused by
+/// its name, and nothing is written over.
+#[test]
+fn the_ensemble_command_can_aggregate_only_what_finished() {
+    let dir = fresh("aggregate-only");
+    let out = dir.join("out");
+    let ensemble = |members: usize, extra: &[&str]| {
+        let mut v = tiny();
+        v["ensemble"] = serde_json::json!({ "members": members });
+        let doc = dir.join(format!("e{members}.json"));
+        std::fs::write(&doc, v.to_string()).unwrap();
+        crate::common::levee()
+            .args(["ensemble", doc.to_str().unwrap(), "--deposits", "off"])
+            .args(["--threads", "1", "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let one = ensemble(1, &[]);
+    assert!(
+        one.status.success(),
+        "{}",
+        String::from_utf8_lossy(&one.stderr)
+    );
+    let three = ensemble(3, &["--aggregate-only"]);
+    let said = String::from_utf8_lossy(&three.stdout);
+    assert!(
+        three.status.success(),
+        "{}",
+        String::from_utf8_lossy(&three.stderr)
+    );
+    assert!(said.contains("1 of 3 member(s) finished"), "{said}");
+    let f: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fragility.json")).unwrap())
+            .unwrap();
+    assert_eq!(f["members_total"], 3);
+    assert_eq!(f["members_finished"], 1);
+    assert_eq!(f["members_missing"], 2);
+    for folder in ["m0001-s2", "m0002-s3"] {
+        assert!(
+            !out.join("members")
+                .join(folder)
+                .join("summary.json")
+                .exists()
+        );
+    }
+    // the finished member's scenario edited: refused by name, the fragility left as it was
+    let before = std::fs::read(out.join("fragility.json")).unwrap();
+    let scenario = out.join("members/m0000-s1/scenario.json");
+    let mut doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&scenario).unwrap()).unwrap();
+    doc["water_levels"]["upstream"]["rise_rate_pa_s"] = 1234.0.into();
+    std::fs::write(&scenario, serde_json::to_vec_pretty(&doc).unwrap()).unwrap();
+    let stale = ensemble(3, &["--aggregate-only"]);
+    let err = String::from_utf8_lossy(&stale.stderr);
+    assert_eq!(stale.status.code(), Some(1), "{err}");
+    assert!(err.contains("m0000-s1"), "{err}");
+    assert_eq!(std::fs::read(out.join("fragility.json")).unwrap(), before);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `levee ensemble` runs each member on the backend its scenario asks for: with no Vulkan
 /// driver a member that asks for the GPU fails with the adapter's reason (its `error.txt`),
 /// never on the CPU.

@@ -1,5 +1,6 @@
 //! `levee ensemble DOC --out DIR [--parallel P]`: runs an ensemble's members locally, then
-//! writes the fragility (`fragility.json`, `fragility.csv`, `fragility.xml`) and its figures.
+//! writes the fragility (`fragility.json`, `fragility.csv`, `fragility.xml`) and its figures;
+//! with `--aggregate-only`, only the fragility of the members already finished there.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -43,6 +44,10 @@ pub struct EnsembleArgs {
     /// Largest estimated peak memory of one member (MiB).
     #[arg(long)]
     pub max_memory_mb: Option<f64>,
+    /// Run no member: write the fragility of the members already finished in DIR (members
+    /// gathered from other machines, or a look at an ensemble still running elsewhere).
+    #[arg(long)]
+    pub aggregate_only: bool,
 }
 
 /// Parses an ensemble document, printing every problem (exit 2) or the read error (exit 1).
@@ -105,10 +110,32 @@ pub fn ensemble(a: EnsembleArgs) -> ExitCode {
         eprintln!("error: --parallel must be at least 1");
         return ExitCode::FAILURE;
     }
+    eprint!("{}", members_table(&e, 12));
+    if a.aggregate_only {
+        let stale = levee::run::ensemble::stale_members(&e, &a.out);
+        if !stale.is_empty() {
+            eprintln!(
+                "error: {} ran from another scenario than this document's member: {}",
+                a.out.join("members").display(),
+                stale.join(", ")
+            );
+            return ExitCode::FAILURE;
+        }
+        if let Err(err) = levee::run::ensemble::write_members(&e, &a.out) {
+            eprintln!("error: {:#}", anyhow::Error::from(err));
+            return ExitCode::FAILURE;
+        }
+        return match write_fragility(&a.out) {
+            Ok(f) => {
+                println!("{}", summary_line(&f));
+                ExitCode::SUCCESS
+            }
+            Err(code) => code,
+        };
+    }
     let total = a.threads.unwrap_or_else(levee::service::cores).max(1);
     let parallel = a.parallel.min(e.members.len()).max(1);
     let threads = (total / parallel).max(1);
-    eprint!("{}", members_table(&e, 12));
     eprintln!(
         "{parallel} member(s) at a time, {threads} thread(s) each, of {} core(s)",
         levee::service::cores()
@@ -172,20 +199,10 @@ pub fn ensemble(a: EnsembleArgs) -> ExitCode {
         }
     };
     let stopped = flag.load(Ordering::SeqCst);
-    let f = match levee::tools::fragility::aggregate(&a.out).and_then(|f| {
-        levee::tools::fragility::write(&a.out, &f)?;
-        Ok(f)
-    }) {
+    let f = match write_fragility(&a.out) {
         Ok(f) => f,
-        Err(err) => {
-            eprintln!("error: {}", levee::tools::error::report(&err));
-            return ExitCode::FAILURE;
-        }
+        Err(code) => return code,
     };
-    let plots = levee::tools::plot::plot_fragility(&a.out);
-    if let Err(err) = &plots {
-        eprintln!("warning: no figures: {}", levee::tools::error::report(err));
-    }
     println!("{}", summary_line(&f));
     if stopped {
         let left = ends.iter().filter(|e| e.is_none()).count();
@@ -196,6 +213,24 @@ pub fn ensemble(a: EnsembleArgs) -> ExitCode {
         return ExitCode::from(130);
     }
     ExitCode::SUCCESS
+}
+
+/// Aggregates the finished members in `out` and writes the fragility and its figures (a
+/// warning without them).
+fn write_fragility(out: &Path) -> Result<levee::tools::fragility::Fragility, ExitCode> {
+    let f = levee::tools::fragility::aggregate(out)
+        .and_then(|f| {
+            levee::tools::fragility::write(out, &f)?;
+            Ok(f)
+        })
+        .map_err(|err| {
+            eprintln!("error: {}", levee::tools::error::report(&err));
+            ExitCode::FAILURE
+        })?;
+    if let Err(err) = levee::tools::plot::plot_fragility(out) {
+        eprintln!("warning: no figures: {}", levee::tools::error::report(&err));
+    }
+    Ok(f)
 }
 
 fn head(h: Option<f64>) -> String {

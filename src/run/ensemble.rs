@@ -115,10 +115,7 @@ pub fn run_ensemble(
     note: &(dyn Fn(Note<'_>) + Sync),
 ) -> Result<Vec<Option<MemberEnd>>, OutputError> {
     let members_dir = dir.join("members");
-    std::fs::create_dir_all(&members_dir).map_err(OutputError::io(&members_dir))?;
-    let list = serde_json::to_vec_pretty(&MembersFile::of(e)).expect("the list serialises");
-    let p = dir.join("members.json");
-    std::fs::write(&p, list).map_err(OutputError::io(&p))?;
+    write_members(e, dir)?;
     let keys: Vec<Option<String>> = e
         .members
         .iter()
@@ -210,6 +207,31 @@ pub fn run_ensemble(
         return Err(err);
     }
     Ok(ends.into_inner().expect("the ends' lock"))
+}
+
+/// Writes `DIR/members.json` (and makes `DIR/members/`): the list the aggregate reads.
+pub fn write_members(e: &Ensemble, dir: &Path) -> Result<(), OutputError> {
+    let members_dir = dir.join("members");
+    std::fs::create_dir_all(&members_dir).map_err(OutputError::io(&members_dir))?;
+    let list = serde_json::to_vec_pretty(&MembersFile::of(e)).expect("the list serialises");
+    let p = dir.join("members.json");
+    std::fs::write(&p, list).map_err(OutputError::io(&p))
+}
+
+/// The folders under `DIR/members/` that hold a `summary.json` from another scenario than
+/// their member's (the document changed since they ran): a run would run them again, and an
+/// aggregate of them would mix two ensembles.
+pub fn stale_members(e: &Ensemble, dir: &Path) -> Vec<String> {
+    e.members
+        .iter()
+        .filter(|m| {
+            let d = dir.join("members").join(m.folder());
+            let doc = serde_json::to_vec_pretty(&m.document).expect("a JSON value serialises");
+            d.join("summary.json").is_file()
+                && std::fs::read(d.join("scenario.json")).map_or(true, |b| b != doc)
+        })
+        .map(Member::folder)
+        .collect()
 }
 
 /// Runs one member in its folder under `members_dir` (or finds it done).
