@@ -2,9 +2,11 @@
 # The DEM on a GPU beside the CPU engine on the same machine (a GPU host with many cores):
 # the adapters first (and a stop when none can run the DEM), then the settle benchmark at
 # 22k, 100k, 400k and 1.6M grains on the GPU and on the CPU engine with THREADS threads, one
-# JSON line each, side by side, and the coupled step at el-shamy's size on both. Usage:
+# JSON line each, side by side, the coupled step at el-shamy's size on both, and the CPU
+# engine's thread scaling on that step (1 to 16 threads). Usage:
 #   bash tests/bench/gpu_device.sh [OUT_DIR] [THREADS] [STEPS]
-# OUT_DIR gets adapters.json, one bench_<backend>_<n>.json per run and coupled_<backend>.json.
+# OUT_DIR gets adapters.json, one bench_<backend>_<n>.json per run, coupled_<backend>.json and
+# coupled_cpu_t<threads>.json.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 out="${1:-${OUT:-/tmp/levee-gpu}}"
@@ -37,4 +39,12 @@ for backend in gpu cpu; do
   timeout 300 "$bin" bench coupled --backend "$backend" --fluid-steps 500 $extra --json \
     > "$out/coupled_${backend}.json" 2> "$out/coupled_${backend}.err"
   echo "coupled $backend: $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('wall %.2f s, DEM %.2f s, fluid %.2f s, coupling %.2f s, hand-over %.2f s' % (d['wall_s'], d['dem_s'], d['fluid_s'], d['coupling_s'], d['handover_s']))" "$out/coupled_${backend}.json" 2>/dev/null || tail -2 "$out/coupled_${backend}.err")"
+done
+# the CPU engine's thread scaling on the same coupled step (where the serial parts bind):
+# 1, 2, 4, 8 and 16 threads, or up to the machine's cores
+for t in 1 2 4 8 16; do
+  [ "$t" -gt "$(nproc)" ] && break
+  timeout 300 "$bin" bench coupled --backend cpu --fluid-steps 500 --threads "$t" --json \
+    > "$out/coupled_cpu_t${t}.json" 2> "$out/coupled_cpu_t${t}.err"
+  echo "coupled cpu, $t thread(s): $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('wall %.2f s, DEM %.2f s, fluid %.2f s, coupling %.2f s' % (d['wall_s'], d['dem_s'], d['fluid_s'], d['coupling_s']))" "$out/coupled_cpu_t${t}.json" 2>/dev/null || tail -2 "$out/coupled_cpu_t${t}.err")"
 done
