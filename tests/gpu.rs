@@ -16,15 +16,33 @@ use levee::tools::bench::{generate_init, settle_world};
 
 use crate::common::{RHO, mass, params, skipped, world};
 
+/// A test without an adapter is skipped (and says why), unless `LEVEE_TEST_GPU=require` makes
+/// that a failure.
+fn no_adapter(test: &str, why: &str) {
+    if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
+        panic!("{test}: LEVEE_TEST_GPU=require but {why}");
+    }
+    skipped(test, why);
+}
+
+/// Whether wgpu finds an adapter that runs the DEM ([`no_adapter`] where not).
+pub(crate) fn has_adapter(test: &str) -> bool {
+    match levee::gpu::preferred_adapter() {
+        Ok(_) => true,
+        Err(GpuError::NoAdapter(why)) => {
+            no_adapter(test, &why);
+            false
+        }
+        Err(e) => panic!("{test}: {e}"),
+    }
+}
+
 /// The world on the device, or `None` (with the reason printed) where there is no adapter.
 fn on_device(w: &World, test: &str) -> Option<GpuWorld> {
     match GpuWorld::new(w) {
         Ok(g) => Some(g),
         Err(GpuError::NoAdapter(why)) => {
-            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
-                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
-            }
-            skipped(test, &why);
+            no_adapter(test, &why);
             None
         }
         Err(e) => panic!("{test}: {e}"),
@@ -515,12 +533,7 @@ fn gpu_refuses_what_it_does_not_run() {
         Err(GpuError::Unsupported(why)) => {
             assert!(why.contains("largest storage binding"), "{why}")
         }
-        Err(GpuError::NoAdapter(why)) => {
-            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
-                panic!("LEVEE_TEST_GPU=require but {why}");
-            }
-            skipped("gpu_refuses_what_it_does_not_run", &why);
-        }
+        Err(GpuError::NoAdapter(why)) => no_adapter("gpu_refuses_what_it_does_not_run", &why),
         Ok(_) => panic!("a list of 21 GB was made"),
         Err(e) => panic!("{e}"),
     }
@@ -1072,16 +1085,8 @@ fn gpu_settles_the_tiny_levee_in_a_run_like_the_cpu() {
     // spread over three seeds, widened by 0.03 and 0.3. The coupled steps themselves are
     // checked against the CPU's in `gpu_coupled_steps_follow_the_cpu`
     let test = "gpu_settles_the_tiny_levee_in_a_run_like_the_cpu";
-    match levee::gpu::preferred_adapter() {
-        Ok(_) => {}
-        Err(GpuError::NoAdapter(why)) => {
-            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
-                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
-            }
-            skipped(test, &why);
-            return;
-        }
-        Err(e) => panic!("{e}"),
+    if !has_adapter(test) {
+        return;
     }
     let root = std::env::temp_dir().join(format!("levee-gpu-run-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
@@ -1330,16 +1335,8 @@ fn gpu_runs_the_tiny_levee_with_a_box_structure() {
     // placement and the ground (the device's contacts against the CPU's are
     // `gpu_a_box_dropped_on_grains_follows_the_cpu`)
     let test = "gpu_runs_the_tiny_levee_with_a_box_structure";
-    match levee::gpu::preferred_adapter() {
-        Ok(_) => {}
-        Err(GpuError::NoAdapter(why)) => {
-            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
-                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
-            }
-            skipped(test, &why);
-            return;
-        }
-        Err(e) => panic!("{e}"),
+    if !has_adapter(test) {
+        return;
     }
     let tiny = format!("{}/tests/data/tiny-levee.json", env!("CARGO_MANIFEST_DIR"));
     let mut doc: serde_json::Value =

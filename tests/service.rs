@@ -1408,16 +1408,8 @@ async fn jobs_wait_for_a_worker_of_their_backend_on_postgres() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu() {
     let test = "service::a_gpu_worker_runs_the_jobs_that_ask_for_the_gpu";
-    match levee::gpu::preferred_adapter() {
-        Ok(_) => {}
-        Err(levee::gpu::GpuError::NoAdapter(why)) => {
-            if std::env::var("LEVEE_TEST_GPU").as_deref() == Ok("require") {
-                panic!("{test}: LEVEE_TEST_GPU=require but {why}");
-            }
-            crate::common::skipped(test, &why);
-            return;
-        }
-        Err(e) => panic!("{e}"),
+    if !crate::gpu::has_adapter(test) {
+        return;
     }
     let dir = scratch("gpu-worker");
     let mut cfg = Config::new("127.0.0.1:0".parse().unwrap(), dir.clone());

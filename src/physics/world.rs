@@ -1451,26 +1451,24 @@ impl World {
     /// The external force on each storage row (N), without inertia scaling's weight
     /// correction; empty when none is set.
     pub(crate) fn external_forces_by_row(&self) -> Vec<V3> {
-        if self.ext_force.is_empty() {
-            return Vec::new();
-        }
-        self.particles
-            .id
-            .iter()
-            .map(|id| self.ext_force[id.0 as usize])
-            .collect()
+        self.by_row(&self.ext_force)
     }
 
     /// Per storage row, a sphere's own mass minus the mass it integrates with (kg, ≤ 0: see
     /// [`WorldBuilder::set_inertia_floor`]); empty when no sphere is scaled.
     pub(crate) fn weight_shortfall_by_row(&self) -> Vec<f64> {
-        if self.weight_shortfall.is_empty() {
+        self.by_row(&self.weight_shortfall)
+    }
+
+    /// A per-id field in storage order (empty stays empty).
+    fn by_row<T: Copy>(&self, by_id: &[T]) -> Vec<T> {
+        if by_id.is_empty() {
             return Vec::new();
         }
         self.particles
             .id
             .iter()
-            .map(|id| self.weight_shortfall[id.0 as usize])
+            .map(|id| by_id[id.0 as usize])
             .collect()
     }
 
