@@ -1330,10 +1330,12 @@ fn gpu_coupled_steps_follow_the_cpu() {
 
 #[test]
 fn gpu_runs_the_tiny_levee_with_a_box_structure() {
-    // the tiny levee with its structure a box, every stage on the device (the log says so):
-    // the run completes, no grain's centre is inside the box at the end, it seats between its
-    // placement and the ground (the device's contacts against the CPU's are
-    // `gpu_a_box_dropped_on_grains_follows_the_cpu`)
+    // the tiny levee with its structure a box, every stage on the device (the log says so),
+    // the coupled ones with the cells' exchange (the averaging and the forces on the device,
+    // the grains read back at the probes): the run completes, no grain's centre is inside the
+    // box at the end, it seats between its placement and the ground (the device's contacts
+    // against the CPU's are `gpu_a_box_dropped_on_grains_follows_the_cpu`, the exchange's
+    // steps against the CPU's `gpu_the_cells_exchange_follows_the_cpu`)
     let test = "gpu_runs_the_tiny_levee_with_a_box_structure";
     if !has_adapter(test) {
         return;
@@ -1353,6 +1355,7 @@ fn gpu_runs_the_tiny_levee_with_a_box_structure() {
     let _ = std::fs::remove_dir_all(&root);
     let opts = levee::run::RunOptions {
         backend: levee::gpu::Backend::Gpu,
+        exchange: levee::gpu::Exchange::Cells,
         threads: 1,
         ..Default::default()
     };
@@ -1376,5 +1379,182 @@ fn gpu_runs_the_tiny_levee_with_a_box_structure() {
             "{stage}: {log:?}"
         );
     }
+    for stage in ["seepage", "rise"] {
+        assert!(
+            log.iter()
+                .any(|l| l.starts_with(&format!("stage {stage}: on the GPU"))
+                    && l.contains("the cells' sums back")),
+            "{stage}: {log:?}"
+        );
+    }
+    // the probes read the grains as the device has them: grains left as they were handed to
+    // the stage would give one kinetic energy at every sample
+    let probes = std::fs::read_to_string(root.join("a").join("probes.csv")).unwrap();
+    let ke_col = probes
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|c| c == "kinetic_energy_j")
+        .unwrap();
+    let mut ke: Vec<&str> = probes
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(ke_col).unwrap())
+        .collect();
+    let rows = ke.len();
+    ke.sort();
+    ke.dedup();
+    assert!(rows >= 5 && ke.len() == rows, "{probes}");
     std::fs::remove_dir_all(&root).ok();
+}
+
+/// A coupled scene for the cells' exchange: the loose bed of 3,000 grains (those under the
+/// median size inertia-scaled to a median grain's mass), a clump of eight spheres over it, a
+/// grid that stops under the bed's top (the top rows in the free water over it), and two
+/// top-face patches at different levels, one under some of the grains outside the grid.
+fn cells_scene() -> levee::physics::coupling::CoupledWorld {
+    use levee::physics::fluid::{Fluid, FluidGrid, FluidParams, Patch};
+    let d = 3e-3;
+    let spheres = crate::fluid::loose_bed(d);
+    let hi = [12.0 * d, 12.0 * d, 60.0 * d];
+    let p = DemParams {
+        dt: None,
+        gravity: [0.0, 0.0, -9.81],
+        skin: None,
+        local_damping: 0.0,
+        domain: Domain {
+            lo: [0.0; 3],
+            hi,
+            periodic: [false; 3],
+        },
+    };
+    let mut b = WorldBuilder::new(p, ContactTable::single(frictional(0.5, 0.5)));
+    let mut radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
+    radii.sort_by(f64::total_cmp);
+    b.set_inertia_floor(mass(radii[radii.len() / 2]));
+    for s in &spheres {
+        b.add_sphere(*s);
+    }
+    let members = (0..8)
+        .map(|m| levee::physics::clump::MemberSphere {
+            pos: nalgebra::Vector3::new(
+                (4.5 + (m % 4) as f64) * d,
+                (5.5 + (m / 4) as f64) * d,
+                40.0 * d,
+            ),
+            radius: 0.5 * d,
+        })
+        .collect();
+    b.add_clump(levee::physics::world::ClumpSpec {
+        spheres: members,
+        density: 2000.0,
+        material: MaterialId(0),
+        vel: [0.0, 0.0, -0.1],
+        angvel: [0.0; 3],
+        planar: None,
+    });
+    let dem = b.build().unwrap();
+    let grid = FluidGrid::over([0.0; 3], [hi[0], hi[1], 30.0 * d], [3, 3, 6]);
+    let fluid = FluidParams {
+        viscosity: 0.01,
+        ..FluidParams::default()
+    };
+    let patches = vec![
+        Patch::top_x(0.0, 6.0 * d, 0),
+        Patch::top_x(6.0 * d, 12.0 * d, 1),
+    ];
+    let mut f = Fluid::new(grid, fluid, 9.81, patches).unwrap();
+    f.set_level(0, 33.0 * d);
+    f.set_level(1, 0.2);
+    levee::physics::coupling::CoupledWorld::new(dem, f, 10).unwrap()
+}
+
+#[test]
+fn gpu_the_cells_exchange_follows_the_cpu() {
+    // the averaging and the fluid's forces on the device (`Exchange::Cells`): the device's
+    // sums per cell are the CPU's to 1e-12 of the largest (clump members left out, grains
+    // above the grid too); 40 coupled steps (400 DEM steps) with the cells' fields crossing
+    // follow the CPU's coupled steps, grains to 1e-12 m and 1e-9 m/s, the clump to 1e-12 m,
+    // the pressure to 1e-9 of its range, over grains in the free water above the grid under
+    // one patch's level and over another's, and inertia-scaled grains. The clock follows the
+    // device at every step, the grains only when synced. Forces left out would put the bed
+    // 1e-2 m/s off the CPU's
+    use levee::physics::dem::particles::ParticleId;
+    let test = "gpu_the_cells_exchange_follows_the_cpu";
+    let mut cpu = cells_scene();
+    let mut dev_w = cpu.clone();
+    let Some(mut g) = on_device(&dev_w.dem, test) else {
+        return;
+    };
+    let top = 30.0 * 3e-3;
+    let above: Vec<[f64; 3]> = (0..cpu.dem.particles.len())
+        .map(|i| cpu.dem.particles.position(ParticleId(i as u32)))
+        .filter(|p| p[2] > top)
+        .collect();
+    let wet = above
+        .iter()
+        .filter(|p| p[0] < 6.0 * 3e-3 && p[2] < 33.0 * 3e-3)
+        .count();
+    let dry = above
+        .iter()
+        .filter(|p| p[0] < 6.0 * 3e-3 && p[2] > 33.0 * 3e-3)
+        .count();
+    assert!(
+        wet > 20 && dry > 20,
+        "{wet} wet and {dry} dry grains above the grid"
+    );
+    assert!(cpu.dem.inertia_scaled().0 > 1000);
+
+    let (c, d) = (cpu.cell_sums(), g.cell_sums(&dev_w).unwrap());
+    let big = c.solid.iter().cloned().fold(0.0, f64::max);
+    assert!(big > 0.0);
+    for k in 0..c.solid.len() {
+        assert!((c.solid[k] - d.solid[k]).abs() <= 1e-12 * big, "cell {k}");
+        assert!((c.d3[k] - d.d3[k]).abs() <= 1e-12 * c.d3[k].abs().max(1e-30));
+        assert!((c.d2[k] - d.d2[k]).abs() <= 1e-12 * c.d2[k].abs().max(1e-30));
+        for a in 0..3 {
+            assert!((c.momentum[k][a] - d.momentum[k][a]).abs() <= 1e-12 * big);
+        }
+    }
+
+    let clump0 = cpu.dem.clumps[0].pos;
+    for _ in 0..40 {
+        cpu.step().unwrap();
+        g.coupled_step_cells(&mut dev_w).unwrap();
+    }
+    assert!((dev_w.time() - cpu.time()).abs() < 1e-12);
+    assert_eq!(dev_w.dem.steps(), cpu.dem.steps());
+    let (stale, _) = coupled_diff(&cpu, &dev_w);
+    assert!(stale > 1e-6, "the grains stay on the device until synced");
+    g.sync_motion(&mut dev_w.dem).unwrap();
+    let (cc, dc) = (&cpu.dem.clumps[0], &dev_w.dem.clumps[0]);
+    assert!(
+        (cc.pos - dc.pos).norm() < 1e-12 && (cc.pos - clump0).norm() > 1e-5,
+        "clump {:?} against {:?}",
+        dc.pos,
+        cc.pos
+    );
+    let (dx, dv) = coupled_diff(&cpu, &dev_w);
+    assert!(cpu.dem.kinetic_energy() > 0.0, "the grains move");
+    assert!(dx < 1e-12 && dv < 1e-9, "bed: {dx:.2e} m, {dv:.2e} m/s");
+    let range = cpu
+        .fluid
+        .pressure
+        .iter()
+        .fold(0.0f64, |m, p| m.max(p.abs()));
+    let dp = cpu
+        .fluid
+        .pressure
+        .iter()
+        .zip(&dev_w.fluid.pressure)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    assert!(dp < 1e-9 * range, "pressure {dp:.2e} of {range:.2e} Pa");
+    // a fluid step moves 64 bytes a cell each way, the header and two patches down and the
+    // clump's words, against 136 bytes a grain (the 3,008 rows, the clump's members included)
+    assert_eq!(
+        g.cells_handover_bytes(54, 2),
+        54 * 128 + 8 * (10 + 10) + 368
+    );
+    assert_eq!(g.handover_bytes(), 3008 * 136 + 368);
 }

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use levee::gpu::Backend;
+use levee::gpu::{Backend, Exchange};
 use levee::physics::dem::Kernel;
 use levee::tools::bench::{
     SETTLE_PARTICLES, SettleInit, coupled_world, fluid_scene, generate_init, parse_init_csv,
@@ -58,10 +58,15 @@ pub struct CoupledArgs {
     /// DEM time step (s).
     #[arg(long, default_value_t = 2e-5)]
     dt: f64,
-    /// Where the grains step: cpu, or gpu (the fluid on the CPU, the forces down and the
-    /// motion up at every fluid step; the hand-over's time is reported on its own).
+    /// Where the grains step: cpu, or gpu (the fluid on the CPU; the hand-over's time is
+    /// reported on its own).
     #[arg(long, default_value = "cpu")]
     backend: Backend,
+    /// With --backend gpu, what a fluid step exchanges: `motion` (the grains' forces down and
+    /// their motion up) or `cells` (the cells' sums up and their fields down, the averaging
+    /// and the forces on the device).
+    #[arg(long, default_value = "motion")]
+    exchange: Exchange,
     /// Print one JSON line.
     #[arg(long)]
     json: bool,
@@ -474,7 +479,7 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         .num_threads(a.threads)
         .build()
         .context("starting the thread pool")?;
-    let (w, wall_s, handover_s, adapter) = pool.install(|| -> Result<_> {
+    let (w, wall_s, handover_s, handover_bytes, adapter) = pool.install(|| -> Result<_> {
         let mut w = coupled_world(&init, a.gravity, a.dt, 1e-3, dims, a.substeps, a.viscosity)?;
         let mut gpu = match a.backend {
             Backend::Cpu => None,
@@ -484,14 +489,38 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         let t = Instant::now();
         for _ in 0..a.fluid_steps {
             match gpu.as_mut() {
-                Some(g) => handover += g.coupled_step(&mut w)?.handover.as_secs_f64(),
+                Some(g) => {
+                    let t = match a.exchange {
+                        Exchange::Motion => g.coupled_step(&mut w)?,
+                        Exchange::Cells => g.coupled_step_cells(&mut w)?,
+                    };
+                    handover += t.handover.as_secs_f64();
+                }
                 None => {
                     w.step()?;
                 }
             }
         }
+        let handover_bytes = gpu.as_ref().map(|g| match a.exchange {
+            Exchange::Motion => g.handover_bytes(),
+            Exchange::Cells => {
+                g.cells_handover_bytes(w.fluid.grid().cells(), w.fluid.patches().len())
+            }
+        });
+        if let Some(g) = &gpu {
+            // the grains as the device has them, for the hash and the energy below
+            let t = Instant::now();
+            g.sync_motion(&mut w.dem)?;
+            handover += t.elapsed().as_secs_f64();
+        }
         let adapter = gpu.map(|g| g.adapter().clone());
-        Ok((w, t.elapsed().as_secs_f64(), handover, adapter))
+        Ok((
+            w,
+            t.elapsed().as_secs_f64(),
+            handover,
+            handover_bytes,
+            adapter,
+        ))
     })?;
     let c = &w.counters;
     let n = w.dem.particles.len();
@@ -523,6 +552,8 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         "last_courant": w.last_report().courant,
         "backend": a.backend,
         "handover_s": handover_s,
+        "exchange": (a.backend == Backend::Gpu).then_some(a.exchange),
+        "handover_bytes_per_fluid_step": handover_bytes,
         "adapter": adapter,
     });
     if a.json {
@@ -536,8 +567,8 @@ fn coupled(a: CoupledArgs) -> Result<()> {
         println!("  DEM / fluid / coupling {dem_s:.3} / {fluid_s:.3} / {coupling_s:.3} s");
         if let Some(ad) = &adapter {
             println!(
-                "  on the GPU            {} ({}); hand-over {handover_s:.3} s",
-                ad.name, ad.driver
+                "  on the GPU            {} ({}), {} exchange; hand-over {handover_s:.3} s",
+                ad.name, ad.driver, a.exchange
             );
         }
         println!(

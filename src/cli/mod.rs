@@ -79,12 +79,17 @@ enum Command {
         #[arg(long)]
         no_reuse: bool,
         /// Where the DEM steps: cpu, or gpu (a GPU through wgpu with f64 shaders: every stage's
-        /// grains, the fluid of the coupled stages on the CPU; a box structure or inertia
-        /// scaling keeps its stages on the CPU, as the log says). An error naming the reason
-        /// when no adapter can run it, never a fallback [default: the scenario's dem.backend,
-        /// else cpu].
+        /// grains, structures and clumps, the fluid of the coupled stages on the CPU). An error
+        /// naming the reason when no adapter can run it, never a fallback [default: the
+        /// scenario's dem.backend, else cpu].
         #[arg(long)]
         backend: Option<levee::gpu::Backend>,
+        /// With --backend gpu, what each fluid step exchanges: `motion` (every grain's
+        /// position and velocity to the CPU, its fluid force back) or `cells` (the grains'
+        /// sums per fluid cell to the CPU, the cells' fields back: the averaging and the forces
+        /// on the device, the grains read only at the probes).
+        #[arg(long, default_value = "motion")]
+        gpu_exchange: levee::gpu::Exchange,
     },
     /// Runs an ensemble's members locally and writes its fragility curves: fragility.json,
     /// fragility.csv and the figures.
@@ -223,6 +228,7 @@ pub fn main() -> ExitCode {
             deposits,
             no_reuse,
             backend,
+            gpu_exchange,
         } => {
             let threads = threads.unwrap_or_else(levee::service::cores);
             let deposits = (deposits.as_os_str() != "off").then_some(levee::run::Deposits {
@@ -246,6 +252,7 @@ pub fn main() -> ExitCode {
                 .ok(),
                 threads,
                 deposits,
+                exchange: gpu_exchange,
                 ..Default::default()
             };
             return run::run(

@@ -41,6 +41,9 @@
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+mod exchange;
+pub use exchange::Exchange;
+
 use wgpu::util::DeviceExt;
 
 use crate::physics::coupling::CoupledWorld;
@@ -54,9 +57,9 @@ pub enum Backend {
     /// The CPU engine (rayon threads), for everything.
     #[default]
     Cpu,
-    /// A GPU through wgpu for the grains and clumps of every stage it runs (the settling, a
-    /// clump structure's seating, the coupled stages with their fluid on the CPU), the CPU
-    /// engine for the rest (box bodies, inertia scaling).
+    /// A GPU through wgpu for the grains, clumps and box bodies of every stage (the settling,
+    /// a structure's seating, the coupled stages with their fluid on the CPU), inertia
+    /// scaling included; the CPU engine for a world the device cannot hold.
     Gpu,
 }
 
@@ -322,6 +325,8 @@ pub struct GpuWorld {
     /// The world's own masses (kg), for the energies.
     mass: Vec<f64>,
     inertia: Vec<f64>,
+    /// The cells' exchange with a coupled world's fluid, once a step has used it.
+    cells: Option<exchange::Cells>,
 }
 
 struct Buffers {
@@ -335,6 +340,7 @@ struct Buffers {
     hist: wgpu::Buffer,
     hist_wall: wgpu::Buffer,
     clump: wgpu::Buffer,
+    member_of: wgpu::Buffer,
     box_contact: wgpu::Buffer,
     ext: wgpu::Buffer,
     flags: wgpu::Buffer,
@@ -818,6 +824,7 @@ impl GpuWorld {
                 hist: histb.clone(),
                 hist_wall: hist_wallb.clone(),
                 clump: clumpb.clone(),
+                member_of: member_ofb.clone(),
                 box_contact: box_contactb.clone(),
                 ext: extb.clone(),
                 flags: flagsb,
@@ -838,6 +845,7 @@ impl GpuWorld {
             ids: ps.id.iter().map(|i| i.0).collect(),
             mass,
             inertia,
+            cells: None,
         })
     }
 

@@ -1390,28 +1390,7 @@ impl World {
                 self.clumps.len()
             )));
         }
-        for (c, a) in self.clumps.iter_mut().zip(&m.clumps) {
-            let q = a.orientation;
-            c.pos = Vector3::from(a.pos);
-            c.vel = Vector3::from(a.vel);
-            c.orientation = nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
-                q[3], q[0], q[1], q[2],
-            ));
-            c.ang_mom_body = Vector3::from(a.ang_mom_body);
-        }
-        if self.clumps.iter().any(|c| c.cuboid.is_some()) {
-            self.body_load = m
-                .clumps
-                .iter()
-                .map(|a| {
-                    (
-                        Vector3::from(a.contact_force),
-                        Vector3::from(a.contact_torque),
-                    )
-                })
-                .collect();
-            self.body_list.touching = m.clumps.iter().map(|a| a.contacts).sum();
-        }
+        self.adopt_clumps(&m.clumps);
         let ps = &mut self.particles;
         for (r, &id) in m.ids.iter().enumerate() {
             let k = ps.index_of[id as usize] as usize;
@@ -1425,6 +1404,54 @@ impl World {
         self.touching = m.touching_pairs;
         self.wall_list.touching = m.wall_contacts;
         Ok(())
+    }
+
+    /// Takes a device's clumps (pose, velocity, angular momentum, a box body's contacts) and
+    /// not its particles: a coupled step that needs the bodies' poses while the grains stay
+    /// on the device. The clumps' members and every other particle keep their last adopted
+    /// state until the next [`World::adopt_motion`].
+    pub(crate) fn adopt_bodies(&mut self, clumps: &[AdoptedClump]) -> Result<(), PhysicsError> {
+        if clumps.len() != self.clumps.len() {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "a device state of {} clumps for a world of {}",
+                clumps.len(),
+                self.clumps.len()
+            )));
+        }
+        self.adopt_clumps(clumps);
+        self.pre_drifted = None;
+        Ok(())
+    }
+
+    /// Takes a device's time and step count (the steps it ran on this world's behalf).
+    pub(crate) fn adopt_clock(&mut self, time: f64, steps: u64) {
+        self.time = time;
+        self.steps = steps;
+        self.pre_drifted = None;
+    }
+
+    fn adopt_clumps(&mut self, clumps: &[AdoptedClump]) {
+        for (c, a) in self.clumps.iter_mut().zip(clumps) {
+            let q = a.orientation;
+            c.pos = Vector3::from(a.pos);
+            c.vel = Vector3::from(a.vel);
+            c.orientation = nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                q[3], q[0], q[1], q[2],
+            ));
+            c.ang_mom_body = Vector3::from(a.ang_mom_body);
+        }
+        if self.clumps.iter().any(|c| c.cuboid.is_some()) {
+            self.body_load = clumps
+                .iter()
+                .map(|a| {
+                    (
+                        Vector3::from(a.contact_force),
+                        Vector3::from(a.contact_torque),
+                    )
+                })
+                .collect();
+            self.body_list.touching = clumps.iter().map(|a| a.contacts).sum();
+        }
     }
 
     /// Every particle–wall entry by (storage index, wall) with its tangential history.

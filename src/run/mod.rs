@@ -98,9 +98,12 @@ pub struct RunOptions {
     /// Prepared deposits to start from and to store ([`deposit`]); none by default.
     pub deposits: Option<Deposits>,
     /// Where the DEM steps: the CPU engine, or a GPU for every stage whose world it runs (the
-    /// settling, a clump structure's seating, the coupled stages with their fluid on the CPU;
-    /// a box structure's stages and inertia scaling stay on the CPU, and the log says why).
+    /// settling, a structure's seating, the coupled stages with their fluid on the CPU; a
+    /// world the device cannot hold stays on the CPU, and the log says why).
     pub backend: crate::gpu::Backend,
+    /// What a coupled step on the GPU exchanges with the fluid on the CPU: the grains' motion
+    /// and forces, or the cells' sums and fields.
+    pub exchange: crate::gpu::Exchange,
 }
 
 impl RunOptions {
@@ -671,12 +674,21 @@ impl Runner<'_> {
             return Ok(None);
         }
         let at = self.s.scaling.time_to_prototype(offset + cw.time());
-        match device::OnDevice::new(cw) {
+        match device::OnDevice::new(cw, self.opts.exchange) {
             Ok(d) => {
                 let a = d.gpu().adapter();
+                let what = match d.exchange() {
+                    crate::gpu::Exchange::Motion => {
+                        "the fluid's forces down and the grains' motion back"
+                    }
+                    crate::gpu::Exchange::Cells => {
+                        "the cells' sums back and their fields down, the averaging and the \
+                         grains' forces on the device"
+                    }
+                };
                 let text = format!(
-                    "stage {stage}: on the GPU, {} ({}), the fluid on the CPU: the fluid's \
-                     forces down and the grains' motion back at every fluid step",
+                    "stage {stage}: on the GPU, {} ({}), the fluid on the CPU: {what} at every \
+                     fluid step",
                     a.name, a.driver
                 );
                 self.log(at, text)?;
@@ -700,7 +712,12 @@ impl Runner<'_> {
         offset: f64,
     ) -> Result<(), RunError> {
         let at = self.s.scaling.time_to_prototype(offset + cw.time());
-        let bytes = d.gpu().handover_bytes();
+        let bytes = match d.exchange() {
+            crate::gpu::Exchange::Motion => d.gpu().handover_bytes(),
+            crate::gpu::Exchange::Cells => d
+                .gpu()
+                .cells_handover_bytes(cw.fluid.grid().cells(), cw.fluid.patches().len()),
+        };
         let mut text = format!(
             "stage {stage}: {} fluid steps with the grains on the GPU: substeps {:.2} s, \
              hand-over {:.2} s ({:.2} MB a fluid step)",

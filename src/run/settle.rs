@@ -231,6 +231,9 @@ pub(crate) fn wet_in(
                 }
             }
         }
+        if let Some(d) = device.as_mut() {
+            d.sync(cw)?;
+        }
         let t = cw.time() - t0;
         let clump_v = cw
             .dem

@@ -73,6 +73,9 @@ impl Runner<'_> {
             }
             if now >= st.next_probe - 1e-12 {
                 st.next_probe += m.probe_interval_s;
+                if let (Some(d), Phase::Wet(cw)) = (device.as_mut(), &mut st.phase) {
+                    d.sync(cw)?;
+                }
                 self.sample(st, stage, &levels, t_rise, progress)?;
                 if st.failed || (stage == Stage::Rise && all_max) {
                     return Ok(Flow::Done);

@@ -77,6 +77,60 @@ pub struct Cover {
     pub faces: [Vec<f64>; 3],
 }
 
+/// The particles' sums per fluid cell that the averaging reads ([`CoupledWorld::cell_sums`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CellSums {
+    /// Solid volume (m³).
+    pub solid: Vec<f64>,
+    /// Solid volume times velocity (m⁴/s).
+    pub momentum: Vec<V3>,
+    /// Σ w d³ (m³).
+    pub d3: Vec<f64>,
+    /// Σ w d² (m²).
+    pub d2: Vec<f64>,
+}
+
+impl CellSums {
+    /// Zero sums over `cells` cells.
+    pub fn zeros(cells: usize) -> CellSums {
+        CellSums {
+            solid: vec![0.0; cells],
+            momentum: vec![ZERO; cells],
+            d3: vec![0.0; cells],
+            d2: vec![0.0; cells],
+        }
+    }
+}
+
+/// A cell's fields that the fluid's force on a particle reads.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellField {
+    /// Drag coefficient per unit solid volume, β/(1 − n) (kg/(m³·s)).
+    pub beta: f64,
+    /// Fluid velocity (m/s).
+    pub velocity: V3,
+    /// The fluid's pressure gradient at the cell centre
+    /// ([`crate::physics::fluid::Fluid::pressure_gradient`], Pa/m).
+    pub gradient: V3,
+    /// Whether the cell carries flow.
+    pub active: bool,
+}
+
+/// What the fluid's force on the particles reads ([`CoupledWorld::force_fields`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ForceFields {
+    /// Water density (kg/m³).
+    pub density: f64,
+    /// Gravity's magnitude (m/s²).
+    pub gravity: f64,
+    /// Share of the force applied ([`CoupledWorld::set_load_scale`]).
+    pub load_scale: f64,
+    /// The top face's patches, in the fluid's order: the free water over the grid.
+    pub patches: Vec<crate::physics::fluid::Patch>,
+    /// Per cell.
+    pub cells: Vec<CellField>,
+}
+
 /// A clump's box in its body frame (from its members' extent).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BodyBox {
@@ -225,6 +279,11 @@ impl CoupledWorld {
         let t = lap(&mut self.counters.fluid_time, t);
         self.apply_forces()?;
         lap(&mut self.counters.coupling_time, t);
+        self.count_step(report);
+        Ok(report)
+    }
+
+    fn count_step(&mut self, report: StepReport) {
         self.counters.fluid_steps += 1;
         self.counters.solver_iterations += report.solve.iterations as u64;
         self.counters.max_solver_iterations = self
@@ -232,7 +291,6 @@ impl CoupledWorld {
             .max_solver_iterations
             .max(report.solve.iterations);
         self.last = report;
-        Ok(report)
     }
 
     /// Sets the share of the fluid's force on the particles and clumps (clamped to 0–1); the
@@ -261,16 +319,11 @@ impl CoupledWorld {
         body_cover(self.fluid.grid(), &bodies)
     }
 
-    /// Step 1: open shares, porosity, solid velocity and diameter per cell from the particles.
-    fn average(&mut self) {
+    /// The particles' sums per cell that the averaging reads (step 1): each free particle
+    /// inside the grid spread over the cells with trilinear weights, in storage order.
+    pub fn cell_sums(&self) -> CellSums {
         let g = *self.fluid.grid();
-        let nc = g.cells();
-        let cover = self.cover();
-        self.fluid.set_open(&cover.cells, &cover.faces);
-        let mut solid = vec![0.0; nc];
-        let mut mom = vec![ZERO; nc];
-        let mut d3 = vec![0.0; nc];
-        let mut d2 = vec![0.0; nc];
+        let mut sums = CellSums::zeros(g.cells());
         let ps = &self.dem.particles;
         for k in 0..ps.len() {
             if ps.clump[k] != NO_CLUMP {
@@ -293,14 +346,31 @@ impl CoupledWorld {
                 if wt == 0.0 {
                     continue;
                 }
-                solid[c] += wt * vp;
+                sums.solid[c] += wt * vp;
                 for a in 0..3 {
-                    mom[c][a] += wt * vp * v[a];
+                    sums.momentum[c][a] += wt * vp * v[a];
                 }
-                d3[c] += wt * d * d * d;
-                d2[c] += wt * d * d;
+                sums.d3[c] += wt * d * d * d;
+                sums.d2[c] += wt * d * d;
             }
         }
+        sums
+    }
+
+    /// Step 1: open shares, porosity, solid velocity and diameter per cell from the particles.
+    fn average(&mut self) {
+        let sums = self.cell_sums();
+        self.finish_average(&sums);
+    }
+
+    /// Step 1 from the particles' sums: the clumps' cover, and per cell the porosity over the
+    /// open volume the weights reach, the mean solid velocity and the Sauter diameter.
+    fn finish_average(&mut self, sums: &CellSums) {
+        let g = *self.fluid.grid();
+        let nc = g.cells();
+        let cover = self.cover();
+        self.fluid.set_open(&cover.cells, &cover.faces);
+        let (solid, mom) = (&sums.solid, &sums.momentum);
         let vol = g.volume();
         for c in 0..nc {
             self.fluid.grain_share[c] = solid[c] / vol;
@@ -312,11 +382,65 @@ impl CoupledWorld {
             };
             if solid[c] > 0.0 {
                 self.fluid.solid_velocity[c] = std::array::from_fn(|a| mom[c][a] / solid[c]);
-                self.fluid.diameter[c] = d3[c] / d2[c];
+                self.fluid.diameter[c] = sums.d3[c] / sums.d2[c];
             } else {
                 self.fluid.solid_velocity[c] = ZERO;
                 self.fluid.diameter[c] = 0.0;
             }
+        }
+    }
+
+    /// The fluid's half of a coupled step from particle sums made elsewhere (a device that
+    /// holds the grains, [`crate::gpu::GpuWorld::coupled_step_cells`]): the averaging
+    /// finished from `sums` (as [`CoupledWorld::cell_sums`] gives them), one fluid step and
+    /// the clumps' loads set; the particles' forces are left to the caller, who computes them
+    /// from [`CoupledWorld::force_fields`]. The clumps' poses must be current.
+    pub fn step_fluid_from(&mut self, sums: &CellSums) -> Result<StepReport, PhysicsError> {
+        let nc = self.fluid.grid().cells();
+        if sums.solid.len() != nc {
+            return Err(PhysicsError::InvalidParameter(format!(
+                "sums of {} cells for a grid of {nc}",
+                sums.solid.len()
+            )));
+        }
+        let t = Instant::now();
+        self.finish_average(sums);
+        let t = lap(&mut self.counters.coupling_time, t);
+        let report = self.fluid.step(self.fluid_dt())?;
+        let t = lap(&mut self.counters.fluid_time, t);
+        self.apply_body_loads();
+        lap(&mut self.counters.coupling_time, t);
+        self.count_step(report);
+        Ok(report)
+    }
+
+    /// What the fluid's force on a particle reads (step 3), per cell and for the free water
+    /// over the grid.
+    pub fn force_fields(&self) -> ForceFields {
+        let grad = self.fluid.pressure_gradient();
+        let u = self.fluid.cell_velocity();
+        let active = self.fluid.active();
+        let cells = (0..self.fluid.grid().cells())
+            .map(|c| CellField {
+                beta: self.fluid.beta_per_solid[c],
+                velocity: u[c],
+                gradient: grad[c],
+                active: active[c],
+            })
+            .collect();
+        let patches = self
+            .fluid
+            .patches()
+            .iter()
+            .filter(|q| q.face == Face::ZMax)
+            .cloned()
+            .collect();
+        ForceFields {
+            density: self.fluid.params().density,
+            gravity: self.fluid.gravity(),
+            load_scale: self.load_scale,
+            patches,
+            cells,
         }
     }
 
@@ -376,8 +500,12 @@ impl CoupledWorld {
                 }
             });
         self.dem.set_particle_forces(self.forces.clone())?;
+        self.apply_body_loads();
+        Ok(())
+    }
 
-        // Clumps: pressure over the faces of their boxes.
+    /// The clumps' loads: the pressure over the faces of their boxes.
+    fn apply_body_loads(&mut self) {
         let loads: Vec<(Vector3<f64>, Vector3<f64>)> = (0..self.dem.clumps.len())
             .map(|i| self.body_pressure_load(i))
             .collect();
@@ -385,7 +513,6 @@ impl CoupledWorld {
             c.ext_force = f * self.load_scale;
             c.ext_torque = t * self.load_scale;
         }
-        Ok(())
     }
 
     /// Pore pressure (not piezometric) at a point on a body's face with outward normal `n`: the
