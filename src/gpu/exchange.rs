@@ -85,6 +85,12 @@ impl Cells {
         let mut f = vec![0.0f64; row_base + 3 * g.n];
         f[0..3].copy_from_slice(&grid.lo);
         f[3..6].copy_from_slice(&grid.cell);
+        // the DEM's cells, and how far a grain may have moved since they were sorted (half
+        // the skin; the whole skin for margin)
+        let (dem_lo, dem_cell, dem_nc) = g.dem_cells;
+        f[9..12].copy_from_slice(&dem_lo);
+        f[12..15].copy_from_slice(&dem_cell);
+        f[15] = g.skin;
         // inertia scaling's weight correction, as `external_rows` adds it
         for (k, &s) in g.shortfall.iter().enumerate() {
             for a in 0..3 {
@@ -101,6 +107,9 @@ impl Cells {
             patch_base as u32,
             cell_base as u32,
             row_base as u32,
+            dem_nc[0],
+            dem_nc[1],
+            dem_nc[2],
         ];
         use wgpu::util::DeviceExt;
         let device = &g.device;
@@ -124,8 +133,18 @@ impl Cells {
             mapped_at_creation: false,
         });
         let b = &g.buffers;
-        let bound = [&xb, &fb, &b.pos, &b.vel, &b.member_of, &sums, &b.ext];
-        let read_only = [true, true, true, true, true, false, false];
+        let bound = [
+            &xb,
+            &fb,
+            &b.pos,
+            &b.vel,
+            &b.member_of,
+            &sums,
+            &b.ext,
+            &b.cell_start,
+            &b.sorted,
+        ];
+        let read_only = [true, true, true, true, true, false, false, true, true];
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("exchange"),
             entries: &read_only
@@ -185,18 +204,19 @@ impl Cells {
         })
     }
 
-    /// The words of F that change from step to step: the header and the patches, then the
-    /// cells.
+    /// The words of F that change from step to step: the water's density, gravity and the
+    /// load's share, the patches, the cells.
     fn write_fields(&self, queue: &wgpu::Queue, fields: &ForceFields, levels: &[f64]) {
-        let mut head = vec![0.0f64; F_HEADER - 6 + PATCH_WORDS * self.patches.len()];
-        head[0] = fields.density;
-        head[1] = fields.gravity;
-        head[2] = fields.load_scale;
-        for (e, p) in fields.patches.iter().enumerate() {
-            let b = F_HEADER - 6 + PATCH_WORDS * e;
-            head[b..b + 5].copy_from_slice(&[p.lo[0], p.hi[0], p.lo[1], p.hi[1], levels[p.level]]);
-        }
+        let head = [fields.density, fields.gravity, fields.load_scale];
         queue.write_buffer(&self.f, 8 * 6, bytemuck::cast_slice(&head));
+        let patches: Vec<f64> = fields
+            .patches
+            .iter()
+            .flat_map(|p| [p.lo[0], p.hi[0], p.lo[1], p.hi[1], levels[p.level]])
+            .collect();
+        if !patches.is_empty() {
+            queue.write_buffer(&self.f, 8 * F_HEADER as u64, bytemuck::cast_slice(&patches));
+        }
         let cells: Vec<f64> = fields
             .cells
             .iter()
@@ -277,10 +297,28 @@ impl GpuWorld {
         cells * 2 * 64 + 8 * (10 + PATCH_WORDS * patches) + self.nclumps * (48 + 8 * CLUMP_WORDS)
     }
 
+    /// Sets the exchange up on first use, and sorts the grains into the DEM's cells (the
+    /// rebuild's binning, which the first step repeats), so that the sums find them before
+    /// any step has run here.
     fn ensure_cells(&mut self, cw: &CoupledWorld) -> Result<(), GpuError> {
-        if self.cells.is_none() {
-            self.cells = Some(Cells::new(self, cw)?);
+        if self.cells.is_some() {
+            return Ok(());
         }
+        self.cells = Some(Cells::new(self, cw)?);
+        let grains = (self.n as u32).div_ceil(WG);
+        let (_, _, nc) = self.dem_cells;
+        let dem_cells = (nc[0] * nc[1] * nc[2]).div_ceil(WG);
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_bind_group(0, &self.bind_group, &[]);
+            // bin, scan (one workgroup), scatter, sort_cells
+            for (k, size) in [(2, grains), (3, 1), (4, grains), (5, dem_cells)] {
+                pass.set_pipeline(&self.pipelines[k]);
+                pass.dispatch_workgroups(size, 1, 1);
+            }
+        }
+        self.queue.submit([enc.finish()]);
         Ok(())
     }
 

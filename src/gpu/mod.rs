@@ -325,6 +325,9 @@ pub struct GpuWorld {
     /// The world's own masses (kg), for the energies.
     mass: Vec<f64>,
     inertia: Vec<f64>,
+    /// The DEM's cells (lower corner, edges, counts per axis) and the skin.
+    dem_cells: ([f64; 3], [f64; 3], [u32; 3]),
+    skin: f64,
     /// The cells' exchange with a coupled world's fluid, once a step has used it.
     cells: Option<exchange::Cells>,
 }
@@ -341,6 +344,8 @@ struct Buffers {
     hist_wall: wgpu::Buffer,
     clump: wgpu::Buffer,
     member_of: wgpu::Buffer,
+    cell_start: wgpu::Buffer,
+    sorted: wgpu::Buffer,
     box_contact: wgpu::Buffer,
     ext: wgpu::Buffer,
     flags: wgpu::Buffer,
@@ -825,6 +830,8 @@ impl GpuWorld {
                 hist_wall: hist_wallb.clone(),
                 clump: clumpb.clone(),
                 member_of: member_ofb.clone(),
+                cell_start: cell_start.clone(),
+                sorted: sorted.clone(),
                 box_contact: box_contactb.clone(),
                 ext: extb.clone(),
                 flags: flagsb,
@@ -845,6 +852,8 @@ impl GpuWorld {
             ids: ps.id.iter().map(|i| i.0).collect(),
             mass,
             inertia,
+            dem_cells: (dom.lo, cell, nc),
+            skin,
             cells: None,
         })
     }

@@ -5,8 +5,8 @@
 # JSON line each, side by side, the coupled step at el-shamy's size on both, and the CPU
 # engine's thread scaling on that step (1 to 16 threads). Usage:
 #   bash tests/bench/gpu_device.sh [OUT_DIR] [THREADS] [STEPS]
-# OUT_DIR gets adapters.json, one bench_<backend>_<n>.json per run, coupled_<backend>.json and
-# coupled_cpu_t<threads>.json.
+# OUT_DIR gets adapters.json, one bench_<backend>_<n>.json per run, coupled_gpu_motion.json,
+# coupled_gpu_cells.json, coupled_cpu.json and coupled_cpu_t<threads>.json.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 out="${1:-${OUT:-/tmp/levee-gpu}}"
@@ -32,13 +32,18 @@ for n in 22303 100000 400000 1600000; do
   done
 done
 # the coupled step at el-shamy's size (22,303 grains, its 44 x 3 x 8 grid, 20 DEM steps a
-# fluid step): the grains on the GPU with the fluid on the CPU, against the CPU engine
-for backend in gpu cpu; do
-  extra=""
+# fluid step): the grains on the GPU with the fluid on the CPU, each exchange (the grains'
+# motion, or the cells' sums and fields), against the CPU engine
+for run in gpu:motion gpu:cells cpu:motion; do
+  backend="${run%%:*}"
+  exchange="${run##*:}"
+  name="coupled_${backend}"
+  [ "$backend" = gpu ] && name="coupled_gpu_${exchange}"
+  extra="--exchange $exchange"
   [ "$backend" = cpu ] && extra="--threads $threads"
   timeout 300 "$bin" bench coupled --backend "$backend" --fluid-steps 500 $extra --json \
-    > "$out/coupled_${backend}.json" 2> "$out/coupled_${backend}.err"
-  echo "coupled $backend: $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('wall %.2f s, DEM %.2f s, fluid %.2f s, coupling %.2f s, hand-over %.2f s' % (d['wall_s'], d['dem_s'], d['fluid_s'], d['coupling_s'], d['handover_s']))" "$out/coupled_${backend}.json" 2>/dev/null || tail -2 "$out/coupled_${backend}.err")"
+    > "$out/$name.json" 2> "$out/$name.err"
+  echo "$name: $(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print('wall %.2f s, DEM %.2f s, fluid %.2f s, coupling %.2f s, hand-over %.2f s' % (d['wall_s'], d['dem_s'], d['fluid_s'], d['coupling_s'], d['handover_s']))" "$out/$name.json" 2>/dev/null || tail -2 "$out/$name.err")"
 done
 # the CPU engine's thread scaling on the same coupled step (where the serial parts bind):
 # 1, 2, 4, 8 and 16 threads, or up to the machine's cores
