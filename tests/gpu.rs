@@ -1550,11 +1550,9 @@ fn gpu_the_cells_exchange_follows_the_cpu() {
         .zip(&dev_w.fluid.pressure)
         .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
     assert!(dp < 1e-9 * range, "pressure {dp:.2e} of {range:.2e} Pa");
-    // a fluid step moves 64 bytes a cell each way, the header and two patches down and the
-    // clump's words, against 136 bytes a grain (the 3,008 rows, the clump's members included)
-    assert_eq!(
-        g.cells_handover_bytes(54, 2),
-        54 * 128 + 8 * (10 + 10) + 368
-    );
+    // a fluid step moves 64 bytes a cell each way, three header words and two patches down
+    // and the clump's words, against 136 bytes a grain (the 3,008 rows, the clump's members
+    // included)
+    assert_eq!(g.cells_handover_bytes(54, 2), 54 * 128 + 8 * (3 + 10) + 368);
     assert_eq!(g.handover_bytes(), 3008 * 136 + 368);
 }

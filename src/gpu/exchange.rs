@@ -291,10 +291,10 @@ impl GpuWorld {
     }
 
     /// The bytes a coupled step with the cells' fields moves: the sums (64 a cell) and each
-    /// clump's state (the body's words) up, the fields (64 a cell), the patches and each
-    /// clump's load (48) down.
+    /// clump's state (the body's words) up; the water's density, gravity and the load's share
+    /// (24), the patches (40 each), the fields (64 a cell) and each clump's load (48) down.
     pub fn cells_handover_bytes(&self, cells: usize, patches: usize) -> usize {
-        cells * 2 * 64 + 8 * (10 + PATCH_WORDS * patches) + self.nclumps * (48 + 8 * CLUMP_WORDS)
+        cells * 2 * 64 + 8 * (3 + PATCH_WORDS * patches) + self.nclumps * (48 + 8 * CLUMP_WORDS)
     }
 
     /// Sets the exchange up on first use, and sorts the grains into the DEM's cells (the
