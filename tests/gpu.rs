@@ -520,7 +520,7 @@ fn gpu_hertz_contact_lasts_as_johnson_says() {
 #[test]
 fn gpu_refuses_what_it_does_not_run() {
     // a neighbour list larger than the adapter's largest storage binding (ten grains with
-    // 2^26 slots each, 21 GB of history): refused with the reason, before anything is made
+    // 2^26 slots each, 16 GB of history): refused with the reason, before anything is made
     let w = world(
         params(Some(1e-5), [0.0, 0.0, -9.81], 0.1),
         frictional(0.5, 0.5),
@@ -534,7 +534,7 @@ fn gpu_refuses_what_it_does_not_run() {
             assert!(why.contains("largest storage binding"), "{why}")
         }
         Err(GpuError::NoAdapter(why)) => no_adapter("gpu_refuses_what_it_does_not_run", &why),
-        Ok(_) => panic!("a list of 21 GB was made"),
+        Ok(_) => panic!("a list of 16 GB was made"),
         Err(e) => panic!("{e}"),
     }
 }

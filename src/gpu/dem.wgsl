@@ -81,13 +81,14 @@ const F_REBUILT: u32 = 3u;    // whether this step rebuilt (set by `decide`)
 @group(0) @binding(11) var<storage, read_write> cell_start: array<u32>;
 @group(0) @binding(12) var<storage, read_write> sorted: array<u32>;
 @group(0) @binding(13) var<storage, read_write> cell_of: array<u32>;
-// the list: K slots per grain, its count, the tangential history per slot (xyz, m)
+// the list: K slots per grain, its count, the tangential history per slot (xyz, m; three
+// words a slot, packed: `hist_at` and `set_hist`)
 @group(0) @binding(14) var<storage, read_write> nbr: array<u32>;
 @group(0) @binding(15) var<storage, read_write> nbr_count: array<u32>;
-@group(0) @binding(16) var<storage, read_write> hist: array<vec4<f64>>;
+@group(0) @binding(16) var<storage, read_write> hist: array<f64>;
 @group(0) @binding(17) var<storage, read_write> nbr_new: array<u32>;
 @group(0) @binding(18) var<storage, read_write> count_new: array<u32>;
-@group(0) @binding(19) var<storage, read_write> hist_new: array<vec4<f64>>;
+@group(0) @binding(19) var<storage, read_write> hist_new: array<f64>;
 // per grain and wall: tangential history (xyz)
 @group(0) @binding(20) var<storage, read_write> hist_wall: array<vec4<f64>>;
 @group(0) @binding(21) var<storage, read_write> flags: array<atomic<u32>>;
@@ -435,6 +436,19 @@ fn wrap(c: i32, k: u32) -> u32 {
     return u32(((c % nc) + nc) % nc);
 }
 
+// A list slot's tangential history.
+fn hist_at(slot: u32) -> vec3<f64> {
+    let s = 3u * slot;
+    return vec3<f64>(hist[s], hist[s + 1u], hist[s + 2u]);
+}
+
+fn set_hist(slot: u32, h: vec3<f64>) {
+    let s = 3u * slot;
+    hist[s] = h.x;
+    hist[s + 1u] = h.y;
+    hist[s + 2u] = h.z;
+}
+
 @compute @workgroup_size(WG)
 fn build_list(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.x;
@@ -482,14 +496,17 @@ fn build_list(@builtin(global_invocation_id) gid: vec3<u32>) {
     let old = nbr_count[i];
     for (var e = 0u; e < count; e++) {
         let j = nbr_new[i * K + e];
-        var h = vec4<f64>(0.0lf);
+        var h = vec3<f64>(0.0lf);
         for (var o = 0u; o < old; o++) {
             if (nbr[i * K + o] == j) {
-                h = hist[i * K + o];
+                h = hist_at(i * K + o);
                 break;
             }
         }
-        hist_new[i * K + e] = h;
+        let s = 3u * (i * K + e);
+        hist_new[s] = h.x;
+        hist_new[s + 1u] = h.y;
+        hist_new[s + 2u] = h.z;
     }
     count_new[i] = count;
     built[i] = p4;
@@ -511,7 +528,10 @@ fn forces(@builtin(global_invocation_id) gid: vec3<u32>) {
         let c = count_new[i];
         for (var e = 0u; e < c; e++) {
             nbr[i * K + e] = nbr_new[i * K + e];
-            hist[i * K + e] = hist_new[i * K + e];
+            let s = 3u * (i * K + e);
+            hist[s] = hist_new[s];
+            hist[s + 1u] = hist_new[s + 1u];
+            hist[s + 2u] = hist_new[s + 2u];
         }
         nbr_count[i] = c;
     }
@@ -528,7 +548,7 @@ fn forces(@builtin(global_invocation_id) gid: vec3<u32>) {
         let rj = q4.w;
         let delta = ri + rj - dist;
         if (delta <= 0.0lf) {
-            hist[slot] = vec4<f64>(0.0lf);
+            set_hist(slot, vec3<f64>(0.0lf));
             continue;
         }
         pairs += 1u;
@@ -540,8 +560,8 @@ fn forces(@builtin(global_invocation_id) gid: vec3<u32>) {
         let r_eff = ri * rj / (ri + rj);
         let m_eff = 1.0lf / (v4.w + vj.w);
         let out = contact(pair_params(mi, material[j]), n, delta, v_rel, r_eff, m_eff,
-            w4.xyz - wj.xyz, hist[slot].xyz);
-        hist[slot] = vec4<f64>(out.hist, 0.0lf);
+            w4.xyz - wj.xyz, hist_at(slot));
+        set_hist(slot, out.hist);
         f += out.force;
         t += out.n_cross_ft * ri + out.roll;
     }

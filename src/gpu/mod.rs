@@ -282,6 +282,33 @@ const BOX_WORDS: usize = 14;
 const WG: u32 = 64;
 /// Steps recorded in one submission.
 const STEPS_PER_SUBMIT: u64 = 256;
+/// A neighbour slot's tangential history: three f64 (dem.wgsl's `hist_at`), packed without
+/// the fourth word a `vec4<f64>` would take, so that the list of 1.6 million grains fits one
+/// storage binding of 2 GiB.
+const HIST_WORDS: usize = 3;
+const HIST_BYTES: u64 = 8 * HIST_WORDS as u64;
+
+/// The neighbour list's slots a grain: the densest-packing bound `k_dense` (within 16 to
+/// 256), or what one storage binding of `max_binding` bytes holds for `n` grains where that
+/// is less, but never under `k_need` (the most neighbours a grain has now, or the slots a
+/// caller asked for) nor under 16. A list cut below the bound is still checked every rebuild:
+/// a grain with more neighbours than it holds stops the stepping with
+/// [`GpuError::ListOverflow`], and a run starts the device again with a quarter more slots
+/// than that grain needed, where one binding holds them.
+fn list_capacity(k_dense: u32, k_need: u32, n: usize, max_binding: u64) -> Result<u32, String> {
+    let want = k_dense.clamp(16, 256).max(k_need);
+    let fit = max_binding / (HIST_BYTES * n as u64);
+    let floor = k_need.max(16);
+    if (floor as u64) > fit {
+        return Err(format!(
+            "the neighbour list's history ({n} grains × {floor} slots, {} MB) exceeds the \
+             adapter's largest storage binding ({} MB)",
+            (HIST_BYTES * n as u64 * floor as u64) >> 20,
+            max_binding >> 20
+        ));
+    }
+    Ok(want.min(fit as u32))
+}
 
 const KERNELS: [&str; 11] = [
     "kick_drift",
@@ -441,7 +468,13 @@ impl GpuWorld {
             rows[j].push((i as u32, [-h[0], -h[1], -h[2]]));
         }
         let k_now = rows.iter().map(Vec::len).max().unwrap_or(0) as u32;
-        let capacity = k_dense.clamp(16, 256).max(k_now).max(slots);
+        let capacity = list_capacity(
+            k_dense,
+            k_now.max(slots),
+            n,
+            limits.max_storage_buffer_binding_size,
+        )
+        .map_err(GpuError::Unsupported)?;
 
         let (table, nmat, law) = world.pair_table();
         let walls = world.walls();
@@ -566,23 +599,15 @@ impl GpuWorld {
         }
 
         let k = capacity as usize;
-        let list_bytes = (n * k * 32) as u64;
-        if list_bytes > limits.max_storage_buffer_binding_size {
-            return Err(GpuError::Unsupported(format!(
-                "the neighbour list's history ({n} grains × {k} slots, {} MB) exceeds the \
-                 adapter's largest storage binding ({} MB)",
-                list_bytes >> 20,
-                limits.max_storage_buffer_binding_size >> 20
-            )));
-        }
         let mut nbr = vec![0u32; n * k];
         let mut count = vec![0u32; n];
-        let mut hist = vec![[0.0f64; 4]; n * k];
+        let mut hist = vec![0.0f64; HIST_WORDS * n * k];
         for (i, row) in rows.iter().enumerate() {
             count[i] = row.len() as u32;
             for (e, &(j, h)) in row.iter().enumerate() {
                 nbr[i * k + e] = j;
-                hist[i * k + e] = v4(h, 0.0);
+                let s = HIST_WORDS * (i * k + e);
+                hist[s..s + HIST_WORDS].copy_from_slice(&h);
             }
         }
         let nw = walls.len();
@@ -657,10 +682,10 @@ impl GpuWorld {
         let cell_of = zeroed("cell_of", 4 * n);
         let nbrb = init("nbr", bytemuck::cast_slice(&nbr), rw);
         let countb = init("nbr_count", bytemuck::cast_slice(&count), rw);
-        let histb = init("hist", &b(&hist), rw);
+        let histb = init("hist", bytemuck::cast_slice(&hist), rw);
         let nbr_new = zeroed("nbr_new", 4 * n * k);
         let count_new = zeroed("count_new", 4 * n);
-        let hist_new = zeroed("hist_new", 32 * n * k);
+        let hist_new = zeroed("hist_new", HIST_BYTES as usize * n * k);
         let hist_wallb = init("hist_wall", &b(&hist_wall), rw);
         let flagsb = init("flags", bytemuck::cast_slice(&flags), rw);
         let indirect = device.create_buffer(&wgpu::BufferDescriptor {
@@ -1173,12 +1198,13 @@ impl GpuWorld {
         let torque = xyz(self.read(&self.buffers.torque, 32 * n)?);
         let nbr: Vec<u32> = self.read(&self.buffers.nbr, 4 * n * k as u64)?;
         let count: Vec<u32> = self.read(&self.buffers.count, 4 * n)?;
-        let hist: Vec<[f64; 4]> = self.read(&self.buffers.hist, 32 * n * k as u64)?;
+        let hist: Vec<f64> = self.read(&self.buffers.hist, HIST_BYTES * n * k as u64)?;
         let nw = self.nwalls;
         let mut pairs = std::collections::HashMap::new();
         for i in 0..self.n {
             for e in 0..count[i] as usize {
-                let h = hist[i * k + e];
+                let s = HIST_WORDS * (i * k + e);
+                let h = &hist[s..s + HIST_WORDS];
                 if h[0] != 0.0 || h[1] != 0.0 || h[2] != 0.0 {
                     let j = nbr[i * k + e] as usize;
                     pairs.insert((self.ids[i], self.ids[j]), [h[0], h[1], h[2]]);
@@ -1278,5 +1304,29 @@ impl GpuWorld {
             }
         }
         xxhash_rust::xxh3::xxh3_64(&bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_list_takes_the_bound_or_what_one_binding_holds() {
+        let gib2 = (1u64 << 31) - 1;
+        // the settle benchmark's grains at 400k: the bound fits
+        assert_eq!(list_capacity(45, 12, 400_000, gib2), Ok(45));
+        // at 1.6 million: 2 GiB holds 55 slots of 24 bytes a grain, so the bound of 45 fits
+        // (32-byte slots would have held 41)
+        assert_eq!(list_capacity(45, 12, 1_600_000, gib2), Ok(45));
+        // a wide grading (bound 256) at el-shamy's size on a 128 MiB binding: cut to 250
+        assert_eq!(list_capacity(900, 30, 22_303, 128 << 20), Ok(250));
+        // never under the neighbours a grain has now, nor under 16
+        assert_eq!(list_capacity(4, 3, 10, gib2), Ok(16));
+        assert_eq!(list_capacity(20, 90, 10, gib2), Ok(90));
+        let why = list_capacity(45, 12, 400_000, 128 << 20).unwrap_err();
+        assert!(why.contains("400000 grains × 16 slots, 146 MB"), "{why}");
+        assert!(why.contains("largest storage binding (128 MB)"), "{why}");
+        assert!(list_capacity(20, 1 << 26, 10, gib2).is_err());
     }
 }
