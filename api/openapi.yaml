@@ -166,6 +166,11 @@ paths:
           in: query
           required: false
           schema: { type: string, enum: [process] }
+        - name: members
+          in: query
+          required: false
+          description: false leaves out the members of ensembles; each ensemble's parent job stays, and its fragility (/jobs/{jobID}/fragility) lists its members with their status.
+          schema: { type: string, enum: ['true', 'false'], default: 'true' }
         - name: limit
           in: query
           required: false

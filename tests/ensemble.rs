@@ -643,6 +643,27 @@ async fn submit_ensemble(
 
 /// Checks a finished ensemble's results: every member finished once, the fragility counts
 /// them, the member links and the CSV answer.
+/// The job list holds the parent `id` and its `members`; with `members=false` only the
+/// parent, and its links keep the filter; any other value of `members` is refused by name.
+async fn check_job_list(c: &reqwest::Client, base: &str, id: &str, members: usize) {
+    use crate::service::get;
+    let (code, all) = get(c, &format!("{base}/jobs?limit=100")).await;
+    assert_eq!(code, 200, "{all}");
+    assert_eq!(all["jobs"].as_array().unwrap().len(), members + 1, "{all}");
+    assert_eq!(all["numberMatched"], members + 1, "{all}");
+    let (code, top) = get(c, &format!("{base}/jobs?limit=100&members=false")).await;
+    assert_eq!(code, 200, "{top}");
+    let jobs = top["jobs"].as_array().unwrap();
+    assert_eq!(jobs.len(), 1, "{top}");
+    assert_eq!(jobs[0]["jobID"], id, "{top}");
+    assert_eq!(jobs[0]["processID"], "levee-fragility", "{top}");
+    assert_eq!(top["numberMatched"], 1, "{top}");
+    assert!(top["links"].to_string().contains("members=false"), "{top}");
+    let (code, err) = get(c, &format!("{base}/jobs?members=no")).await;
+    assert_eq!(code, 400, "{err}");
+    assert!(err.to_string().contains("\"members\""), "{err}");
+}
+
 async fn check_finished(c: &reqwest::Client, base: &str, id: &str, members: usize) {
     use crate::service::get;
     let (code, res) = get(c, &format!("{base}/jobs/{id}/results")).await;
@@ -877,6 +898,7 @@ fn an_ensemble_runs_through_the_service_and_dismisses_with_its_members() {
         let done = wait_status(&c, &b, &id, "successful", Duration::from_secs(120)).await;
         assert_eq!(done["progress"], 100);
         check_finished(&c, &b, &id, 3).await;
+        check_job_list(&c, &b, &id, 3).await;
 
         // an endless ensemble, dismissed while its first member runs
         let mut endless = tiny_ensemble(2);
@@ -973,6 +995,7 @@ fn an_ensemble_on_a_fleet_survives_a_killed_worker() {
     rt.block_on(async {
         wait_status(&c, &base, &id, "successful", Duration::from_secs(240)).await;
         check_finished(&c, &base, &id, 6).await;
+        check_job_list(&c, &base, &id, 6).await;
         let (_, j) = get(&c, &format!("{base}/jobs/{id}")).await;
         assert_eq!(j["progress"], 100, "{j}");
         for m in store.members(parent).await.unwrap() {

@@ -160,6 +160,8 @@ pub struct JobFilter {
     pub offset: i64,
     /// Only the jobs of this API key (by id).
     pub owner: Option<String>,
+    /// Leave out the members of ensembles (their parents stay).
+    pub without_members: bool,
 }
 
 /// What a heartbeat learns.
@@ -764,7 +766,12 @@ impl JobStore for SqlStore {
              WHEN 'successful' THEN 4 WHEN 'failed' THEN 8 ELSE 16 END)";
         let filter = format!(
             "(({status_bit} & $1) <> 0) AND ($2 = '' OR process_id = $2) \
-             AND ($3 = '' OR api_key_id = $3)"
+             AND ($3 = '' OR api_key_id = $3){}",
+            if f.without_members {
+                " AND NOT EXISTS (SELECT 1 FROM ensemble_members e WHERE e.member_id = jobs.id)"
+            } else {
+                ""
+            }
         );
         // a list shows statuses: the documents (inputs, results) stay in the database
         let sql = format!(

@@ -148,6 +148,11 @@ def test_dashboard_shows_an_ensemble_filling_in(server):  # noqa: F811
             time.sleep(0.3)
         assert driver.find_element(By.ID, "single").get_attribute("hidden") is not None
         assert "3 of 3 finished" in text(driver, "#e-fit")
+        # the job list shows the ensemble as one row, none of its members
+        members = {m["job"]["jobID"] for m in requests.get(server + f"/jobs/{job}/fragility").json()["members"]}
+        assert len(members) == 3, members
+        listed = set(driver.execute_script("return [...document.querySelectorAll('#jobs tr.job')].map(e => e.dataset.id)"))
+        assert job in listed and not (members & listed), (listed, members)
         hrefs = props(driver, "#e-links a", "href")
         assert any("/fragility?f=csv" in h for h in hrefs), hrefs
         assert driver.execute_script("return document.querySelectorAll('#e-curve line[stroke=\"#be1e1e\"]').length") >= 1

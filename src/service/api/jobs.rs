@@ -553,6 +553,7 @@ pub(super) struct ListQuery {
     pub(super) kind: Option<String>,
     pub(super) limit: Option<String>,
     pub(super) offset: Option<String>,
+    pub(super) members: Option<String>,
 }
 
 pub(super) async fn jobs(
@@ -611,6 +612,14 @@ pub(super) async fn jobs(
             },
         }
     };
+    let without_members = match q.members.as_deref() {
+        None | Some("true") => false,
+        Some("false") => true,
+        Some(_) => {
+            problems.push(json!({ "pointer": "members", "reason": "must be true or false (false leaves out the members of ensembles)" }));
+            false
+        }
+    };
     let limit = num(&q.limit, "limit", 1, 1000, 10, &mut problems);
     let offset = num(&q.offset, "offset", 0, i64::MAX, 0, &mut problems);
     if !problems.is_empty() {
@@ -624,6 +633,7 @@ pub(super) async fn jobs(
             limit,
             offset,
             owner,
+            without_members,
         })
         .await?;
     let b = base(&svc, &headers);
@@ -635,6 +645,9 @@ pub(super) async fn jobs(
     if let Some(p) = &q.process_id {
         let p: String = url::form_urlencoded::byte_serialize(p.as_bytes()).collect();
         qs.push_str(&format!("&processID={p}"));
+    }
+    if without_members {
+        qs.push_str("&members=false");
     }
     let mut links = vec![link(
         format!("{b}/jobs?limit={limit}&offset={offset}{qs}"),
