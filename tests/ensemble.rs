@@ -370,7 +370,15 @@ fn a_small_ensemble_runs_end_to_end_sharing_deposits() {
         }),
         ..Default::default()
     };
-    let ends = run_ensemble(&e, &dir.join("out"), &opts, &|_| {}).unwrap();
+    // every member's progress: each stage it runs, in order (a stage twice where it ran over
+    // a minute)
+    let stages = std::sync::Mutex::new(vec![Vec::new(); 4]);
+    let note = |n: levee::run::ensemble::Note<'_>| {
+        if let levee::run::ensemble::Note::Progress(m, p) = n {
+            stages.lock().unwrap()[m.index].push(p.stage);
+        }
+    };
+    let ends = run_ensemble(&e, &dir.join("out"), &opts, &note).unwrap();
     let reused: Vec<bool> = ends
         .iter()
         .map(|end| match end {
@@ -384,6 +392,22 @@ fn a_small_ensemble_runs_end_to_end_sharing_deposits() {
         reused[0] != reused[1] && reused[2] != reused[3],
         "{reused:?}"
     );
+    // a member that prepared went through every stage, one from a stored deposit through the
+    // wet ones
+    use levee::run::Stage;
+    for (k, mut seen) in stages.into_inner().unwrap().into_iter().enumerate() {
+        assert!(
+            seen.windows(2).all(|w| w[0] <= w[1]),
+            "member {k}: {seen:?}"
+        );
+        seen.dedup();
+        let want = if reused[k] {
+            vec![Stage::Seepage, Stage::Rise]
+        } else {
+            Stage::ALL.to_vec()
+        };
+        assert_eq!(seen, want, "member {k}");
+    }
 
     let f = fragility::aggregate(&dir.join("out")).unwrap();
     assert_eq!((f.members_total, f.members_finished), (4, 4));

@@ -165,6 +165,24 @@ pub fn ensemble(a: EnsembleArgs) -> ExitCode {
     let wall = Instant::now();
     let note = |note: Note<'_>| match note {
         Note::Started(m) => eprintln!("member {} (seed {}) started", m.index, m.seed),
+        Note::Progress(m, p) => {
+            let mut what = format!("{}, {:.4} s model", p.stage, p.model_time_s);
+            if let Some(v) = p.mean_speed_m_s {
+                what += &format!(", mean grain speed {v:.2e} m/s");
+            }
+            if let Some(h) = p.upstream_level_m {
+                what += &format!(", upstream level {h:.2} m");
+            }
+            if p.stage == levee::run::Stage::Rise {
+                what += &format!(", {:.0} % of the rise", 100.0 * p.rise_fraction);
+            }
+            eprintln!(
+                "[{:.0} s] member {} (seed {}): {what}",
+                wall.elapsed().as_secs_f64(),
+                m.index,
+                m.seed
+            );
+        }
         Note::Ended(m, end) => {
             let k = done.fetch_add(1, Ordering::SeqCst) + 1;
             let what = match end {

@@ -16,10 +16,11 @@
 use std::collections::{HashSet, VecDeque};
 use std::path::Path;
 use std::sync::{Condvar, Mutex};
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use super::{Deposits, OutputError, RunOptions, Stop, Summary, deposit};
+use super::{Deposits, OutputError, Progress, RunOptions, Stop, Summary, deposit};
 use crate::scenario::ensemble::{Drawn, Ensemble, Member};
 
 /// A member as `members.json` lists it.
@@ -96,9 +97,15 @@ pub enum MemberEnd {
 pub enum Note<'a> {
     /// A member's run starts.
     Started(&'a Member),
+    /// A running member's progress: at each stage it enters and at most every
+    /// [`PROGRESS_EVERY`] within one.
+    Progress(&'a Member, &'a Progress),
     /// A member ended.
     Ended(&'a Member, &'a MemberEnd),
 }
+
+/// The longest a running member goes without a [`Note::Progress`] within a stage.
+pub const PROGRESS_EVERY: Duration = Duration::from_secs(60);
 
 /// The members not yet started, and the deposit keys being prepared now.
 struct Queue {
@@ -271,7 +278,14 @@ fn run_member(
         ..Default::default()
     };
     note(Note::Started(m));
-    let result = pool.install(|| super::run(&m.scenario, &d, &ro, &mut |_| {}));
+    let mut last: Option<(super::Stage, Instant)> = None;
+    let mut on_progress = |p: &Progress| {
+        if last.is_none_or(|(stage, t)| stage != p.stage || t.elapsed() >= PROGRESS_EVERY) {
+            last = Some((p.stage, Instant::now()));
+            note(Note::Progress(m, p));
+        }
+    };
+    let result = pool.install(|| super::run(&m.scenario, &d, &ro, &mut on_progress));
     Ok(match result {
         Ok(summary) => MemberEnd::Finished(Box::new(summary)),
         Err(err) if err.stopped().is_some() => MemberEnd::Stopped,
