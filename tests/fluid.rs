@@ -1444,3 +1444,63 @@ fn grains_outside_the_grid_feel_buoyancy_only() {
         }
     }
 }
+
+/// Clear water between two water levels, with nothing to resist it, accelerates without bound
+/// (the momentum balance has drag but no viscous stress): the bench's scene, a bed under clear
+/// water with the top held 10 mm higher on the left half than on the right. The explicit
+/// upwind advection diverges once the flow crosses about 1.8 cells a step; the step must be
+/// refused with [`PhysicsError::FluidCourant`] at the limit of one cell, while every flux is
+/// still finite, at a face in the clear water.
+#[test]
+fn clear_water_past_the_courant_limit_is_refused() {
+    use levee::physics::error::PhysicsError;
+    use levee::physics::fluid::MAX_COURANT;
+    let dims = [44, 3, 8];
+    let mut f = levee::tools::bench::fluid_scene(dims, 981.0, 0.1).unwrap();
+    let top = f.grid().hi()[2];
+    let dt = 4e-4;
+    let mut last = 0.0;
+    let mut refused = None;
+    for s in 0..2000u32 {
+        match f.step(dt) {
+            Ok(r) => {
+                assert!(r.courant <= MAX_COURANT, "step {s}: Courant {}", r.courant);
+                last = r.courant;
+            }
+            Err(e) => {
+                refused = Some((s, e));
+                break;
+            }
+        }
+    }
+    let (s, e) = refused.expect("the flow reaches the Courant limit within 2000 steps");
+    let PhysicsError::FluidCourant {
+        courant, axis, z, ..
+    } = e.clone()
+    else {
+        panic!("step {s}: {e}");
+    };
+    // it grows by about 0.0025 a step here, so the refusal comes just past the limit
+    assert!(
+        courant > MAX_COURANT && courant < 1.05 * MAX_COURANT,
+        "refused at {courant}"
+    );
+    assert!(
+        last > 0.95 * MAX_COURANT,
+        "the last accepted step had {last}"
+    );
+    assert_eq!(axis, 'x', "{e}");
+    assert!(
+        z > 0.6 * top,
+        "face at z = {z} m, the bed's top at {}",
+        0.6 * top
+    );
+    for a in 0..3 {
+        assert!(
+            f.flux[a].iter().all(|q| q.is_finite()),
+            "axis {a}: a flux is not finite"
+        );
+    }
+    assert!(f.pressure.iter().all(|p| p.is_finite()));
+    assert!(e.to_string().contains("Courant number"), "{e}");
+}

@@ -78,6 +78,8 @@ pub struct FluidArgs {
     #[arg(long, value_delimiter = ',', default_values_t = [44, 3, 8])]
     grid: Vec<usize>,
     /// Fluid steps timed (each with a slightly changed porosity, so that every solve works).
+    /// The clear water above the bed accelerates between the two levels: past about 425 steps
+    /// of the default step it crosses the Courant limit and the fluid refuses the step.
     #[arg(long, default_value_t = 20)]
     steps: u64,
     /// Fluid step (s): 20 DEM steps of 2e-5 s.

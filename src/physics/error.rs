@@ -34,6 +34,34 @@ pub enum PhysicsError {
         /// Neighbour cut-off (m).
         cutoff: f64,
     },
+    /// The pore water crossed more than the explicit advection's limit of a cell per fluid step:
+    /// past it the step is unstable and the flow grows without bound.
+    #[error(
+        "the pore water's Courant number {courant:.3} at the face at ({x:.4}, {y:.4}, {z:.4}) m \
+         (model) across {axis} is above the explicit advection's limit {limit}: the water moves \
+         at {speed:.3e} m/s there, more than a cell per fluid step of {dt:.3e} s. This happens \
+         where clear water (no grains) joins two water levels and nothing resists the flow, which \
+         then accelerates without bound: close that path (a structure up to the fluid grid's \
+         top, or a grid top below the levels), since a shorter fluid step only delays it"
+    )]
+    FluidCourant {
+        /// The largest face Courant number `|q/n| Δt / h`.
+        courant: f64,
+        /// The limit it exceeded.
+        limit: f64,
+        /// The face's normal axis (x, y or z).
+        axis: char,
+        /// The face centre (model m).
+        x: f64,
+        /// The face centre (model m).
+        y: f64,
+        /// The face centre (model m).
+        z: f64,
+        /// The interstitial speed `|q/n|` there (model m/s).
+        speed: f64,
+        /// The fluid step (s).
+        dt: f64,
+    },
     /// A position or velocity became NaN or infinite: the step is unstable (or the scene is).
     #[error("non-finite particle state at step {step} (t = {time:.6e} s): the motion is unstable")]
     NonFinite {

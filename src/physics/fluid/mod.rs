@@ -26,7 +26,9 @@
 //! residual [`FluidParams::tolerance`]. `β` is evaluated with the previous step's slip speed
 //! (one Picard lag). Because the drag is implicit, the step is not bounded by the drag
 //! relaxation time `ρ n / β`. The advection term `A` is explicit, first-order upwind; its
-//! Courant number is reported ([`StepReport::courant`]) and is tiny in seepage problems.
+//! Courant number is reported ([`StepReport::courant`]), is tiny in seepage problems, and a step
+//! that starts above [`MAX_COURANT`] is refused ([`PhysicsError::FluidCourant`]) before the
+//! flow diverges.
 //!
 //! The `∂n/∂t` term is used as it comes from the particles, without smoothing: the porosity is
 //! computed with trilinear (cloud-in-cell) weights, so it changes smoothly as particles cross
@@ -52,6 +54,12 @@ pub mod solver;
 /// system): such a sliver carries almost no flow, and keeping it would only worsen the
 /// system's conditioning.
 pub const MIN_OPEN: f64 = 0.02;
+
+/// Largest face Courant number `|q/n| Δt / h` a step with advection accepts: the explicit
+/// first-order upwind term is stable below about one cell per step. Seepage runs stay orders of
+/// magnitude below it; clear water driven between two levels with nothing to resist it passes
+/// it and then diverges within a few steps.
+pub const MAX_COURANT: f64 = 1.0;
 
 use crate::physics::drag::DragLaw;
 use crate::physics::error::PhysicsError;
@@ -702,6 +710,7 @@ impl Fluid {
 
         // Face coefficients: q_f = r_f/a_f − (n_f/a_f) ∂P/∂x_a.
         let mut courant = 0.0f64;
+        let mut worst = (0usize, [0usize; 3], 0.0f64);
         for a in 0..3 {
             let fd = g.face_dims(a);
             for k in 0..fd[2] {
@@ -752,10 +761,31 @@ impl Fluid {
                         let r = rho * q / dt - rho * adv_f + beta * vs;
                         self.inv_a[a][fl] = nf / aa;
                         self.r_over_a[a][fl] = r / aa;
-                        courant = courant.max((q / nf).abs() * dt / g.cell[a]);
+                        let c = (q / nf).abs() * dt / g.cell[a];
+                        if c > courant || c.is_nan() {
+                            courant = c;
+                            worst = (a, f, (q / nf).abs());
+                        }
                     }
                 }
             }
+        }
+        if adv.is_some() && !(courant <= MAX_COURANT) {
+            let (a, f, speed) = worst;
+            let at: [f64; 3] = std::array::from_fn(|b| {
+                let shift = if b == a { 0.0 } else { 0.5 };
+                g.lo[b] + (f[b] as f64 + shift) * g.cell[b]
+            });
+            return Err(PhysicsError::FluidCourant {
+                courant,
+                limit: MAX_COURANT,
+                axis: ['x', 'y', 'z'][a],
+                x: at[0],
+                y: at[1],
+                z: at[2],
+                speed,
+                dt,
+            });
         }
 
         // Assemble: Σ_f α_f A_f K_f (P_c − P_nb) = V Δs/Δt − Σ_out α_f A_f r_f/a_f +
