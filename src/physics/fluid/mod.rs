@@ -770,7 +770,7 @@ impl Fluid {
                 }
             }
         }
-        if adv.is_some() && !(courant <= MAX_COURANT) {
+        if adv.is_some() && (courant > MAX_COURANT || courant.is_nan()) {
             let (a, f, speed) = worst;
             let at: [f64; 3] = std::array::from_fn(|b| {
                 let shift = if b == a { 0.0 } else { 0.5 };
