@@ -79,7 +79,7 @@ pub struct FluidArgs {
     grid: Vec<usize>,
     /// Fluid steps timed (each with a slightly changed porosity, so that every solve works).
     /// The clear water above the bed accelerates between the two levels: past about 425 steps
-    /// of the default step it crosses the Courant limit and the fluid refuses the step.
+    /// of the default grid and step it crosses the Courant limit and the fluid refuses the step.
     #[arg(long, default_value_t = 20)]
     steps: u64,
     /// Fluid step (s): 20 DEM steps of 2e-5 s.

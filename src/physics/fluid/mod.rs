@@ -56,9 +56,9 @@ pub mod solver;
 pub const MIN_OPEN: f64 = 0.02;
 
 /// Largest face Courant number `|q/n| Δt / h` a step with advection accepts: the explicit
-/// first-order upwind term is stable below about one cell per step. Seepage runs stay orders of
-/// magnitude below it; clear water driven between two levels with nothing to resist it passes
-/// it and then diverges within a few steps.
+/// first-order upwind term is stable below about one cell per step. The quick-levee preset runs
+/// to its end under it, to the same final state as without the check; clear water driven
+/// between two levels with nothing to resist it passes it and then diverges within a few steps.
 pub const MAX_COURANT: f64 = 1.0;
 
 use crate::physics::drag::DragLaw;
