@@ -8,7 +8,8 @@ fraction runs the same seeds and the spread between seeds is the yardstick. Per 
 first-settlement and failure head differences H, the settlement and tilt at fixed H, the wall
 time and the DEM steps. Per fraction: medians and interquartile ranges, the failures, and
 against the default a two-sided Mann-Whitney test (normal approximation with ties) and a
-bootstrap 95 % interval of the difference of the medians (fixed seed). Standard library only.
+bootstrap 95 % interval of the difference of the medians (fixed seed); the failure heads, with
+the members that stood censored at the rise's top, by Gehan's test. Standard library only.
 
     python3 tests/bench/step_ensemble.py --seeds 1-12 --fractions 0.15,0.3 --parallel 2
     python3 tests/bench/step_ensemble.py --seeds 1-12 --inertia 0.0044,0.0048 --parallel 2
@@ -123,6 +124,17 @@ def mann_whitney(a, b):
     return math.erfc(max(z, 0.0) / math.sqrt(2))
 
 
+def gehan(a, b):
+    """Two-sided p comparing the failure heads of two groups with the members that did not fail
+    by the rise's top censored there: every censoring is at the same head, so Gehan's
+    generalised Wilcoxon test is the Mann-Whitney test with those members tied above every
+    failure."""
+    def heads(group):
+        return [float("inf") if m["failure"] is None else m["failure"] for m in group]
+
+    return mann_whitney(heads(a), heads(b))
+
+
 def bootstrap(a, b, n=10000, seed=20261222):
     """A 95 % interval of median(b) - median(a), resampling each group."""
     rng = random.Random(seed)
@@ -153,6 +165,7 @@ def main():
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--out", default="/tmp/levee-steps")
     ap.add_argument("--levee", default=str(ROOT / "target" / "release" / "levee"))
+    ap.add_argument("--csv", help="also write one row per member to this file")
     args = ap.parse_args()
     variants = [(DEFAULT, {})]
     for f in args.fractions.split(","):
@@ -176,6 +189,11 @@ def main():
         at = " | ".join(f"{fmt(m[f'settle@{h}'], 3)} m, {fmt(m[f'tilt@{h}'], 2)}°" for h in args.heads)
         print(f"| {m['fraction']} | {m['seed']} | {fmt(m['first'])} | {fmt(m['failure'])} | {at} | {m['steps']} | {m['wall']:.1f} |")
     print()
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(members[0]), lineterminator="\n")
+            w.writeheader()
+            w.writerows(members)
     keys = ["first"] + [f"settle@{h}" for h in args.heads] + [f"tilt@{h}" for h in args.heads]
     ref = [m for m in members if m["fraction"] == DEFAULT] or [m for m in members if m["fraction"] == fractions[0]]
     print("| setting | quantity | median (IQR) | against the default: Mann-Whitney p, 95 % CI of the median difference |")
@@ -196,7 +214,10 @@ def main():
         fails = [m["failure"] for m in mine if m["failure"] is not None]
         steps = statistics.median(m["steps"] for m in mine)
         wall = statistics.median(m["wall"] for m in mine)
-        print(f"| {f} | failures | {len(fails)} of {len(mine)}" + (f", median H {statistics.median(fails):.2f}" if fails else "") + f" | median {steps:.0f} DEM steps, {wall:.1f} s |")
+        versus = f"median {steps:.0f} DEM steps, {wall:.1f} s"
+        if f != ref[0]["fraction"]:
+            versus = f"Gehan p = {gehan(ref, mine):.2f}; " + versus
+        print(f"| {f} | failures | {len(fails)} of {len(mine)}" + (f", median H {statistics.median(fails):.2f}" if fails else "") + f" | {versus} |")
     return 0
 
 
