@@ -593,6 +593,15 @@ components:
         updated: { type: string, format: date-time }
         backend: { type: string, enum: [cpu, gpu], description: "The DEM backend the job asks for (its scenario's dem.backend): only a worker of that backend claims it. Absent: any worker." }
         links: { type: array, items: { $ref: '#/components/schemas/link' } }
+        warnings:
+          description: "In the 201 answer that creates a job only, where its scenario (an ensemble's first member) is valid but outside the range in which the model is meant to work: what `levee validate` warns of, each at its pointer in the request."
+          type: array
+          items:
+            type: object
+            required: [pointer, reason]
+            properties:
+              pointer: { type: string }
+              reason: { type: string }
     jobList:
       type: object
       required: [jobs, links]

@@ -202,9 +202,10 @@ fn inertia_floor_is_bitwise_neutral_below_the_grains_and_thread_independent() {
 
 /// el-shamy's grading as the build draws it (22,303 grains, seed 1): the validator counts the
 /// grains a floor scales and the mass it adds, and the limit grows as (d0 / d_smallest)^1.5.
-/// The shares are those of this generator's draw, stated to 0.005 percentage points; a floor
-/// adding more than `MAX_ADDED_INERTIA` is refused with its pointer, and so is a given step
-/// above the scaled limit.
+/// The shares are those of this generator's draw, stated to 0.005 percentage points; each
+/// scaling is warned of with its share and the quick-levee ensemble's finding, the unscaled
+/// preset is not. A floor adding more than `MAX_ADDED_INERTIA` is refused with its pointer, and
+/// so is a given step above the scaled limit.
 #[test]
 fn validator_reports_and_limits_the_inertia_scaling() {
     let (_, _, text) = levee::scenario::presets::PRESETS
@@ -256,7 +257,26 @@ fn validator_reports_and_limits_the_inertia_scaling() {
             text.contains(&format!("inertia scaling: {} of 22303 grains", r.scaled)),
             "{text}"
         );
+        // and it is warned of, with the ensemble's finding
+        let w = s.warnings();
+        let w = w
+            .iter()
+            .find(|w| w.pointer == "/dem/inertia_scaling")
+            .expect("a warning for the scaling");
+        assert!(
+            w.reason.contains(&format!("{} of 22303 grains", r.scaled))
+                && w.reason
+                    .contains(&format!("+{:.2} %", 100.0 * r.added_share))
+                && w.reason.contains("28 members against 21"),
+            "{}",
+            w.reason
+        );
     }
+    assert!(
+        base.warnings()
+            .iter()
+            .all(|w| w.pointer != "/dem/inertia_scaling")
+    );
     let pointer = "/dem/inertia_scaling/min_diameter_m";
     let refused = at(Some(4.5e-3), None).unwrap_err();
     let p = refused

@@ -597,3 +597,53 @@ fn step_fraction_sets_the_automatic_step() {
         );
     }
 }
+
+/// Clear water along the grid's top between two levels is warned of, where it is and why:
+/// quick-levee's grid (5.5 m, under its structure's top) passes; raised to 9.9 m over the
+/// structure's nominal top (5 m deposit + 4 m), the levels above it, it is warned of at
+/// `/fluid_grid/height_m`, over the structure and, with the structure taken away, over the
+/// deposit; a structure reaching the grid's top, or one level on both patches, passes again.
+#[test]
+fn clear_water_between_two_levels_is_warned_of() {
+    let parse = |v: &serde_json::Value| {
+        Scenario::parse(&serde_json::to_vec(v).unwrap(), &Limits::default())
+            .unwrap()
+            .warnings()
+    };
+    // quick-levee's deposit top within a cell of its grid's top is warned of at the same
+    // pointer
+    let path = |w: &[levee::scenario::Problem]| {
+        w.iter()
+            .find(|p| p.pointer == "/fluid_grid/height_m" && p.reason.contains("joins"))
+            .map(|p| p.reason.clone())
+    };
+    let base: serde_json::Value = serde_json::from_slice(&example("quick-levee")).unwrap();
+    assert_eq!(path(&parse(&base)), None);
+    for name in ["el-shamy", "ergun-column"] {
+        let v: serde_json::Value = serde_json::from_slice(&example(name)).unwrap();
+        assert_eq!(path(&parse(&v)), None, "{name}");
+    }
+    let mut over = base.clone();
+    over["fluid_grid"] = serde_json::json!({ "cells": [16, 1, 9], "height_m": 9.9 });
+    over["water_levels"]["upstream"]["initial_m"] = 10.5.into();
+    over["water_levels"]["upstream"]["max_m"] = 11.9.into();
+    over["water_levels"]["downstream"]["initial_m"] = 10.0.into();
+    let r = path(&parse(&over)).expect("a warning over the structure");
+    assert!(r.contains("structure 0's top (about 9.00 m"), "{r}");
+    assert!(
+        r.contains(r#"the levels "upstream" and "downstream" (boundaries 0 and 1)"#),
+        "{r}"
+    );
+    assert!(r.contains("Courant limit"), "{r}");
+    let mut bare = over.clone();
+    bare["structures"] = serde_json::json!([]);
+    let r = path(&parse(&bare)).expect("a warning over the deposit");
+    assert!(r.contains("the deposit's nominal top (5 m)"), "{r}");
+    assert!(r.contains("more than a cell (1.100 m)"), "{r}");
+    let mut tall = over.clone();
+    tall["structures"][0]["height_m"] = 5.0.into();
+    assert_eq!(path(&parse(&tall)), None);
+    let mut one = over.clone();
+    one["boundaries"][1]["level"] = "upstream".into();
+    assert_eq!(path(&parse(&one)), None);
+}

@@ -546,6 +546,55 @@ async fn service_rejects_bad_input_and_queues_nothing() {
     srv.shutdown().await;
 }
 
+/// A job whose scenario is valid but outside the model's range is queued, and the 201 lists
+/// `levee validate`'s warnings at their pointers in the request: the tiny levee's cells (1.58
+/// d50 along x) and its deposit's top within a cell of the grid's; with coarser cells, a
+/// deposit lower under the grid's top and a structure tall enough to reach it, nothing is
+/// warned of and there is no `warnings` field. The job list shows none (they belong to the
+/// answer).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_job_answers_with_its_scenarios_warnings() {
+    let dir = scratch("warnings");
+    let srv = Server::start(&dir, None, 0).await;
+    let c = reqwest::Client::new();
+    let b = &srv.base;
+    let (code, j) = submit(&c, b, &tiny()).await;
+    assert_eq!(code, 201, "{j}");
+    let w = j["warnings"].as_array().expect("warnings");
+    let pointers: Vec<&str> = w.iter().map(|p| p["pointer"].as_str().unwrap()).collect();
+    assert_eq!(
+        pointers,
+        [
+            "/inputs/scenario/fluid_grid/cells",
+            "/inputs/scenario/fluid_grid/height_m"
+        ]
+    );
+    assert!(
+        w[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("1.58 median grain diameters along x"),
+        "{w:?}"
+    );
+    let mut quiet = tiny();
+    quiet["fluid_grid"]["cells"] = json!([2, 1, 3]);
+    quiet["soil"]["source"]["depth_m"] = json!(0.4);
+    quiet["structures"][0]["height_m"] = json!(0.3);
+    let (code, j) = submit(&c, b, &quiet).await;
+    assert_eq!(code, 201, "{j}");
+    assert!(j.get("warnings").is_none(), "{j}");
+    let (_, list) = get(&c, &format!("{b}/jobs")).await;
+    assert_eq!(list["numberMatched"], 2);
+    assert!(
+        list["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|j| j.get("warnings").is_none())
+    );
+    srv.shutdown().await;
+}
+
 /// `DELETE /jobs/{id}`: a queued job is dismissed at once; a running one stops within 2 s
 /// (its simulation thread ends) and stays dismissed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

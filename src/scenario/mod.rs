@@ -233,9 +233,10 @@ pub const DEPOSIT_POROSITY: f64 = 0.4;
 impl Scenario {
     /// What is valid but outside the range in which the model is meant to work, each with its
     /// field and the reason: a step fraction of the run or of its preparation above the
-    /// default, fluid cells under [`RECOMMENDED_CELL_D50`] median diameters, and a deposit
-    /// whose nominal top lies within one cell of the fluid grid's top (grains heaved above the
-    /// grid leave the coupling).
+    /// default, an inertia scaling that scales any grain, fluid cells under
+    /// [`RECOMMENDED_CELL_D50`] median diameters, a deposit whose nominal top lies within one
+    /// cell of the fluid grid's top (grains heaved above the grid leave the coupling), and
+    /// clear water along the grid's top joining two levels.
     pub fn warnings(&self) -> Vec<Problem> {
         let mut out = Vec::new();
         if let Some(f) = self.spec.dem.step_fraction
@@ -260,6 +261,23 @@ impl Scenario {
                     "{f} of the stability limit is above {STEP_FRACTION_TRIED}, and the deposit \
                      it leaves is another: at 0.3, quick-levee's deposits never came to rest and \
                      packed denser (porosity 0.39 against 0.44, BENCHMARKS.md)"
+                ),
+            });
+        }
+        if let Some(r) = &self.inertia
+            && r.scaled > 0
+        {
+            out.push(Problem {
+                pointer: "/dem/inertia_scaling".into(),
+                reason: format!(
+                    "{} of {} grains integrate with a larger mass (+{:.2} % of the grains'), \
+                     and the results are not shown to stay put: on 36 seeds of quick-levee a \
+                     scaling adding 2.9 % failed 28 members against 21 (Gehan p = 0.08) and \
+                     one adding 0.5 % brought the first settlement later (p = 0.03, \
+                     BENCHMARKS.md); compare with an unscaled ensemble before relying on it",
+                    r.scaled,
+                    r.grains,
+                    100.0 * r.added_share
                 ),
             });
         }
@@ -294,7 +312,92 @@ impl Scenario {
                 });
             }
         }
+        out.extend(self.clear_water_path(g));
         out
+    }
+
+    /// A path of clear water along the grid's top between two top-face boundaries of
+    /// different levels: over a structure whose top stands under the grid's top, or, with no
+    /// structure between them, over a deposit whose top lies more than a cell under it.
+    /// Nothing resists the flow there (no grains, no viscous stress, no free surface), so
+    /// such a flow is outside the model: it can accelerate until the fluid's Courant limit
+    /// ([`crate::physics::fluid::MAX_COURANT`]) stops the run, and its loads on a structure
+    /// are not an overtopping flow's.
+    fn clear_water_path(&self, g: &spec::FluidGridSpec) -> Option<Problem> {
+        let spec = &self.spec;
+        let top = g.height_m.unwrap_or(spec.domain.height_m);
+        let dz = top / g.cells[2].max(1) as f64;
+        // the tops are known before the run for a generated deposit only
+        let Source::Deposit { depth_m: d, .. } = spec.soil.source else {
+            return None;
+        };
+        let patches: Vec<(usize, f64, f64, &str)> = spec
+            .boundaries
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.face == "z_max")
+            .map(|(i, b)| {
+                let x0 = b.from_m.map_or(f64::NEG_INFINITY, |f| f[0]);
+                let x1 = b.to_m.map_or(f64::INFINITY, |t| t[0]);
+                (i, x0, x1, b.level.as_str())
+            })
+            .collect();
+        for (k, a) in patches.iter().enumerate() {
+            for b in &patches[k + 1..] {
+                if a.3 == b.3 {
+                    continue;
+                }
+                // the stretch of the top between the two patches (empty where they overlap)
+                let (lo, hi) = if a.2 <= b.1 { (a.2, b.1) } else { (b.2, a.1) };
+                if lo > hi {
+                    continue;
+                }
+                let between: Vec<(usize, &spec::Structure)> = spec
+                    .structures
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, s)| {
+                        s.centre_x_m - 0.5 * s.length_m <= hi
+                            && s.centre_x_m + 0.5 * s.length_m >= lo
+                    })
+                    .collect();
+                let levels = format!(
+                    "the levels {:?} and {:?} (boundaries {} and {})",
+                    a.3, b.3, a.0, b.0
+                );
+                let outside = "nothing resists that flow (no grains, no viscous stress, no \
+                     free surface): overtopping is outside the model, the flow can accelerate \
+                     until the fluid's Courant limit stops the run, and its loads on a \
+                     structure are not an overtopping flow's";
+                if between.is_empty() {
+                    if d < top - dz {
+                        return Some(Problem {
+                            pointer: "/fluid_grid/height_m".into(),
+                            reason: format!(
+                                "the deposit's nominal top ({d} m) lies more than a cell \
+                                 ({dz:.3} m) under the grid's top ({top} m), and no structure \
+                                 stands between {levels}: a layer of clear water joins them, \
+                                 and {outside}; lower the grid's top into the deposit's top \
+                                 cell"
+                            ),
+                        });
+                    }
+                } else if let Some((i, s)) =
+                    between.iter().find(|(_, s)| d + s.height_m < top).copied()
+                {
+                    return Some(Problem {
+                        pointer: "/fluid_grid/height_m".into(),
+                        reason: format!(
+                            "structure {i}'s top (about {:.2} m on the deposit) stands under the \
+                             grid's top ({top} m) between {levels}: clear water over it joins \
+                             them, and {outside}; lower the grid's top under the structure's",
+                            d + s.height_m
+                        ),
+                    });
+                }
+            }
+        }
+        None
     }
 
     /// Parses and validates a document.

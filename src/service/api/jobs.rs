@@ -80,7 +80,19 @@ pub(super) async fn execute(
             )));
         }
     };
-    Ok(created(&svc, &job, &headers))
+    let warnings = parsed
+        .as_ref()
+        .map_or_else(Vec::new, |s| warnings_at("/inputs/scenario", s.warnings()));
+    Ok(created(&svc, &job, &headers, warnings))
+}
+
+/// A scenario's warnings ([`Scenario::warnings`]) as the response that creates its job lists
+/// them, each pointer under `at`, the input that holds the scenario.
+fn warnings_at(at: &str, warnings: Vec<crate::scenario::Problem>) -> Vec<Value> {
+    warnings
+        .into_iter()
+        .map(|w| json!({ "pointer": format!("{at}{}", w.pointer), "reason": w.reason }))
+        .collect()
 }
 
 /// `levee-fragility`: validates the ensemble document (every problem at once, nothing
@@ -216,7 +228,14 @@ async fn execute_fragility(
         })
         .collect();
     match svc.store.create_ensemble(parent, members).await {
-        Ok(job) => Ok(created(svc, &job, headers)),
+        Ok(job) => {
+            // the members differ in their seeds (and drawn values) only: the first speaks
+            // for them, as `levee validate` does
+            let warnings = ensemble.members.first().map_or_else(Vec::new, |m| {
+                warnings_at("/inputs/ensemble", m.scenario.warnings())
+            });
+            Ok(created(svc, &job, headers, warnings))
+        }
         Err(e) => {
             remove_all().await;
             Err(storage_unavailable(format!(
@@ -401,7 +420,7 @@ async fn execute_echo(
             backend: None,
         })
         .await?;
-    Ok(created(svc, &job, headers))
+    Ok(created(svc, &job, headers, Vec::new()))
 }
 
 /// The inputs of `levee-failure` and `levee-screening`: the scenario document as given, the
@@ -463,9 +482,21 @@ fn scenario_inputs(
     }
 }
 
-pub(super) fn created(svc: &Service, job: &Job, headers: &HeaderMap) -> Response {
+/// The 201 answer to a new job: its statusInfo, with `warnings` (pointer and reason, as a
+/// 400's problems) where its scenario is valid but outside the range in which the model is
+/// meant to work.
+pub(super) fn created(
+    svc: &Service,
+    job: &Job,
+    headers: &HeaderMap,
+    warnings: Vec<Value>,
+) -> Response {
     let b = base(svc, headers);
-    let mut r = (StatusCode::CREATED, Json(status_info(job, &b))).into_response();
+    let mut info = status_info(job, &b);
+    if !warnings.is_empty() {
+        info["warnings"] = Value::Array(warnings);
+    }
+    let mut r = (StatusCode::CREATED, Json(info)).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("{b}/jobs/{}", job.id)) {
         r.headers_mut().insert(header::LOCATION, v);
     }
