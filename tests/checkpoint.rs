@@ -94,12 +94,15 @@ fn fingerprint(w: &CoupledWorld) -> (u64, Vec<u64>, Vec<u64>) {
 
 /// 100 coupled steps, a checkpoint (encoded, written to a file and read back), 300 more: the
 /// resumed run's particles, clump pose and pressure field are bitwise those of the
-/// uninterrupted run, over neighbour rebuilds and contact history.
+/// uninterrupted run, over neighbour rebuilds and contact history, and both runs' counters
+/// hold the largest Courant number the 400 steps reported.
 #[test]
 fn resume_is_bitwise_identical() {
     let mut a = scene();
+    // the largest Courant number the steps report, which the counters keep across the resume
+    let mut most = 0.0f64;
     for _ in 0..100 {
-        a.step().unwrap();
+        most = most.max(a.step().unwrap().courant);
     }
     let dir = std::env::temp_dir().join(format!("levee-ck-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -107,8 +110,10 @@ fn resume_is_bitwise_identical() {
     checkpoint::save(&path, &a).unwrap();
     let rebuilds_before = a.dem.counters.neighbor_rebuilds;
     for _ in 0..300 {
-        a.step().unwrap();
+        most = most.max(a.step().unwrap().courant);
     }
+    assert!(most > 0.0 && most < 1.0, "{most}");
+    assert_eq!(a.counters.max_courant, most);
     assert!(
         a.dem.counters.neighbor_rebuilds > rebuilds_before,
         "the continued part rebuilds the neighbour list"
@@ -119,6 +124,7 @@ fn resume_is_bitwise_identical() {
         b.step().unwrap();
     }
     assert_eq!(fingerprint(&a), fingerprint(&b));
+    assert_eq!(b.counters.max_courant, most);
     assert!(a.dem.kinetic_energy() > 0.0);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -103,7 +103,9 @@ fn the_summary_reports_the_packing_of_the_deposit() {
 /// A preparation with its own step fraction and damping hands the wet stages the run's own
 /// step: the fluid steps times the fluid step cover the model time after the preparation
 /// (within one fluid step), as they do with the default preparation. The summary splits the
-/// wet stages' wall time between the DEM, the fluid and the coupling.
+/// wet stages' wall time between the DEM, the fluid and the coupling, and gives the fluid's
+/// largest Courant number, a seepage flow's (0.041 with the default preparation), under a
+/// tenth of the limit.
 #[test]
 fn the_wet_stages_keep_the_runs_step_after_a_preparation_of_its_own() {
     let mut v = tiny();
@@ -131,6 +133,9 @@ fn the_wet_stages_keep_the_runs_step_after_a_preparation_of_its_own() {
             "{w:?}"
         );
         assert!(w.dem_s + w.fluid_s + w.coupling_s < s.wall_time_s, "{w:?}");
+        // and the fluid's largest Courant number is a seepage flow's, far under the limit
+        let c = s.max_fluid_courant.expect("a wet run's Courant number");
+        assert!(c > 0.0 && c < 0.1, "{name}: {c}");
     }
 }
 

@@ -19,7 +19,7 @@ use serde::de::DeserializeOwned;
 
 const MAGIC: &[u8; 8] = b"LEVEECK\0";
 /// Format version; bumped whenever the fields of a saved type (physics or run state) change.
-pub const VERSION: u32 = 12;
+pub const VERSION: u32 = 13;
 
 /// Bytes of the header: magic, version, state length, checksum, label.
 const HEADER: usize = 8 + 4 + 8 + 8 + 8;

@@ -899,6 +899,8 @@ impl Runner<'_> {
                     fluid_s: c.counters.fluid_time.as_secs_f64(),
                     coupling_s: c.counters.coupling_time.as_secs_f64(),
                 };
+                summary.max_fluid_courant =
+                    (c.counters.fluid_steps > 0).then_some(c.counters.max_courant);
                 (
                     c.dem.steps(),
                     c.time(),

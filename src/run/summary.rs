@@ -125,6 +125,11 @@ pub struct Summary {
     /// there passed through the body); none without a box structure.
     #[serde(default)]
     pub grains_inside_structures: Option<usize>,
+    /// The largest face Courant number `|u| Δt / h` of the run's fluid steps (the fluid
+    /// refuses a step above [`crate::physics::fluid::MAX_COURANT`], 1); none for a run that
+    /// took no fluid step.
+    #[serde(default)]
+    pub max_fluid_courant: Option<f64>,
 }
 
 /// Where the wet stages' wall time went (s).

@@ -149,6 +149,9 @@ pub struct CouplingCounters {
     pub solver_iterations: u64,
     /// Largest pressure-solve iteration count of one step.
     pub max_solver_iterations: u32,
+    /// Largest face Courant number of one step ([`StepReport::courant`]; the fluid refuses a
+    /// step above [`crate::physics::fluid::MAX_COURANT`]).
+    pub max_courant: f64,
     /// Wall time of averaging, masks and forces.
     pub coupling_time: Duration,
     /// Wall time of the fluid steps.
@@ -290,6 +293,7 @@ impl CoupledWorld {
             .counters
             .max_solver_iterations
             .max(report.solve.iterations);
+        self.counters.max_courant = self.counters.max_courant.max(report.courant);
         self.last = report;
     }
 

@@ -26,9 +26,9 @@
 //! residual [`FluidParams::tolerance`]. `β` is evaluated with the previous step's slip speed
 //! (one Picard lag). Because the drag is implicit, the step is not bounded by the drag
 //! relaxation time `ρ n / β`. The advection term `A` is explicit, first-order upwind; its
-//! Courant number is reported ([`StepReport::courant`]), is tiny in seepage problems, and a step
-//! that starts above [`MAX_COURANT`] is refused ([`PhysicsError::FluidCourant`]) before the
-//! flow diverges.
+//! Courant number is reported ([`StepReport::courant`]; the largest of a run is in its summary,
+//! 0.12 for the quick-levee preset), and a step that starts above [`MAX_COURANT`] is refused
+//! ([`PhysicsError::FluidCourant`]) before the flow diverges.
 //!
 //! The `∂n/∂t` term is used as it comes from the particles, without smoothing: the porosity is
 //! computed with trilinear (cloud-in-cell) weights, so it changes smoothly as particles cross
@@ -57,8 +57,9 @@ pub const MIN_OPEN: f64 = 0.02;
 
 /// Largest face Courant number `|q/n| Δt / h` a step with advection accepts: the explicit
 /// first-order upwind term is stable below about one cell per step. The quick-levee preset runs
-/// to its end under it, to the same final state as without the check; clear water driven
-/// between two levels with nothing to resist it passes it and then diverges within a few steps.
+/// to its end under it (its largest, `summary.json`'s `max_fluid_courant`, is 0.12), to the
+/// same final state as without the check; clear water driven between two levels with nothing
+/// to resist it passes it and then diverges within a few steps.
 pub const MAX_COURANT: f64 = 1.0;
 
 use crate::physics::drag::DragLaw;
