@@ -324,6 +324,10 @@ impl Scenario {
     /// ([`crate::physics::fluid::MAX_COURANT`]) stops the run, and its loads on a structure
     /// are not an overtopping flow's.
     fn clear_water_path(&self, g: &spec::FluidGridSpec) -> Option<Problem> {
+        const OUTSIDE: &str = "nothing resists that flow (no grains, no viscous stress, no free \
+             surface): overtopping is outside the model, the flow can accelerate until the \
+             fluid's Courant limit stops the run, and its loads on a structure are not an \
+             overtopping flow's";
         let spec = &self.spec;
         let top = g.height_m.unwrap_or(spec.domain.height_m);
         let dz = top / g.cells[2].max(1) as f64;
@@ -361,14 +365,12 @@ impl Scenario {
                             && s.centre_x_m + 0.5 * s.length_m >= lo
                     })
                     .collect();
-                let levels = format!(
-                    "the levels {:?} and {:?} (boundaries {} and {})",
-                    a.3, b.3, a.0, b.0
-                );
-                let outside = "nothing resists that flow (no grains, no viscous stress, no \
-                     free surface): overtopping is outside the model, the flow can accelerate \
-                     until the fluid's Courant limit stops the run, and its loads on a \
-                     structure are not an overtopping flow's";
+                let levels = || {
+                    format!(
+                        "the levels {:?} and {:?} (boundaries {} and {})",
+                        a.3, b.3, a.0, b.0
+                    )
+                };
                 if between.is_empty() {
                     if d < top - dz {
                         return Some(Problem {
@@ -376,9 +378,9 @@ impl Scenario {
                             reason: format!(
                                 "the deposit's nominal top ({d} m) lies more than a cell \
                                  ({dz:.3} m) under the grid's top ({top} m), and no structure \
-                                 stands between {levels}: a layer of clear water joins them, \
-                                 and {outside}; lower the grid's top into the deposit's top \
-                                 cell"
+                                 stands between {}: a layer of clear water joins them, and \
+                                 {OUTSIDE}; lower the grid's top into the deposit's top cell",
+                                levels()
                             ),
                         });
                     }
@@ -389,9 +391,10 @@ impl Scenario {
                         pointer: "/fluid_grid/height_m".into(),
                         reason: format!(
                             "structure {i}'s top (about {:.2} m on the deposit) stands under the \
-                             grid's top ({top} m) between {levels}: clear water over it joins \
-                             them, and {outside}; lower the grid's top under the structure's",
-                            d + s.height_m
+                             grid's top ({top} m) between {}: clear water over it joins \
+                             them, and {OUTSIDE}; lower the grid's top under the structure's",
+                            d + s.height_m,
+                            levels()
                         ),
                     });
                 }
